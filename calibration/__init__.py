@@ -1,0 +1,1 @@
+"""Camera intrinsics and rig extrinsics calibration from images."""

@@ -1,0 +1,1 @@
+"""Offscreen rendering of every module's four cameras (moderngl on EGL)."""

@@ -1,0 +1,1 @@
+"""One module per ``tpods`` subcommand (see ``tpods_vision.cli``)."""

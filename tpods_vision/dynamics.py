@@ -1,0 +1,111 @@
+"""Planar rigid-body dynamics of a TPODS module.
+
+State ``s = (x, y, psi, u, v, r)``: world position x, y [m] of the body origin in
+the table frame W, heading psi [rad] (rotation of B about W's z axis), body-frame
+velocity u, v [m/s] (along B's x and y axes) and yaw rate r [rad/s].
+Input: thrusts T (N), mapped to the body wrench (Fx, Fy, Mz) = B T.
+
+Equations (``kinematics="rotated"``, the correct model)::
+
+    x'   = u cos psi - v sin psi
+    y'   = u sin psi + v cos psi
+    psi' = r
+    u'   = Fx / m + r v
+    v'   = Fy / m - r u
+    r'   = Mz / Izz
+
+``kinematics="paper"`` reproduces the paper's equations (x' = u, y' = v), which
+are right only at psi = 0 (departure from the paper, see CONVENTIONS.md).
+All functions broadcast over leading axes: states (..., 6), thrusts (..., n).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from tpods_vision.params import ModuleParams
+from tpods_vision.thrusters import ThrusterConfig, x_config
+
+Kinematics = Literal["rotated", "paper"]
+STATE_NAMES = ("x", "y", "psi", "u", "v", "r")
+
+
+@dataclass(frozen=True)
+class Plant:
+    """A module's rigid-body model: parameters, thruster geometry, kinematics."""
+
+    params: ModuleParams = field(default_factory=ModuleParams)
+    thrusters: ThrusterConfig = field(default_factory=x_config)
+    kinematics: Kinematics = "rotated"
+
+    def __post_init__(self) -> None:
+        if self.kinematics not in ("rotated", "paper"):
+            raise ValueError(f"kinematics must be 'rotated' or 'paper', got {self.kinematics!r}")
+
+    @property
+    def B(self) -> np.ndarray:
+        """Force/moment matrix (3 x n) of the thruster configuration."""
+        return self.thrusters.matrix
+
+    def wrench(self, thrust: np.ndarray) -> np.ndarray:
+        """Body wrench (Fx, Fy, Mz) [N, N, N m] for thrusts (..., n) [N]."""
+        return np.asarray(thrust, dtype=np.float64) @ self.B.T
+
+    def f(self, state: np.ndarray, thrust: np.ndarray) -> np.ndarray:
+        """State derivative s' = f(s, T); shapes (..., 6) and (..., n) -> (..., 6)."""
+        s = np.asarray(state, dtype=np.float64)
+        w = self.wrench(thrust)
+        return self.f_wrench(s, w)
+
+    def f_wrench(self, s: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """State derivative for a given body wrench (..., 3)."""
+        psi, u, v, r = s[..., 2], s[..., 3], s[..., 4], s[..., 5]
+        out = np.empty(np.broadcast_shapes(s.shape, w.shape[:-1] + (6,)))
+        if self.kinematics == "rotated":
+            c, sn = np.cos(psi), np.sin(psi)
+            out[..., 0] = u * c - v * sn
+            out[..., 1] = u * sn + v * c
+        else:
+            out[..., 0] = u
+            out[..., 1] = v
+        out[..., 2] = r
+        out[..., 3] = w[..., 0] / self.params.mass_kg + r * v
+        out[..., 4] = w[..., 1] / self.params.mass_kg - r * u
+        out[..., 5] = w[..., 2] / self.params.izz
+        return out
+
+    def step(self, state: np.ndarray, thrust: np.ndarray, dt: float) -> np.ndarray:
+        """One classical RK4 step of length ``dt`` [s] with thrust held constant."""
+        s = np.asarray(state, dtype=np.float64)
+        w = self.wrench(thrust)
+        k1 = self.f_wrench(s, w)
+        k2 = self.f_wrench(s + 0.5 * dt * k1, w)
+        k3 = self.f_wrench(s + 0.5 * dt * k2, w)
+        k4 = self.f_wrench(s + dt * k3, w)
+        return s + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    def simulate(self, state0: np.ndarray, thrust_fn, t_end: float,
+                 dt: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+        """Integrate from ``state0`` with thrust ``thrust_fn(t, state)`` held over each step.
+
+        Returns
+        -------
+        t : ndarray, shape (K+1,)
+        states : ndarray, shape (K+1, ..., 6)
+        """
+        n = int(round(t_end / dt))
+        s = np.asarray(state0, dtype=np.float64)
+        out = np.empty((n + 1,) + s.shape)
+        out[0] = s
+        for k in range(n):
+            s = self.step(s, thrust_fn(k * dt, s), dt)
+            out[k + 1] = s
+        return np.arange(n + 1) * dt, out
+
+
+def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
+    """Wrap angles [rad] to [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi

@@ -1,0 +1,47 @@
+"""Plain-text tables and JSON output shared by every ``tpods`` report."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+from tpods_vision.io import to_jsonable
+
+
+def fmt(v: Any, digits: int = 4) -> str:
+    """Format a cell: floats with ``digits`` significant digits, None as '-'."""
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if v != 0 and (abs(v) >= 1e5 or abs(v) < 1e-3):
+            return f"{v:.{digits - 1}e}"
+        return f"{v:.{digits}g}"
+    return str(v)
+
+
+def table(headers: Sequence[str], rows: Sequence[Sequence[Any]], title: str | None = None,
+          digits: int = 4) -> str:
+    """Render an aligned text table."""
+    cells = [[fmt(c, digits) for c in r] for r in rows]
+    widths = [max([len(h)] + [len(r[i]) for r in cells]) for i, h in enumerate(headers)]
+    line = "  ".join(h.ljust(w) for h, w in zip(headers, widths, strict=True))
+    out = []
+    if title:
+        out.append(title)
+    out += [line, "  ".join("-" * w for w in widths)]
+    out += ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in cells]
+    return "\n".join(out)
+
+
+def emit_json(obj: Any, stream=None) -> None:
+    """Print ``obj`` as one JSON document (numpy converted)."""
+    stream = stream or sys.stdout
+    json.dump(to_jsonable(obj), stream, indent=2)
+    stream.write("\n")
