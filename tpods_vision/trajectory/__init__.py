@@ -1,0 +1,1 @@
+"""Optimal transfers of a TPODS module: indirect (PMP + TPBVP) and direct methods."""
