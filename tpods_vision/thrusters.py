@@ -77,7 +77,40 @@ def x_config(arm_m: float = 0.05) -> ThrusterConfig:
     return ThrusterConfig("X", positions, directions)
 
 
-CONFIGS = {"X": x_config}
+def h_config(arm_m: float = 0.05, edge_m: float = 0.10) -> ThrusterConfig:
+    """H configuration: four thrust lines parallel to body x, offset +-d in y.
+
+    The paper's Figure 1 is not in its source, so the geometry follows its text:
+    "translation motion in the axis perpendicular to the thrust line can not be
+    achieved without the rotation of the module". T1, T2 sit on the -x face at
+    y = +d, -d and push +x; T3, T4 sit on the +x face at y = -d, +d and push -x.
+    T1 + T2 translates +x, T3 + T4 -x; T2 + T4 turn counter-clockwise, T1 + T3
+    clockwise; no combination produces Fy (the wrench matrix has rank 2).
+    """
+    h = edge_m / 2.0
+    positions = np.array([[-h, arm_m], [-h, -arm_m], [h, -arm_m], [h, arm_m]])
+    directions = np.array([[1.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [-1.0, 0.0]])
+    return ThrusterConfig("H", positions, directions)
+
+
+def offset_h_config(arm_m: float = 0.05, edge_m: float = 0.10) -> ThrusterConfig:
+    """Offset-H configuration: two opposed pairs on perpendicular lines offset by d.
+
+    Our reading of the paper's (missing) Figure 1 from its text: "pure sideways motion
+    by a combination of two perpendicular thrusters. However, it is not possible to
+    get the translation motion in the direction of the thrust line". T1 (+x) and T3
+    (-x) act along the line y = +d, T2 (+y) and T4 (-y) along the line x = +d, so
+    every thrust line passes through the offset point (d, d): T1 + T2 gives a pure
+    diagonal translation with zero moment, but a thrust along x or y alone always
+    carries a moment (Mz = d (Fy - Fx)), and no pure rotation exists (rank 2).
+    """
+    h = edge_m / 2.0
+    positions = np.array([[-h, arm_m], [arm_m, -h], [h, arm_m], [arm_m, h]])
+    directions = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    return ThrusterConfig("offset-H", positions, directions)
+
+
+CONFIGS = {"X": x_config, "H": h_config, "offset-H": offset_h_config}
 
 
 def make_config(name: str, params: ModuleParams | None = None) -> ThrusterConfig:
@@ -88,4 +121,6 @@ def make_config(name: str, params: ModuleParams | None = None) -> ThrusterConfig
     except KeyError:
         raise ValueError(f"unknown thruster configuration {name!r}; expected one of "
                          f"{sorted(CONFIGS)}") from None
-    return factory(params.arm_m)
+    if factory is x_config:
+        return factory(params.arm_m)
+    return factory(params.arm_m, params.edge_m)
