@@ -1,2 +1,67 @@
 """Synthetic datasets: generate, store, verify, load (``import datasets`` is this package,
-not Hugging Face's; see README)."""
+not Hugging Face's; see README).
+
+Public API::
+
+    datasets.open(DIR) -> Dataset             # datasets.loader
+    datasets.load_recipe(PATH) -> Recipe      # datasets.recipe
+    datasets.generate(recipe, out, workers=1, scheduler=None) -> GenerateResult
+    datasets.verify(DIR) -> VerifyReport
+    datasets.export_bop(dataset, out) -> counts
+    datasets.pose_records(dataset) -> iterator of pose-evaluation records
+
+Submodules are imported on first use, so ``import datasets`` stays cheap.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = ["open", "load_recipe", "generate", "verify", "export_bop", "pose_records",
+           "FORMAT_VERSION"]
+
+FORMAT_VERSION = 1
+
+
+def open(root: Any):  # noqa: A001 - the API the issue asks for: datasets.open(DIR)
+    """Open a dataset directory (see :func:`datasets.loader.open_dataset`)."""
+    from datasets.loader import open_dataset
+
+    return open_dataset(root)
+
+
+def load_recipe(path: Any):
+    """Read and validate a recipe TOML (see :func:`datasets.recipe.load_recipe`)."""
+    from datasets.recipe import load_recipe as _load
+
+    return _load(path)
+
+
+def generate(recipe: Any, out: Any, workers: int = 1, scheduler: str | None = None,
+             progress: bool = True, client: Any = None):
+    """Generate or resume a dataset (see :func:`datasets.generate.generate`)."""
+    from datasets.generate import generate as _gen
+
+    return _gen(recipe, out, workers=workers, scheduler=scheduler, progress=progress,
+                client=client)
+
+
+def verify(root: Any, progress: bool = False):
+    """Re-hash a dataset against its manifest (see :func:`datasets.verify.verify`)."""
+    from datasets.verify import verify as _verify
+
+    return _verify(root, progress=progress)
+
+
+def export_bop(dataset: Any, out: Any, **kwargs: Any):
+    """Export to the BOP layout (see :func:`datasets.bop.export_bop`)."""
+    from datasets.bop import export_bop as _export
+
+    return _export(dataset, out, **kwargs)
+
+
+def pose_records(dataset: Any, **kwargs: Any):
+    """Pose-evaluation records of a dataset (see :func:`datasets.evaluate.pose_records`)."""
+    from datasets.evaluate import pose_records as _records
+
+    return _records(dataset, **kwargs)

@@ -1,0 +1,344 @@
+"""Dataset generation: shards (one per sequence) on local processes or a Dask cluster.
+
+Determinism: a shard's content is a function of (recipe, sequence index) only
+(:mod:`datasets.plan`), each file is encoded deterministically (:mod:`datasets.format`),
+and the manifest is assembled from the shards' completion markers in sequence order.
+So the directory is bit-identical for any number of workers and either backend.
+
+Crash safety: every file is written to a temporary name in its folder and renamed
+(``tpods_vision.io``). A shard is done when its marker ``shards/seq_K.done`` exists
+(written after all its files); on resume, shards without a marker are redone from
+scratch (their leftover files removed first) and finished shards are not touched.
+``manifest.json`` is written last, so its presence means the dataset is complete.
+
+Workers use the ``spawn`` start method: EGL contexts do not survive ``fork``. Each
+worker process (or Dask worker thread) creates its renderer once and reuses it for
+every shard it is given. Only JSON-compatible values (the recipe as canonical JSON,
+the output path, the sequence index) cross process boundaries.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import platform
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from datasets.format import (
+    FORMAT_VERSION,
+    MANIFEST,
+    RECIPE,
+    canonical_json,
+    encode_png,
+    image_path,
+    marker_path,
+    truth_bytes,
+    truth_path,
+)
+from datasets.plan import plan_sequence
+from datasets.recipe import Recipe, recipe_from_dict
+from tpods_vision.geometry import invert
+from tpods_vision.io import write_bytes
+from tpods_vision.rig import module_tags
+
+_LOCAL = threading.local()
+
+
+@dataclass(frozen=True)
+class GenerateResult:
+    """Outcome of :func:`generate`.
+
+    Attributes
+    ----------
+    out : Path
+        Dataset directory.
+    shards_total, shards_done_before, shards_generated : int
+        Shard counts: in the recipe, already complete when the run began, made now.
+    frames_generated : int
+        Instants rendered by this run (each renders every camera).
+    images_generated : int
+        Camera images written by this run.
+    seconds : float
+        Wall-clock time of the run [s].
+    """
+
+    out: Path
+    shards_total: int
+    shards_done_before: int
+    shards_generated: int
+    frames_generated: int
+    images_generated: int
+    seconds: float
+
+
+def _renderer(recipe_json: str):
+    """The calling process's (thread's) renderer for this recipe, created once."""
+    cache = getattr(_LOCAL, "renderers", None)
+    if cache is None:
+        cache = _LOCAL.renderers = {}
+    if recipe_json not in cache:
+        from datasets.render import DatasetRenderer
+
+        cache.clear()  # one live renderer per worker (GL resources are large)
+        cache[recipe_json] = DatasetRenderer(recipe_from_dict(json.loads(recipe_json)))
+    return cache[recipe_json]
+
+
+def shard_files(recipe: Recipe, sequence: int) -> list[str]:
+    """Relative paths of every file shard ``sequence`` writes (marker last)."""
+    F = recipe.dataset.frames_per_sequence
+    files = [image_path(c, sequence * F + i) for i in range(F) for c in recipe.cameras]
+    return files + [truth_path(sequence), marker_path(sequence)]
+
+
+def _clean_partial(out: Path, recipe: Recipe, sequence: int) -> None:
+    """Remove whatever an interrupted attempt at ``sequence`` left behind."""
+    for rel in shard_files(recipe, sequence):
+        p = out / rel
+        if p.exists():
+            p.unlink()
+
+
+def build_rows(recipe: Recipe, sequence: int, index: int, t: float,
+               truth: dict[str, Any]) -> list[dict[str, Any]]:
+    """Ground-truth table rows (one per camera) of one instant from the renderer's truth.
+
+    Derived columns: ``T_c_b = inv(T_w_c) T_w_b`` (each module in this camera) and
+    ``T_o_t = inv(T_w_o) T_w_b`` (each module in the frame of the module carrying
+    this camera).
+    """
+    frame = sequence * recipe.dataset.frames_per_sequence + index
+    T_w_b = {m["module"]: np.asarray(m["T_w_b"], dtype=np.float64) for m in truth["modules"]}
+    states = {m["module"]: np.asarray(m["state"], dtype=np.float64) for m in truth["modules"]}
+    rows = []
+    for cam in recipe.cameras:
+        c = truth["cameras"][cam]
+        T_c_w = invert(np.asarray(c["T_w_c"], dtype=np.float64))
+        T_o_w = invert(T_w_b[c["module"]])
+        mods = [{"module": k, "T_w_b": T_w_b[k], "state": states[k], "T_c_b": T_c_w @ T_w_b[k],
+                 "T_o_t": T_o_w @ T_w_b[k]} for k in sorted(T_w_b)]
+        rows.append({"frame": frame, "sequence": sequence, "index": index, "time_s": float(t),
+                     "camera": cam, "module": c["module"], "face": c["face"],
+                     "image": image_path(cam, frame), "T_w_c": c["T_w_c"], "T_b_c": c["T_b_c"],
+                     "modules": mods, "tags": c["tags"]})
+    return rows
+
+
+def generate_shard(out: str, recipe_json: str, sequence: int,
+                   on_frame: Callable[[int], None] | None = None) -> str:
+    """Render and write shard ``sequence``; return its marker as JSON text.
+
+    Runs in a worker. Leftovers of an earlier attempt are removed first; the marker
+    (file list with SHA-256 and sizes, camera calibration of the shard) is written last.
+    """
+    recipe = recipe_from_dict(json.loads(recipe_json))
+    root = Path(out)
+    _clean_partial(root, recipe, sequence)
+    renderer = _renderer(recipe_json)
+    plan = plan_sequence(recipe, sequence)
+    files: dict[str, dict[str, Any]] = {}
+    rows: list[dict[str, Any]] = []
+    cameras: dict[str, Any] = {}
+    level = recipe.dataset.png_compression
+    from datasets.format import sha256_bytes
+
+    for i in range(len(plan.times)):
+        images, truth = renderer.render_instant(plan, i)
+        rows += build_rows(recipe, sequence, i, float(plan.times[i]), truth)
+        frame = sequence * recipe.dataset.frames_per_sequence + i
+        for cam in recipe.cameras:
+            data = encode_png(images[cam], level)
+            rel = image_path(cam, frame)
+            write_bytes(root / rel, data)
+            files[rel] = {"sha256": sha256_bytes(data), "bytes": len(data)}
+        if i == 0:
+            cameras = {cam: {"intrinsics": truth["cameras"][cam]["intrinsics"],
+                             "T_b_c": truth["cameras"][cam]["T_b_c"]} for cam in recipe.cameras}
+        if on_frame is not None:
+            on_frame(1)
+    data = truth_bytes(rows)
+    write_bytes(root / truth_path(sequence), data)
+    files[truth_path(sequence)] = {"sha256": sha256_bytes(data), "bytes": len(data)}
+    marker = {"sequence": sequence, "frames": len(plan.times), "cameras": cameras,
+              "files": dict(sorted(files.items()))}
+    text = canonical_json(marker)
+    write_bytes(root / marker_path(sequence), text)
+    return text.decode("utf-8")
+
+
+def _shard_entry(out: str, recipe_json: str, sequence: int) -> int:
+    """Process-pool entry point: generate one shard, return its frame count."""
+    marker = json.loads(generate_shard(out, recipe_json, sequence))
+    return int(marker["frames"])
+
+
+def _remove_temporaries(out: Path) -> None:
+    """Delete temporary files (``.name.XXXX.tmp``) left by a killed writer."""
+    for p in out.rglob(".*.tmp"):
+        if p.is_file():
+            p.unlink()
+
+
+def _versions() -> dict[str, str]:
+    import cv2
+    import pyarrow
+
+    import tpods_vision
+
+    return {"tpods_vision": tpods_vision.__version__, "numpy": np.__version__,
+            "opencv": cv2.__version__, "pyarrow": pyarrow.__version__,
+            "python": platform.python_version()}
+
+
+def build_manifest(out: Path, recipe: Recipe) -> dict[str, Any]:
+    """Assemble the manifest from the completion markers (all must exist)."""
+    files: dict[str, dict[str, Any]] = {}
+    rec = canonical_json(recipe.to_dict())
+    files[RECIPE] = {"sha256": _sha(rec), "bytes": len(rec)}
+    first: dict[str, Any] | None = None
+    for s in range(recipe.dataset.sequences):
+        mp_ = out / marker_path(s)
+        raw = mp_.read_bytes()
+        marker = json.loads(raw)
+        if first is None:
+            first = marker
+        files.update(marker["files"])
+        files[marker_path(s)] = {"sha256": _sha(raw), "bytes": len(raw)}
+    assert first is not None
+    edge = 0.10
+    tags = {str(k): [{"id": t.tag_id, "face": t.face, "edge_m": t.edge_m, "T_b_t": t.T_b_t}
+                     for t in module_tags(k, recipe.rig, edge)]
+            for k in range(recipe.scene.modules)}
+    F = recipe.dataset.frames_per_sequence
+    return {
+        "format_version": FORMAT_VERSION,
+        "generator": _versions(),
+        "name": recipe.dataset.name,
+        "seed": recipe.dataset.seed,
+        "recipe": recipe.to_dict(),
+        "world_frame": "table centre, z up; module body origin at the cube centre, z = edge/2",
+        "module_edge_m": edge,
+        "counts": {"sequences": recipe.dataset.sequences, "frames_per_sequence": F,
+                   "frames": recipe.n_frames, "cameras": len(recipe.cameras),
+                   "images": recipe.n_frames * len(recipe.cameras),
+                   "files": len(files) + 1},
+        "cameras": {cam: {"module": int(cam[1:cam.index("/")]), "face": cam.split("/")[1],
+                          **first["cameras"][cam]} for cam in recipe.cameras},
+        "tags": tags,
+        "truth": [truth_path(s) for s in range(recipe.dataset.sequences)],
+        "files": dict(sorted(files.items())),
+    }
+
+
+def _sha(data: bytes) -> str:
+    from datasets.format import sha256_bytes
+
+    return sha256_bytes(data)
+
+
+def _prepare(out: Path, recipe: Recipe) -> None:
+    """Create ``out`` or check that it was started with the same recipe."""
+    out.mkdir(parents=True, exist_ok=True)
+    rec = canonical_json(recipe.to_dict())
+    rp = out / RECIPE
+    if rp.exists():
+        if rp.read_bytes() != rec:
+            raise ValueError(f"{out}: holds a dataset of a different recipe ({rp}); "
+                             "use a new --out directory")
+    else:
+        others = [p for p in out.iterdir() if not p.name.startswith(".")]
+        if others:
+            raise ValueError(f"{out}: not empty and not a dataset directory; use a new --out")
+        write_bytes(rp, rec)
+
+
+def generate(recipe: Recipe, out: str | Path, workers: int = 1, scheduler: str | None = None,
+             progress: bool = True, client: Any = None) -> GenerateResult:
+    """Generate (or resume) the dataset of ``recipe`` into ``out``.
+
+    Parameters
+    ----------
+    recipe : Recipe
+        What to generate.
+    out : path
+        Dataset directory (created; a partial dataset of the same recipe is resumed).
+    workers : int
+        Local worker processes (``spawn`` start); 1 renders in this process.
+    scheduler : str, optional
+        Address of a running Dask distributed scheduler; shards become Dask tasks.
+        Workers must see ``out`` at the same path (a shared filesystem).
+    progress : bool
+        Show a tqdm bar (frames, frames/s, ETA) on stderr.
+    client : distributed.Client, optional
+        An existing Dask client (used instead of ``scheduler``; e.g. a LocalCluster's).
+    """
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    out = Path(out).resolve()
+    _prepare(out, recipe)
+    _remove_temporaries(out)
+    t0 = time.perf_counter()
+    S, F = recipe.dataset.sequences, recipe.dataset.frames_per_sequence
+    pending = [s for s in range(S) if not (out / marker_path(s)).exists()]
+    rj = recipe.to_json()
+    from tqdm import tqdm
+
+    bar = tqdm(total=S * F, initial=(S - len(pending)) * F, unit="frame", disable=not progress,
+               desc="dataset", smoothing=0.1)
+    try:
+        if scheduler is not None or client is not None:
+            _run_dask(str(out), rj, pending, scheduler, client, bar)
+        elif workers == 1 or len(pending) <= 1:
+            for s in pending:
+                generate_shard(str(out), rj, s, on_frame=bar.update)
+        else:
+            ctx = mp.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=min(workers, len(pending)),
+                                     mp_context=ctx) as pool:
+                futs = [pool.submit(_shard_entry, str(out), rj, s) for s in pending]
+                for f in as_completed(futs):
+                    bar.update(f.result())
+    finally:
+        bar.close()
+    manifest = build_manifest(out, recipe)
+    write_bytes(out / MANIFEST, canonical_json(manifest))
+    n_cam = len(recipe.cameras)
+    return GenerateResult(out, S, S - len(pending), len(pending), len(pending) * F,
+                          len(pending) * F * n_cam, time.perf_counter() - t0)
+
+
+def _run_dask(out: str, recipe_json: str, pending: list[int], scheduler: str | None,
+              client: Any, bar: Any) -> None:
+    """Submit one Dask task per pending shard and wait for all of them."""
+    from distributed import Client
+    from distributed import as_completed as dask_completed
+
+    own = client is None
+    if own:
+        client = Client(scheduler, timeout="30s")
+    try:
+        tag = _sha(recipe_json.encode())[:12]
+        futs = [client.submit(_shard_entry, out, recipe_json, s, key=f"tpods-shard-{tag}-{s}",
+                              pure=False, retries=1) for s in pending]
+        for f in dask_completed(futs):
+            bar.update(f.result())
+    finally:
+        if own:
+            client.close()
+
+
+def default_workers() -> int:
+    """A sensible local worker count: the CPUs this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)

@@ -1,0 +1,213 @@
+"""``tpods dataset``: generate, verify and inspect synthetic datasets.
+
+    tpods dataset generate RECIPE --out DIR [--workers N] [--scheduler ADDRESS]
+    tpods dataset verify DIR
+    tpods dataset info DIR [--sheet PNG]
+    tpods dataset export-bop DIR --out BOP_DIR [--no-undistort]
+
+The core never imports ``datasets`` at module level; this command does, when it runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from tpods_vision.report import emit_json, table
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the ``dataset`` sub-actions."""
+    sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+    g = sub.add_parser("generate", help="generate (or resume) a dataset from a recipe")
+    g.add_argument("recipe", help="recipe TOML (see configs/datasets/)")
+    g.add_argument("--out", required=True, help="dataset directory (resumed if partial)")
+    g.add_argument("--workers", type=int, default=None,
+                   help="local worker processes (default: CPUs available)")
+    g.add_argument("--scheduler", default=None,
+                   help="Dask scheduler address (tcp://host:8786); workers must see --out")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g.add_argument("--json", action="store_true", help="print one JSON object")
+    v = sub.add_parser("verify", help="re-hash every file against the manifest")
+    v.add_argument("dir")
+    v.add_argument("--json", action="store_true")
+    i = sub.add_parser("info", help="counts, ranges and a contact sheet PNG")
+    i.add_argument("dir")
+    i.add_argument("--sheet", default=None,
+                   help="contact-sheet PNG path (default: DIR.contact.png beside DIR)")
+    i.add_argument("--samples", type=int, default=8, help="images on the contact sheet")
+    i.add_argument("--json", action="store_true")
+    b = sub.add_parser("export-bop", help="export to the BOP 6D-pose layout")
+    b.add_argument("dir")
+    b.add_argument("--out", required=True)
+    b.add_argument("--no-undistort", action="store_true",
+                   help="copy the distorted images instead of remapping to the pinhole K")
+    b.add_argument("--json", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Dispatch to the sub-action; returns the exit code."""
+    try:
+        return {"generate": _generate, "verify": _verify, "info": _info,
+                "export-bop": _bop}[args.action](args)
+    except ValueError as e:
+        from tpods_vision.config import ConfigError
+
+        if isinstance(e, ConfigError):
+            raise
+        print(f"tpods dataset {args.action}: {e}", file=sys.stderr)
+        return 2
+
+
+def _generate(args: argparse.Namespace) -> int:
+    from datasets.generate import default_workers, generate
+    from datasets.recipe import load_recipe
+
+    recipe = load_recipe(args.recipe)
+    workers = args.workers if args.workers is not None else default_workers()
+    res = generate(recipe, args.out, workers=workers, scheduler=args.scheduler,
+                   progress=not args.no_progress)
+    fps = res.frames_generated / res.seconds if res.seconds > 0 else 0.0
+    out = {"out": str(res.out), "shards": res.shards_total,
+           "shards_already_done": res.shards_done_before,
+           "shards_generated": res.shards_generated, "frames_generated": res.frames_generated,
+           "images_generated": res.images_generated, "seconds": res.seconds,
+           "frames_per_s": fps, "backend": "dask" if args.scheduler else f"local x{workers}"}
+    if args.json:
+        emit_json(out)
+    else:
+        print(table(["quantity", "value"], [[k, v] for k, v in out.items()],
+                    title=f"dataset generated: {res.out}"))
+    return 0
+
+
+def _verify(args: argparse.Namespace) -> int:
+    from datasets.verify import verify
+
+    rep = verify(args.dir, progress=not args.json)
+    out = {"dir": args.dir, "ok": rep.ok, "checked": rep.checked, "missing": list(rep.missing),
+           "corrupt": list(rep.corrupt), "extra": list(rep.extra)}
+    if args.json:
+        emit_json(out)
+    else:
+        rows = [["missing", p] for p in rep.missing] + [["corrupt", p] for p in rep.corrupt]
+        rows += [["extra", p] for p in rep.extra]
+        print(table(["problem", "file"], rows or [["none", "-"]],
+                    title=f"verify {args.dir}: {rep.checked} files checked, "
+                          f"{'OK' if rep.ok else 'PROBLEMS'}"))
+    return 0 if rep.ok else 1
+
+
+def summarize(ds) -> dict:
+    """Counts and ranges of a dataset (target ranges and bearings per camera, tags)."""
+    dist, n_vis, n_tags, times = [], [], [], []
+    for s in ds:
+        n_vis.append(len(s.visible_tags))
+        n_tags.append(len(s.tags))
+        times.append(s.t)
+        for k, T in s.T_c_b.items():
+            if k != s.module:
+                dist.append(float(np.linalg.norm(T[:3, 3])))
+    m = ds.manifest
+    n_vis_a = np.asarray(n_vis)
+    return {
+        "format_version": m["format_version"], "name": m.get("name"), "seed": m.get("seed"),
+        "sequences": m["counts"]["sequences"], "frames": m["counts"]["frames"],
+        "cameras": m["counts"]["cameras"], "images": m["counts"]["images"],
+        "resolution": f"{ds.intrinsics(ds.cameras[0]).width}x"
+                      f"{ds.intrinsics(ds.cameras[0]).height}",
+        "sequence_duration_s": float(max(times)) if times else 0.0,
+        "target_distance_min_m": float(min(dist)) if dist else None,
+        "target_distance_max_m": float(max(dist)) if dist else None,
+        "images_with_visible_tag": int((n_vis_a > 0).sum()),
+        "visible_tags_per_image_mean": float(n_vis_a.mean()) if n_vis else 0.0,
+        "visible_tags_total": int(n_vis_a.sum()),
+        "projected_tags_total": int(sum(n_tags)),
+    }
+
+
+def contact_sheet(ds, path: str | Path, samples: int = 8) -> Path:
+    """Write a PNG grid of sample images with their ground-truth tag corners drawn.
+
+    Visible tags: green outline, corner 0 (top-left) marked, id printed; projected but
+    not visible (occluded, back-facing or outside): red dashed outline.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tpods_vision.io import atomic_path
+
+    scored = sorted(range(len(ds)), key=lambda i: (-len(ds[i].visible_tags), i))
+    with_tags = [i for i in scored if ds[i].visible_tags]
+    pick = sorted((with_tags or scored)[: max(1, samples)])
+    n = len(pick)
+    cols = min(4, n)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), squeeze=False)
+    for ax in axes.ravel():
+        ax.set_visible(False)
+    for ax, i in zip(axes.ravel(), pick, strict=False):
+        s = ds[i]
+        img = s.image
+        ax.set_visible(True)
+        ax.imshow(img, cmap="gray", vmin=0, vmax=255, interpolation="nearest")
+        for t in s.tags:
+            c = np.vstack([t.corners_px, t.corners_px[:1]])
+            if t.visible:
+                ax.plot(c[:, 0], c[:, 1], "-", color="lime", lw=1.0)
+                ax.plot(*t.corners_px[0], "o", color="yellow", ms=2.5)
+                ax.text(*t.corners_px.mean(axis=0), str(t.id), color="yellow", fontsize=7,
+                        ha="center", va="center")
+            else:
+                ax.plot(c[:, 0], c[:, 1], "--", color="red", lw=0.8)
+        h, w = img.shape[:2]
+        ax.set_xlim(-0.5, w - 0.5)
+        ax.set_ylim(h - 0.5, -0.5)
+        ax.set_title(f"frame {s.frame} {s.camera}  t={s.t:.2f} s", fontsize=8)
+        ax.set_xlabel("u [px]", fontsize=7)
+        ax.set_ylabel("v [px]", fontsize=7)
+        ax.tick_params(labelsize=6)
+    fig.suptitle(f"{ds.manifest.get('name')}: ground-truth tag corners (green visible, "
+                 "red dashed not visible)", fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return path
+
+
+def _info(args: argparse.Namespace) -> int:
+    import datasets
+
+    ds = datasets.open(args.dir)
+    info = summarize(ds)
+    sheet = Path(args.sheet) if args.sheet else Path(str(Path(args.dir).resolve()) +
+                                                     ".contact.png")
+    info["contact_sheet"] = str(contact_sheet(ds, sheet, args.samples))
+    if args.json:
+        emit_json(info)
+    else:
+        print(table(["quantity", "value"], [[k, v] for k, v in info.items()],
+                    title=f"dataset {args.dir}"))
+    return 0
+
+
+def _bop(args: argparse.Namespace) -> int:
+    import datasets
+    from datasets.bop import export_bop
+
+    ds = datasets.open(args.dir)
+    counts = export_bop(ds, args.out, undistort=not args.no_undistort)
+    out = {"out": args.out, **counts, "undistorted": not args.no_undistort}
+    if args.json:
+        emit_json(out)
+    else:
+        print(table(["quantity", "value"], [[k, v] for k, v in out.items()],
+                    title="BOP export"))
+    return 0
