@@ -1,0 +1,551 @@
+"""AprilTag detection: two backends behind one interface, plus region-of-interest tracking.
+
+Pixel convention (CONVENTIONS.md): the centre of the top-left pixel is (0, 0). Every
+:class:`Detection` reports its corners in that convention and in OpenCV's ArUco order
+(top-left, top-right, bottom-right, bottom-left of the tag as printed, i.e. the tag-frame
+corners (-s/2, s/2), (s/2, s/2), (s/2, -s/2), (-s/2, -s/2) of ``rig.tag_corners_t``).
+
+Backends
+--------
+``apriltag`` (default)
+    pupil-apriltags (AprilTag 3, from which the OpenMV firmware's detector derives).
+    AprilTag reports corners with pixel centres at i + 0.5 and in the order
+    bottom-left, bottom-right, top-right, top-left (counter-clockwise in the image);
+    :class:`AprilTagDetector` shifts them by -0.5 px and reorders them to ArUco order
+    (``tests/test_detection.py`` shows both on warped tags with exact corners).
+``aruco``
+    OpenCV's ArUco detector with ``DICT_APRILTAG_36h11`` (same codes), whose corners are
+    already in the OpenCV convention and order.
+
+Corners are *distorted* pixel coordinates (as the camera sees them); the PnP stage
+handles distortion once (``tpods_vision.pnp``).
+
+Regions of interest
+-------------------
+:class:`RoiTracker` turns predicted tag corners (from the filter, or the previous
+frame's detections) into small search windows; a full-frame search runs every
+``full_frame_every`` frames, when nothing is predicted, and immediately (same image)
+when a predicted tag is not found in its window.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import cv2
+import numpy as np
+
+from tpods_vision.camera import CameraIntrinsics
+from tpods_vision.config import bounds, choices
+
+Box = tuple[int, int, int, int]  # (x0, y0, x1, y1), pixel indices, x1/y1 exclusive
+
+# AprilTag 3 corner k (counter-clockwise in the image from bottom-left) -> ArUco slot:
+# ArUco order TL, TR, BR, BL = AprilTag corners 3, 2, 1, 0.
+APRILTAG_TO_ARUCO = (1, 0, 3, 2)
+# AprilTag's pixel-centre convention is (i + 0.5); OpenCV's is i.
+APRILTAG_PIXEL_SHIFT = -0.5
+# cv2.undistortPoints runs a fixed 5 iterations by default; iterate to convergence.
+UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Tag detector settings (``[pose.detector]``).
+
+    Attributes
+    ----------
+    backend : str
+        "apriltag" (pupil-apriltags, default) or "aruco" (cv2.aruco).
+    family : str
+        Tag family; tag36h11 is the only one the rig uses.
+    quad_decimate : float
+        AprilTag input decimation; 1 keeps full resolution (needed for ~0.1 px corners).
+    quad_sigma : float
+        Gaussian blur [px] before quad detection (AprilTag).
+    refine_edges : bool
+        AprilTag edge refinement (sub-pixel corners).
+    decode_sharpening : float
+        AprilTag decode sharpening.
+    threads : int
+        AprilTag worker threads.
+    min_decision_margin : float
+        Detections with a lower AprilTag decision margin are dropped.
+    max_hamming : int
+        Maximum corrected bit errors accepted.
+    aruco_refine : str
+        cv2.aruco corner refinement: "subpix", "contour", "apriltag" or "none".
+    min_side_px : float
+        Detections whose shortest side is shorter than this are dropped [px].
+    """
+
+    backend: str = field(default="apriltag", metadata=choices("apriltag", "aruco"))
+    family: str = field(default="tag36h11", metadata=choices("tag36h11"))
+    quad_decimate: float = field(default=1.0, metadata=bounds(1.0, 8.0))
+    quad_sigma: float = field(default=0.0, metadata=bounds(0.0, 5.0))
+    refine_edges: bool = True
+    decode_sharpening: float = field(default=0.25, metadata=bounds(0.0, 2.0))
+    threads: int = field(default=1, metadata=bounds(1, 64))
+    min_decision_margin: float = field(default=15.0, metadata=bounds(0.0, 255.0))
+    max_hamming: int = field(default=0, metadata=bounds(0, 3))
+    aruco_refine: str = field(default="subpix",
+                              metadata=choices("subpix", "contour", "apriltag", "none"))
+    min_side_px: float = field(default=6.0, metadata=bounds(0.0, None))
+
+
+@dataclass(frozen=True)
+class RoiConfig:
+    """Region-of-interest search settings (``[pose.roi]``).
+
+    Attributes
+    ----------
+    enabled : bool
+        Search predicted windows instead of the full frame between full searches.
+    full_frame_every : int
+        A full-frame search every this many frames per camera (1 = always full frame).
+    margin_frac : float
+        Window margin as a fraction of the predicted tag's bounding-box size.
+    margin_px : float
+        Minimum window margin [px] (covers prediction error and the tag's white border).
+    """
+
+    enabled: bool = True
+    full_frame_every: int = field(default=10, metadata=bounds(1, 10000))
+    margin_frac: float = field(default=0.5, metadata=bounds(0.0, 10.0))
+    margin_px: float = field(default=8.0, metadata=bounds(0.0, 1000.0))
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One detected tag.
+
+    Attributes
+    ----------
+    tag_id : int
+        tag36h11 id.
+    corners_px : ndarray (4, 2)
+        Distorted pixel coordinates, OpenCV pixel-centre convention, ArUco order
+        (TL, TR, BR, BL of the printed tag).
+    decision_margin : float
+        Decoder quality (AprilTag decision margin; for ArUco, the mean black/white
+        contrast across the tag border in grey levels).
+    camera : str
+        Camera name ("m0/+x"), or "" if unknown.
+    hamming : int
+        Corrected bit errors.
+    """
+
+    tag_id: int
+    corners_px: np.ndarray
+    decision_margin: float
+    camera: str = ""
+    hamming: int = 0
+
+    @property
+    def centre_px(self) -> np.ndarray:
+        """Mean of the four corners [px]."""
+        return self.corners_px.mean(axis=0)
+
+    @property
+    def min_side_px(self) -> float:
+        """Shortest of the four sides [px]."""
+        d = self.corners_px - np.roll(self.corners_px, -1, axis=0)
+        return float(np.min(np.hypot(d[:, 0], d[:, 1])))
+
+
+@runtime_checkable
+class TagDetector(Protocol):
+    """Anything that finds tags in an image."""
+
+    def detect(self, image: np.ndarray, camera: str = "",
+               rois: Sequence[Box] | None = None) -> list[Detection]:
+        """Detections in ``image`` (full frame, or only inside ``rois``)."""
+        ...
+
+
+def as_gray(image: np.ndarray) -> np.ndarray | None:
+    """A C-contiguous uint8 (H, W) view of ``image``, or None if it is not a usable image.
+
+    Accepts uint8 (H, W), (H, W, 1) and RGB (H, W, 3); anything else (empty, other
+    dtypes, fewer than 8 pixels a side) is rejected (None), never an exception.
+    """
+    img = np.asarray(image)
+    if img.dtype != np.uint8 or img.ndim not in (2, 3):
+        return None
+    if img.ndim == 3:
+        if img.shape[2] == 1:
+            img = img[:, :, 0]
+        elif img.shape[2] == 3:
+            img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY)
+        else:
+            return None
+    if img.shape[0] < 8 or img.shape[1] < 8:
+        return None
+    return np.ascontiguousarray(img)
+
+
+def _is_flat(gray: np.ndarray) -> bool:
+    """True for an image without contrast (all black, all saturated, uniform)."""
+    return int(gray.max()) - int(gray.min()) < 8
+
+
+def merge_boxes(boxes: Sequence[Box], width: int, height: int) -> list[Box]:
+    """Clip boxes to the image and merge overlapping ones (their bounding box)."""
+    out: list[list[int]] = []
+    for x0, y0, x1, y1 in boxes:
+        b = [max(0, int(x0)), max(0, int(y0)), min(width, int(x1)), min(height, int(y1))]
+        if b[2] - b[0] < 8 or b[3] - b[1] < 8:
+            continue
+        out.append(b)
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(out)):
+            for j in range(i + 1, len(out)):
+                a, c = out[i], out[j]
+                if a[0] < c[2] and c[0] < a[2] and a[1] < c[3] and c[1] < a[3]:
+                    out[i] = [min(a[0], c[0]), min(a[1], c[1]), max(a[2], c[2]),
+                              max(a[3], c[3])]
+                    del out[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return [tuple(b) for b in out]  # type: ignore[misc]
+
+
+def _dedupe(dets: list[Detection]) -> list[Detection]:
+    best: dict[int, Detection] = {}
+    for d in dets:
+        if d.tag_id not in best or d.decision_margin > best[d.tag_id].decision_margin:
+            best[d.tag_id] = d
+    return sorted(best.values(), key=lambda d: d.tag_id)
+
+
+class _RoiDetector:
+    """Shared full-frame / ROI logic; subclasses implement ``_detect_gray``."""
+
+    cfg: DetectorConfig
+
+    def _detect_gray(self, gray: np.ndarray, camera: str) -> list[Detection]:
+        raise NotImplementedError
+
+    def detect(self, image: np.ndarray, camera: str = "",
+               rois: Sequence[Box] | None = None) -> list[Detection]:
+        """Detect tags in ``image`` (full frame, or inside each region of interest).
+
+        Parameters
+        ----------
+        image : ndarray
+            uint8 grayscale (H, W) or RGB (H, W, 3). Anything else, or a flat image,
+            yields no detections.
+        camera : str
+            Name stored in each detection.
+        rois : sequence of (x0, y0, x1, y1), optional
+            Search windows [px]; overlapping windows are merged. None = full frame.
+
+        Returns
+        -------
+        list of Detection
+            Sorted by tag id, one per id (the highest decision margin).
+        """
+        gray = as_gray(image)
+        if gray is None or _is_flat(gray):
+            return []
+        if rois is None:
+            dets = self._detect_gray(gray, camera)
+        else:
+            dets = []
+            for x0, y0, x1, y1 in merge_boxes(rois, gray.shape[1], gray.shape[0]):
+                crop = np.ascontiguousarray(gray[y0:y1, x0:x1])
+                if _is_flat(crop):
+                    continue
+                for d in self._detect_gray(crop, camera):
+                    c = d.corners_px + np.array([x0, y0], dtype=np.float64)
+                    # A tag cut by the window edge is unreliable: its corners must lie
+                    # inside the window by a pixel.
+                    if (c[:, 0].min() < x0 + 1 or c[:, 1].min() < y0 + 1
+                            or c[:, 0].max() > x1 - 2 or c[:, 1].max() > y1 - 2):
+                        continue
+                    dets.append(Detection(d.tag_id, c, d.decision_margin, camera, d.hamming))
+        dets = [d for d in dets if d.min_side_px >= self.cfg.min_side_px]
+        return _dedupe(dets)
+
+
+class AprilTagDetector(_RoiDetector):
+    """pupil-apriltags (AprilTag 3) backend.
+
+    Corners come back from AprilTag with pixel centres at (i + 0.5) and counter-clockwise
+    from the bottom-left corner; they are shifted by ``APRILTAG_PIXEL_SHIFT`` = -0.5 px
+    and reordered with ``APRILTAG_TO_ARUCO`` into the project convention.
+    """
+
+    def __init__(self, cfg: DetectorConfig | None = None):
+        import pupil_apriltags
+
+        self.cfg = cfg or DetectorConfig()
+        self._det = pupil_apriltags.Detector(
+            families=self.cfg.family, nthreads=self.cfg.threads,
+            quad_decimate=self.cfg.quad_decimate, quad_sigma=self.cfg.quad_sigma,
+            refine_edges=int(self.cfg.refine_edges),
+            decode_sharpening=self.cfg.decode_sharpening)
+
+    def _detect_gray(self, gray: np.ndarray, camera: str) -> list[Detection]:
+        out = []
+        for r in self._det.detect(gray):
+            if r.hamming > self.cfg.max_hamming or r.decision_margin < self.cfg.min_decision_margin:
+                continue
+            c = np.asarray(r.corners, dtype=np.float64)[list(APRILTAG_TO_ARUCO)]
+            out.append(Detection(int(r.tag_id), c + APRILTAG_PIXEL_SHIFT,
+                                 float(r.decision_margin), camera, int(r.hamming)))
+        return out
+
+
+_ARUCO_REFINE = {"subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
+                 "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
+                 "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
+                 "none": cv2.aruco.CORNER_REFINE_NONE}
+
+
+class ArucoDetector(_RoiDetector):
+    """OpenCV ArUco backend (``DICT_APRILTAG_36h11``); corners already in OpenCV order."""
+
+    def __init__(self, cfg: DetectorConfig | None = None):
+        self.cfg = cfg or DetectorConfig(backend="aruco")
+        dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+        params = cv2.aruco.DetectorParameters()
+        params.cornerRefinementMethod = _ARUCO_REFINE[self.cfg.aruco_refine]
+        params.cornerRefinementWinSize = 3
+        params.cornerRefinementMinAccuracy = 0.01
+        params.minMarkerPerimeterRate = 0.02
+        params.markerBorderBits = 1
+        params.maxErroneousBitsInBorderRate = 0.2
+        params.errorCorrectionRate = 0.0 if self.cfg.max_hamming == 0 else 0.6
+        self._det = cv2.aruco.ArucoDetector(dictionary, params)
+
+    def _detect_gray(self, gray: np.ndarray, camera: str) -> list[Detection]:
+        corners, ids, _ = self._det.detectMarkers(gray)
+        if ids is None:
+            return []
+        out = []
+        for c, i in zip(corners, ids.reshape(-1), strict=True):
+            c = np.asarray(c, dtype=np.float64).reshape(4, 2)
+            out.append(Detection(int(i), c, _border_contrast(gray, c), camera, 0))
+        return out
+
+
+def _border_contrast(gray: np.ndarray, c: np.ndarray) -> float:
+    """Grey-level contrast between just outside and just inside the tag's black square."""
+    centre = c.mean(axis=0)
+    inner = centre + 0.85 * (c - centre)
+    outer = centre + 1.15 * (c - centre)
+    h, w = gray.shape
+
+    def sample(p: np.ndarray) -> float:
+        x = np.clip(np.round(p[:, 0]).astype(int), 0, w - 1)
+        y = np.clip(np.round(p[:, 1]).astype(int), 0, h - 1)
+        return float(gray[y, x].mean())
+
+    return sample(outer) - sample(inner)
+
+
+def make_detector(cfg: DetectorConfig | None = None) -> TagDetector:
+    """The detector backend ``cfg.backend`` names."""
+    cfg = cfg or DetectorConfig()
+    if cfg.backend == "apriltag":
+        return AprilTagDetector(cfg)
+    if cfg.backend == "aruco":
+        return ArucoDetector(cfg)
+    raise ValueError(f"detector backend must be 'apriltag' or 'aruco', got {cfg.backend!r}")
+
+
+def corners_box(corners_px: np.ndarray, cfg: RoiConfig) -> Box:
+    """Search window around projected tag corners (4, 2) [px], with the configured margin."""
+    lo = corners_px.min(axis=0)
+    hi = corners_px.max(axis=0)
+    m = max(cfg.margin_px, cfg.margin_frac * float(np.max(hi - lo)))
+    return (int(np.floor(lo[0] - m)), int(np.floor(lo[1] - m)),
+            int(np.ceil(hi[0] + m)) + 1, int(np.ceil(hi[1] + m)) + 1)
+
+
+@dataclass
+class RoiStats:
+    """Counters of a :class:`RoiTracker` (mutable, for reports)."""
+
+    frames: int = 0
+    full_searches: int = 0
+    roi_searches: int = 0
+    loss_searches: int = 0
+
+
+class RoiTracker:
+    """Region-of-interest scheduling per camera around predicted tag positions.
+
+    Per camera it remembers the last detected corners. :meth:`detect` searches the
+    windows around the predicted corners (given by the caller, e.g. projected from the
+    filter's predicted relative poses, else the last detections) and falls back to a
+    full-frame search every ``full_frame_every`` frames, when nothing is predicted, or,
+    on the same image, when a predicted tag is missing from its window (on loss).
+    """
+
+    def __init__(self, detector: TagDetector, cfg: RoiConfig | None = None):
+        self.detector = detector
+        self.cfg = cfg or RoiConfig()
+        self._last: dict[str, dict[int, np.ndarray]] = {}
+        self._since_full: dict[str, int] = {}
+        self.stats = RoiStats()
+
+    def reset(self) -> None:
+        """Forget all tracks (the next frame of every camera is a full search)."""
+        self._last.clear()
+        self._since_full.clear()
+
+    def detect(self, image: np.ndarray, camera: str,
+               predicted: Mapping[int, np.ndarray] | None = None,
+               intrinsics: CameraIntrinsics | None = None) -> list[Detection]:
+        """Detections in one camera frame, searching windows when it can.
+
+        Parameters
+        ----------
+        image : ndarray
+            The camera image.
+        camera : str
+            Camera name (the tracking key).
+        predicted : mapping tag id -> (4, 2) corners [px], optional
+            Predicted distorted corners; defaults to the last detections of this camera.
+        intrinsics : CameraIntrinsics, optional
+            If given, an image whose size differs from (height, width) yields nothing.
+        """
+        self.stats.frames += 1
+        img = np.asarray(image)
+        if intrinsics is not None and img.shape[:2] != (intrinsics.height, intrinsics.width):
+            return []
+        gray = as_gray(img)
+        if gray is None:
+            return []
+        h, w = gray.shape
+        pred = dict(predicted) if predicted is not None else self._last.get(camera, {})
+        pred = {k: np.asarray(v, dtype=np.float64) for k, v in pred.items()
+                if np.all(np.isfinite(v))}
+        # Only predictions whose window overlaps the image can be searched.
+        boxes = {k: corners_box(v, self.cfg) for k, v in pred.items()}
+        boxes = {k: b for k, b in boxes.items()
+                 if b[2] > 0 and b[3] > 0 and b[0] < w and b[1] < h}
+        since = self._since_full.get(camera, self.cfg.full_frame_every)
+        full = (not self.cfg.enabled or not boxes or since + 1 >= self.cfg.full_frame_every)
+        if full:
+            dets = self.detector.detect(gray, camera)
+            self.stats.full_searches += 1
+            self._since_full[camera] = 0
+        else:
+            dets = self.detector.detect(gray, camera, rois=list(boxes.values()))
+            self.stats.roi_searches += 1
+            self._since_full[camera] = since + 1
+            found = {d.tag_id for d in dets}
+            if not set(boxes) <= found:
+                dets = self.detector.detect(gray, camera)
+                self.stats.loss_searches += 1
+                self._since_full[camera] = 0
+        self._last[camera] = {d.tag_id: d.corners_px for d in dets}
+        return dets
+
+
+# --------------------------------------------------------------------------------------
+# Reference images: a planar-tag warp renderer (tests, benchmarks, calibration checks).
+# --------------------------------------------------------------------------------------
+
+def tag_texture(tag_id: int, cell_px: int = 16) -> np.ndarray:
+    """tag36h11 texture (uint8) with a one-cell white margin: 10 x 10 cells.
+
+    The black square (the tag edge s of ``rig.tag_corners_t``) is the central 8 x 8
+    cells; row 0 is the top of the printed tag (tag-frame +y).
+    """
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    m = cv2.aruco.generateImageMarker(d, int(tag_id), 8, borderBits=1)
+    m = np.pad(m, 1, constant_values=255)
+    return np.kron(m, np.ones((cell_px, cell_px), dtype=np.uint8))
+
+
+def render_planar_tags(intrinsics: CameraIntrinsics,
+                       tags: Sequence[tuple[int, float, np.ndarray]],
+                       supersample: int = 4, background: float = 128.0,
+                       black: float = 20.0, white: float = 235.0,
+                       noise_std: float = 0.0,
+                       rng: np.random.Generator | None = None) -> np.ndarray:
+    """Render flat tags seen by a pinhole camera (with its distortion) to a uint8 image.
+
+    Each tag (id, edge s [m], T_c_tag) is a tag36h11 texture on the plane z = 0 of its
+    tag frame (x right, y up, black square from -s/2 to s/2). Rendering: per tag, the
+    plane-to-image homography H = K_ss [r1 r2 t] A (A maps texture pixel centres to tag
+    coordinates) warps the texture into a ``supersample``-times finer undistorted image,
+    which is resampled through the lens distortion (``cv2.undistortPoints`` of each fine
+    distorted pixel) and box-averaged down (``cv2.INTER_AREA``), so pixel (i, j) is the
+    mean irradiance over its footprint and pixel centres are integers (OpenCV).
+    Tags facing away from the camera are not drawn; tags are painted in the given order
+    (no occlusion by other geometry).
+
+    Parameters
+    ----------
+    intrinsics : CameraIntrinsics
+        The camera (size, K, distortion).
+    tags : sequence of (tag_id, edge_m, T_c_tag)
+        Tags and their poses in the camera frame.
+    supersample : int
+        Fine-grid factor per axis.
+    background, black, white : float
+        Grey levels of the background, the tag's black and white cells.
+    noise_std : float
+        Standard deviation of additive Gaussian pixel noise [grey levels]; needs ``rng``.
+    rng : numpy.random.Generator, optional
+        Source of the pixel noise.
+
+    Returns
+    -------
+    ndarray (H, W) uint8
+    """
+    f = int(supersample)
+    cam = intrinsics
+    fine = cam.scaled(cam.width * f, cam.height * f)
+    distorted = bool(np.any(cam.D != 0.0))
+    pad = (fine.width // 4) if distorted else 0
+    Wp, Hp = fine.width + 2 * pad, fine.height + 2 * pad
+    K = fine.K.copy()
+    K[0, 2] += pad
+    K[1, 2] += pad
+    canvas = np.full((Hp, Wp), float(background), dtype=np.float32)
+    for tag_id, edge, T_c_t in tags:
+        T_c_t = np.asarray(T_c_t, dtype=np.float64)
+        R, t = T_c_t[:3, :3], T_c_t[:3, 3]
+        if float(R[:, 2] @ (-t)) <= 0.0 or t[2] <= 0:
+            continue
+        tex = tag_texture(tag_id).astype(np.float32)
+        tex = black + (white - black) * tex / 255.0
+        n = tex.shape[0]
+        S = edge * 10.0 / 8.0
+        A = np.array([[S / n, 0.0, -S / 2 + 0.5 * S / n],
+                      [0.0, -S / n, S / 2 - 0.5 * S / n],
+                      [0.0, 0.0, 1.0]])
+        H = K @ np.column_stack([R[:, 0], R[:, 1], t]) @ A
+        warped = cv2.warpPerspective(tex, H, (Wp, Hp), flags=cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        mask = cv2.warpPerspective(np.ones_like(tex), H, (Wp, Hp), flags=cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        canvas = canvas * (1.0 - mask) + warped
+    if distorted:
+        u, v = np.meshgrid(np.arange(fine.width, dtype=np.float64),
+                           np.arange(fine.height, dtype=np.float64))
+        pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
+        und = cv2.undistortPoints(pts, fine.K, fine.D, R=None, P=K,
+                                  criteria=UNDISTORT_CRITERIA).reshape(fine.height, fine.width, 2)
+        canvas = cv2.remap(canvas, und[..., 0].astype(np.float32),
+                           und[..., 1].astype(np.float32), cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=float(background))
+    img = cv2.resize(canvas, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+    img = img.astype(np.float64)
+    if noise_std > 0:
+        if rng is None:
+            raise ValueError("render_planar_tags: noise_std > 0 needs an rng")
+        img = img + noise_std * rng.standard_normal(img.shape)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)

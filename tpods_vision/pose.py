@@ -1,0 +1,434 @@
+"""The pose stage: camera frames of one observer module -> PoseMeasurements per target.
+
+Pipeline per :class:`~tpods_vision.frames.FrameSet` and observer module o:
+
+1. Detection in every camera of o (:mod:`tpods_vision.detection`), in regions of
+   interest around predicted tag corners when a prediction exists (the filter's
+   predicted ``T_o_t`` projected through each camera, or the previous detections),
+   with periodic and on-loss full-frame searches.
+2. Each detected id is looked up in the tag map (id -> (module, TagSpec)); ids of
+   the observer itself or unknown ids are dropped.
+3. PnP (:mod:`tpods_vision.pnp`) per target: ``solver = "rig"`` (default) one
+   least-squares solve over all cameras; ``"multi"`` one solve per camera;
+   ``"single"`` one IPPE pair per tag.
+
+:func:`pose_accuracy_table` runs the stage over stored frames with ground truth and
+produces the accuracy table of ``bench/pose.py``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tpods_vision.camera import CameraIntrinsics
+from tpods_vision.config import choices
+from tpods_vision.detection import (
+    Detection,
+    DetectorConfig,
+    RoiConfig,
+    RoiTracker,
+    make_detector,
+)
+from tpods_vision.frames import CameraFrame, FrameSet
+from tpods_vision.geometry import check_transform, invert
+from tpods_vision.measurement import PoseMeasurement
+from tpods_vision.pnp import (
+    PnpConfig,
+    TagObservation,
+    cramer_rao_bound,
+    pose_errors,
+    position_cov_observer,
+    solve_joint,
+    solve_single,
+)
+from tpods_vision.rig import RigConfig, TagSpec, module_tags, tag_corners_t, tag_owner
+
+TagMap = dict[int, tuple[int, TagSpec]]
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """The pose stage (``[pose]`` with sub-tables ``[pose.detector]``, ``[pose.roi]``,
+    ``[pose.pnp]``).
+
+    Attributes
+    ----------
+    solver : str
+        "rig" (one solve over all cameras per target), "multi" (one per camera and
+        target) or "single" (one IPPE pair per tag).
+    detector : DetectorConfig
+    roi : RoiConfig
+    pnp : PnpConfig
+    """
+
+    solver: str = field(default="rig", metadata=choices("rig", "multi", "single"))
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    roi: RoiConfig = field(default_factory=RoiConfig)
+    pnp: PnpConfig = field(default_factory=PnpConfig)
+
+
+def build_tag_map(modules: int | Iterable[int], rig: RigConfig | None = None,
+                  edge_m: float = 0.10) -> TagMap:
+    """id -> (module, TagSpec) for modules ``range(modules)`` or the given indices."""
+    idx = range(modules) if isinstance(modules, int) else modules
+    return {s.tag_id: (k, s) for k in idx for s in module_tags(k, rig, edge_m)}
+
+
+def _normalise_tag_map(tag_map: Mapping) -> TagMap:
+    out: TagMap = {}
+    for k, v in tag_map.items():
+        if isinstance(v, TagSpec):                      # id -> TagSpec
+            out[int(k)] = (tag_owner(v.tag_id)[0], v)
+        elif isinstance(v, tuple) and len(v) == 2 and isinstance(v[1], TagSpec):
+            out[int(k)] = (int(v[0]), v[1])             # id -> (module, TagSpec)
+        elif isinstance(v, Sequence):                   # module -> [TagSpec, ...]
+            for s in v:
+                if not isinstance(s, TagSpec):
+                    raise ValueError(f"tag_map[{k!r}]: expected TagSpec items, got {s!r}")
+                out[s.tag_id] = (int(k), s)
+        else:
+            raise ValueError(f"tag_map[{k!r}]: expected TagSpec, (module, TagSpec) or a "
+                             f"list of TagSpec, got {type(v).__name__}")
+    return out
+
+
+@dataclass(frozen=True)
+class StageTiming:
+    """Wall time of the last :meth:`PoseEstimator.estimate` call [s]."""
+
+    detection_s: float
+    pnp_s: float
+    n_frames: int
+
+
+class PoseEstimator:
+    """Detection + PnP for one observer module's cameras.
+
+    Parameters
+    ----------
+    cfg : PoseConfig
+        Stage settings.
+    tag_map : mapping
+        id -> (module, TagSpec) (:func:`build_tag_map`), id -> TagSpec (owner from
+        the id scheme), or module -> list of TagSpec (``rig.module_tags``).
+    """
+
+    def __init__(self, cfg: PoseConfig | None = None, tag_map: Mapping | None = None):
+        self.cfg = cfg or PoseConfig()
+        self.tag_map = _normalise_tag_map(tag_map if tag_map is not None else build_tag_map(4))
+        self.detector = make_detector(self.cfg.detector)
+        self.tracker = RoiTracker(self.detector, self.cfg.roi)
+        self.last_detections: dict[str, list[Detection]] = {}
+        self.last_timing = StageTiming(0.0, 0.0, 0)
+
+    def predicted_corners(self, frame: CameraFrame, observer: int,
+                          predicted: Mapping[int, np.ndarray]) -> dict[int, np.ndarray]:
+        """Distorted corners (4, 2) [px] of every tag the camera should see.
+
+        A tag is predicted visible if all its corners are in front of the camera and
+        its face points towards it; corners may fall partly outside the image.
+        """
+        T_c_o = invert(np.asarray(frame.T_b_c, dtype=np.float64))
+        out = {}
+        for tid, (mod, spec) in self.tag_map.items():
+            if mod == observer or mod not in predicted:
+                continue
+            T_c_g = T_c_o @ np.asarray(predicted[mod], dtype=np.float64) @ spec.T_b_t
+            p = tag_corners_t(spec.edge_m) @ T_c_g[:3, :3].T + T_c_g[:3, 3]
+            if np.any(p[:, 2] <= 0.02) or float(T_c_g[:3, 2] @ -T_c_g[:3, 3]) <= 0:
+                continue
+            out[tid] = frame.intrinsics.project(p)
+        return out
+
+    def detect(self, frames: Sequence[CameraFrame], observer: int,
+               predicted: Mapping[int, np.ndarray] | None = None
+               ) -> dict[str, list[Detection]]:
+        """Detections per camera (ids of other modules in the tag map only)."""
+        out = {}
+        for f in frames:
+            pc = self.predicted_corners(f, observer, predicted) if predicted else None
+            dets = self.tracker.detect(f.image, f.camera, pc, f.intrinsics)
+            out[f.camera] = [d for d in dets if d.tag_id in self.tag_map
+                             and self.tag_map[d.tag_id][0] != observer]
+        return out
+
+    def observations(self, frames: Sequence[CameraFrame],
+                     detections: Mapping[str, list[Detection]]
+                     ) -> dict[int, list[TagObservation]]:
+        """Detections grouped by target module as PnP observations."""
+        by_cam = {f.camera: f for f in frames}
+        out: dict[int, list[TagObservation]] = {}
+        for cam, dets in detections.items():
+            f = by_cam[cam]
+            for d in dets:
+                mod, spec = self.tag_map[d.tag_id]
+                out.setdefault(mod, []).append(TagObservation(
+                    d.tag_id, cam, d.corners_px, f.intrinsics,
+                    np.asarray(f.T_b_c, dtype=np.float64), spec.T_b_t, spec.edge_m))
+        return out
+
+    def solve(self, obs_by_target: Mapping[int, list[TagObservation]], t: float,
+              solver: str | None = None) -> list[PoseMeasurement]:
+        """PnP per target with ``solver`` (default ``cfg.solver``)."""
+        solver = solver or self.cfg.solver
+        out: list[PoseMeasurement] = []
+        for target in sorted(obs_by_target):
+            obs = obs_by_target[target]
+            if solver == "rig":
+                out.append(solve_joint(obs, self.cfg.pnp, t, target, kind="rig")[0])
+            elif solver == "multi":
+                for cam in sorted({o.camera for o in obs}):
+                    oc = [o for o in obs if o.camera == cam]
+                    out.append(solve_joint(oc, self.cfg.pnp, t, target, kind="multi")[0])
+            elif solver == "single":
+                out.extend(solve_single(o, self.cfg.pnp, t, target) for o in obs)
+            else:
+                raise ValueError(f"solver must be 'rig', 'multi' or 'single', got {solver!r}")
+        return out
+
+    def estimate(self, frameset: FrameSet, observer: int,
+                 predicted: Mapping[int, np.ndarray] | None = None) -> list[PoseMeasurement]:
+        """PoseMeasurements of every target the observer's cameras see.
+
+        Parameters
+        ----------
+        frameset : FrameSet
+            Frames of one instant; only those of ``observer`` are used.
+        observer : int
+            Observing module index.
+        predicted : mapping target -> T_o_t (4, 4), optional
+            Predicted target poses in the observer frame (from the filter), used to
+            place the detection windows.
+
+        Returns
+        -------
+        list of PoseMeasurement
+            "rig": one per target; "multi": one per (target, camera); "single": one
+            per tag. Sorted by target.
+        """
+        frames = frameset.for_module(observer)
+        t0 = time.perf_counter()
+        dets = self.detect(frames, observer, predicted)
+        t1 = time.perf_counter()
+        obs = self.observations(frames, dets)
+        res = self.solve(obs, frameset.t)
+        t2 = time.perf_counter()
+        self.last_detections = dets
+        self.last_timing = StageTiming(t1 - t0, t2 - t1, len(frames))
+        return res
+
+
+# --------------------------------------------------------------------------------------
+# Accuracy table over stored frames with ground truth
+# --------------------------------------------------------------------------------------
+
+SOLVERS = ("single", "multi", "rig")
+
+
+def _load_image(img: Any) -> np.ndarray:
+    if isinstance(img, np.ndarray):
+        return img
+    import cv2
+
+    path = Path(img)
+    out = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if out is None:
+        raise ValueError(f"{path}: record image is not a readable PNG")
+    if out.ndim == 3:
+        out = cv2.cvtColor(out, cv2.COLOR_BGR2RGB)
+    return out
+
+
+def _intrinsics(v: Any, where: str) -> CameraIntrinsics:
+    if isinstance(v, CameraIntrinsics):
+        return v
+    if isinstance(v, Mapping):
+        try:
+            return CameraIntrinsics(width=int(v["width"]), height=int(v["height"]),
+                                    fx=float(v["fx"]), fy=float(v["fy"]), cx=float(v["cx"]),
+                                    cy=float(v["cy"]), dist=tuple(float(x) for x in v["dist"]))
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"{where}: intrinsics needs width, height, fx, fy, cx, cy, "
+                             f"dist ({e})") from None
+    if isinstance(v, (str, Path)):
+        return CameraIntrinsics.from_yaml(v)
+    raise ValueError(f"{where}: intrinsics must be CameraIntrinsics, a dict or a YAML path")
+
+
+@dataclass
+class _Acc:
+    n_frames: int = 0
+    tags_true: int = 0
+    tags_found: int = 0
+    corner_sq: list = field(default_factory=list)
+    det_s: float = 0.0
+    pnp_s: float = 0.0
+    cam_frames: int = 0
+    sol: dict = field(default_factory=lambda: {k: [] for k in SOLVERS})
+
+
+def pose_accuracy_table(records: Iterable[Mapping[str, Any]], cfg: PoseConfig | None = None,
+                        tag_map: Mapping | None = None, roi_sequences: bool = False,
+                        progress: bool = False) -> list[dict[str, Any]]:
+    """Run the pose stage over stored frames and tabulate accuracy against ground truth.
+
+    Record format (one per observer and capture instant; dicts, numpy or lists)::
+
+        {
+          "group": {"resolution": "QVGA", "range_m": 0.5},  # row key (any JSON values)
+          "observer": 0,                                     # observing module
+          "t": 0.0,                                          # optional [s]
+          "frames": [                                        # the observer's cameras
+            {"camera": "m0/+x",
+             "image": ndarray uint8 or PNG path,
+             "intrinsics": CameraIntrinsics | {width, height, fx, fy, cx, cy, dist}
+                           | OpenCV YAML path,
+             "T_b_c": 4x4,                                    # camera in observer body
+             "tags": {tag_id: 4x2 true distorted corners [px] (visible tags only)}},
+          ],
+          "T_o_t": {target_module: 4x4 true target pose in the observer frame},
+        }
+
+    Every solver (single, multi, rig) runs on the same detections. Errors are against
+    ``T_o_t``; bounds are the Cramer-Rao bound of the same solve at the true pose with
+    the corner noise set to the group's measured corner error (per-axis RMS).
+
+    Parameters
+    ----------
+    records : iterable of mapping
+        As above.
+    cfg : PoseConfig, optional
+        Stage settings (detector backend, ROI, PnP).
+    tag_map : mapping, optional
+        As :class:`PoseEstimator`; default :func:`build_tag_map` over the modules seen.
+    roi_sequences : bool
+        Keep the ROI tracker state across records (consecutive records of one
+        sequence); otherwise every record is a full-frame search.
+    progress : bool
+        tqdm progress bar on stderr.
+
+    Returns
+    -------
+    list of dict
+        One row per group: the group keys, n_frames, det_rate, corner_rms_px,
+        sigma_px (per-axis), and per solver s: s_n, s_pos_med_mm, s_pos_rms_mm,
+        s_bound_med_mm (median |e| the bound predicts), s_bound_rms_mm, s_ratio (RMS
+        error / RMS bound), s_med_ratio (median error / bound median), s_rot_med_deg,
+        s_flip_rate (rotation error > max(5 deg, 5 bound sigmas)); det_ms and pnp_ms per
+        camera frame (PnP time of the configured solver).
+    """
+    cfg = cfg or PoseConfig()
+    est = PoseEstimator(cfg, tag_map if tag_map is not None else build_tag_map(range(64)))
+    groups: dict[tuple, _Acc] = {}
+    keys_of: dict[tuple, dict] = {}
+    it = records
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(records, desc="pose accuracy", unit="rec", file=None)
+    for ri, rec in enumerate(it):
+        where = f"record {ri}"
+        try:
+            observer = int(rec["observer"])
+            truth = {int(k): check_transform(v, f"{where}.T_o_t[{k}]")
+                     for k, v in rec["T_o_t"].items()}
+            fr = rec["frames"]
+        except KeyError as e:
+            raise ValueError(f"{where}: missing key {e}") from None
+        group = dict(rec.get("group", {}))
+        gk = tuple(sorted((k, str(v)) for k, v in group.items()))
+        keys_of.setdefault(gk, group)
+        acc = groups.setdefault(gk, _Acc())
+        frames, true_tags = [], {}
+        for j, f in enumerate(fr):
+            cam = str(f["camera"])
+            intr = _intrinsics(f["intrinsics"], f"{where}.frames[{j}]")
+            frames.append(CameraFrame(observer, cam, _load_image(f["image"]),
+                                      float(rec.get("t", 0.0)), intr,
+                                      check_transform(f["T_b_c"], f"{where}.frames[{j}].T_b_c")))
+            true_tags[cam] = {int(k): np.asarray(v, dtype=np.float64).reshape(4, 2)
+                              for k, v in f.get("tags", {}).items()}
+        if not roi_sequences:
+            est.tracker.reset()
+        t0 = time.perf_counter()
+        dets = est.detect(frames, observer)
+        t1 = time.perf_counter()
+        acc.det_s += t1 - t0
+        acc.cam_frames += len(frames)
+        acc.n_frames += 1
+        for cam, tt in true_tags.items():
+            tt = {k: v for k, v in tt.items() if k in est.tag_map
+                  and est.tag_map[k][0] != observer}
+            found = {d.tag_id: d for d in dets.get(cam, [])}
+            acc.tags_true += len(tt)
+            for k, c in tt.items():
+                if k in found:
+                    acc.tags_found += 1
+                    acc.corner_sq.extend(np.sum((found[k].corners_px - c) ** 2, axis=1))
+        obs = est.observations(frames, dets)
+        obs = {k: v for k, v in obs.items() if k in truth}
+        for solver in SOLVERS:
+            t2 = time.perf_counter()
+            if solver == "single":
+                solved = [(solve_single(o, cfg.pnp, 0.0, tgt), [o])
+                          for tgt in sorted(obs) for o in obs[tgt]]
+            else:
+                ms = est.solve(obs, 0.0, solver)
+                solved = [(m, [o for o in obs[m.target] if o.camera in m.cameras])
+                          for m in ms]
+            if solver == cfg.solver:
+                acc.pnp_s += time.perf_counter() - t2
+            for m, used in solved:
+                Tt = truth[m.target]
+                crlb1 = cramer_rao_bound(used, Tt, 1.0, cfg.pnp)
+                pe, re = pose_errors(m.best.T_o_t, Tt)
+                acc.sol[solver].append((pe, re, position_cov_observer(Tt, crlb1),
+                                        float(np.trace(crlb1[:3, :3]))))
+    rows = []
+    for gk, acc in groups.items():
+        row: dict[str, Any] = dict(keys_of[gk])
+        row["n_frames"] = acc.n_frames
+        row["det_rate"] = acc.tags_found / acc.tags_true if acc.tags_true else float("nan")
+        cs = np.asarray(acc.corner_sq)
+        row["corner_rms_px"] = float(np.sqrt(cs.mean())) if cs.size else float("nan")
+        sigma = row["corner_rms_px"] / np.sqrt(2.0)
+        row["sigma_px"] = sigma
+        for s in SOLVERS:
+            a = acc.sol[s]
+            row[f"{s}_n"] = len(a)
+            if len(a) == 0:
+                for k in ("pos_med_mm", "pos_rms_mm", "bound_med_mm", "bound_rms_mm",
+                          "ratio", "med_ratio", "rot_med_deg", "flip_rate"):
+                    row[f"{s}_{k}"] = float("nan")
+                continue
+            pe = np.array([x[0] for x in a])
+            re = np.array([x[1] for x in a])
+            Pp = sigma ** 2 * np.array([x[2] for x in a])          # (n, 3, 3) [m^2]
+            bound_rot = sigma * np.sqrt(np.array([x[3] for x in a]))
+            # Median error the bound predicts: |e| for e ~ N(0, P_i), sampled with a
+            # fixed seed (deterministic table).
+            z = np.random.default_rng(np.random.SeedSequence(0)).standard_normal(
+                (len(a), 256, 3))
+            L = np.linalg.cholesky(Pp + 1e-18 * np.eye(3))
+            e_b = np.linalg.norm(np.einsum("nij,nkj->nki", L, z), axis=2)
+            row[f"{s}_pos_med_mm"] = 1e3 * float(np.median(pe))
+            row[f"{s}_pos_rms_mm"] = 1e3 * float(np.sqrt(np.mean(pe ** 2)))
+            row[f"{s}_bound_med_mm"] = 1e3 * float(np.median(e_b))
+            row[f"{s}_bound_rms_mm"] = 1e3 * float(np.sqrt(np.mean(np.trace(Pp, axis1=1,
+                                                                             axis2=2))))
+            row[f"{s}_ratio"] = row[f"{s}_pos_rms_mm"] / max(row[f"{s}_bound_rms_mm"], 1e-12)
+            row[f"{s}_med_ratio"] = row[f"{s}_pos_med_mm"] / max(row[f"{s}_bound_med_mm"],
+                                                                 1e-12)
+            row[f"{s}_rot_med_deg"] = float(np.degrees(np.median(re)))
+            row[f"{s}_flip_rate"] = float(np.mean(re > np.maximum(np.radians(5.0),
+                                                                  5.0 * bound_rot)))
+        row["det_ms"] = 1e3 * acc.det_s / max(acc.cam_frames, 1)
+        row["pnp_ms"] = 1e3 * acc.pnp_s / max(acc.cam_frames, 1)
+        rows.append(row)
+    return rows
