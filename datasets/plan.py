@@ -40,6 +40,8 @@ class SequencePlan:
         Camera exposure [s], read noise [DN] and light intensity for the sequence.
     light_dir_w : ndarray (3,)
         Unit vector in W pointing from the scene towards the directional light.
+    table_texture : str
+        Table texture of the sequence.
     frame_seeds : tuple of SeedSequence
         Renderer noise seed of each frame.
     """
@@ -51,6 +53,7 @@ class SequencePlan:
     read_noise_dn: float
     light_intensity: float
     light_dir_w: np.ndarray
+    table_texture: str
     frame_seeds: tuple[np.random.SeedSequence, ...]
 
 
@@ -134,5 +137,6 @@ def plan_sequence(recipe: Recipe, sequence: int) -> SequencePlan:
     az = np.deg2rad(_u(rng, cam.light_azimuth_deg))
     el = np.deg2rad(_u(rng, cam.light_elevation_deg))
     light = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    texture = cam.table_texture[int(rng.integers(len(cam.table_texture)))]
     return SequencePlan(sequence, times, states, exposure_s, read_noise, intensity, light,
-                        tuple(children[1:]))
+                        texture, tuple(children[1:]))

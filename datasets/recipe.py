@@ -111,7 +111,12 @@ class CameraSection:
     noise : bool
         Shot and read noise on (then 8-bit quantisation).
     read_noise_dn : [lo, hi]
-        Read-noise standard deviation [DN, 8-bit levels].
+        Read-noise standard deviation [DN, 8-bit levels] (the renderer's
+        ``read_noise_e = read_noise_dn * full_well_e / 255``).
+    vignetting : float
+        Strength of the cos^4 fall-off in [0, 1].
+    table_texture : list of str
+        Table textures ("granite", "checker"); each sequence draws one uniformly.
     light_intensity : [lo, hi]
         Directional light intensity (relative; ambient stays at the renderer's default).
     light_azimuth_deg, light_elevation_deg : [lo, hi]
@@ -125,7 +130,9 @@ class CameraSection:
     distortion: bool = True
     exposure_ms: Pair = field(default=(2.0, 10.0), metadata=bounds(0.0, 200.0))
     noise: bool = True
-    read_noise_dn: Pair = field(default=(0.5, 2.0), metadata=bounds(0.0, 50.0))
+    read_noise_dn: Pair = field(default=(0.3, 1.5), metadata=bounds(0.0, 50.0))
+    vignetting: float = field(default=0.3, metadata=bounds(0.0, 1.0))
+    table_texture: tuple[str, ...] = ("granite", "checker")
     light_intensity: Pair = field(default=(0.6, 1.0), metadata=bounds(0.0, 10.0))
     light_azimuth_deg: Pair = field(default=(0.0, 360.0), metadata=bounds(-360.0, 720.0))
     light_elevation_deg: Pair = field(default=(30.0, 80.0), metadata=bounds(0.0, 90.0))
@@ -182,6 +189,10 @@ def _validate(recipe: Recipe, source: str) -> Recipe:
             lo, hi = getattr(getattr(recipe, sec), name)
             if lo > hi:
                 raise ConfigError(source, f"{sec}.{name}", "[lo, hi] with lo <= hi", [lo, hi])
+    tex = recipe.camera.table_texture
+    if not tex or any(t not in ("granite", "checker") for t in tex):
+        raise ConfigError(source, "camera.table_texture",
+                          "a non-empty array of 'granite' / 'checker'", list(tex))
     sc = recipe.scene
     if sc.range_m[0] < 0.15:
         raise ConfigError(source, "scene.range_m", "a lower range >= 0.15 m (modules are "
