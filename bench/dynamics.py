@@ -1,0 +1,88 @@
+"""Benchmark: batch RK4 integration throughput of the planar module dynamics.
+
+Prints module-steps per second of ``Plant.step`` on a (N, 6) batch for N = 1, 100 and
+10 000, and of a Python loop over N = 10 000 single modules, plus the speed-up per
+module, and the machine. Usage: ``.venv/bin/python bench/dynamics.py [--json]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+from tpods_vision.dynamics import Plant
+from tpods_vision.report import emit_json, table
+
+
+def _rate(fn, module_steps: int, min_time: float = 0.5) -> float:
+    """Best-of-3 module-steps per second of ``fn`` (each call does ``module_steps``)."""
+    best = np.inf
+    for _ in range(3):
+        reps, t0 = 0, time.perf_counter()
+        while True:
+            fn()
+            reps += 1
+            el = time.perf_counter() - t0
+            if el >= min_time / 3:
+                break
+        best = min(best, el / reps)
+    return module_steps / best
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--steps", type=int, default=20, help="RK4 steps per timed call")
+    args = ap.parse_args(argv)
+    plant = Plant()
+    rng = np.random.default_rng(np.random.SeedSequence(2026))
+    dt = 1e-3
+    rows = []
+    results = {}
+    for n in (1, 100, 10_000):
+        s = rng.normal(size=(n, 6)) * [1, 1, 3, 0.1, 0.1, 0.5]
+        thr = rng.uniform(0, 0.025, size=(n, 4))
+
+        def batch(s=s, thr=thr):
+            x = s
+            for _ in range(args.steps):
+                x = plant.step(x, thr, dt)
+            return x
+
+        r = _rate(batch, n * args.steps)
+        results[f"batch_N{n}"] = r
+        rows.append(["batch (N, 6)", n, r, 1e6 / r])
+    n = 10_000
+    s = rng.normal(size=(n, 6))
+    thr = rng.uniform(0, 0.025, size=(n, 4))
+
+    def loop():
+        for i in range(n):
+            plant.step(s[i], thr[i], dt)
+
+    r_loop = _rate(loop, n, min_time=1.0)
+    results["loop_N10000"] = r_loop
+    rows.append(["python loop of (6,)", n, r_loop, 1e6 / r_loop])
+    speedup = results["batch_N10000"] / r_loop
+    machine = {"platform": platform.platform(), "cpu_count": os.cpu_count(),
+               "python": sys.version.split()[0], "numpy": np.__version__}
+    if args.json:
+        emit_json({"module_steps_per_s": results, "speedup_batch_vs_loop_N10000": speedup,
+                   "machine": machine, "dt_s": dt})
+        return 0
+    print(table(["form", "N", "module-steps/s", "us / module-step"], rows,
+                title="Plant.step (RK4) throughput"))
+    print(f"\nbatch vs Python loop at N = 10 000: {speedup:.0f}x faster per module "
+          f"(goal >= 50x)")
+    print("machine: " + ", ".join(f"{k}={v}" for k, v in machine.items()) +
+          " (shared, loaded machine: timings are pessimistic)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
