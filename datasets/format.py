@@ -137,6 +137,9 @@ _TAG = pa.struct([
     ("face", pa.string()),
     ("corners_px", pa.list_(pa.float64(), 8)),  # (u0, v0, ..., u3, v3), distorted, OpenCV px
     ("visible", pa.bool_()),                     # in image, facing the camera, not occluded
+    ("in_image", pa.bool_()),                    # all corners inside the image
+    ("facing", pa.bool_()),                      # outward normal towards the camera
+    ("occluded", pa.bool_()),                    # hidden (in part) by a module cube
 ])
 
 #: The fixed schema of ``truth/seq_*.parquet`` (one row per frame and camera).
@@ -180,7 +183,10 @@ def truth_table(rows: list[dict[str, Any]]) -> pa.Table:
                                  "T_o_t": _flat(m["T_o_t"], 16)} for m in r["modules"]])
         cols["tags"].append([{"id": int(t["id"]), "module": int(t["module"]),
                               "face": str(t["face"]), "corners_px": _flat(t["corners_px"], 8),
-                              "visible": bool(t["visible"])} for t in r["tags"]])
+                              "visible": bool(t["visible"]),
+                              "in_image": bool(t.get("in_image", t["visible"])),
+                              "facing": bool(t.get("facing", t["visible"])),
+                              "occluded": bool(t.get("occluded", False))} for t in r["tags"]])
     return pa.Table.from_pydict(cols, schema=TRUTH_SCHEMA)
 
 

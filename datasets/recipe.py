@@ -117,6 +117,8 @@ class CameraSection:
         Strength of the cos^4 fall-off in [0, 1].
     table_texture : list of str
         Table textures ("granite", "checker"); each sequence draws one uniformly.
+    table_texture_px : int
+        Table texture edge [texels] (generation cost grows with its square).
     light_intensity : [lo, hi]
         Directional light intensity (relative; ambient stays at the renderer's default).
     light_azimuth_deg, light_elevation_deg : [lo, hi]
@@ -133,6 +135,7 @@ class CameraSection:
     read_noise_dn: Pair = field(default=(0.3, 1.5), metadata=bounds(0.0, 50.0))
     vignetting: float = field(default=0.3, metadata=bounds(0.0, 1.0))
     table_texture: tuple[str, ...] = ("granite", "checker")
+    table_texture_px: int = field(default=1024, metadata=bounds(16, 8192))
     light_intensity: Pair = field(default=(0.6, 1.0), metadata=bounds(0.0, 10.0))
     light_azimuth_deg: Pair = field(default=(0.0, 360.0), metadata=bounds(-360.0, 720.0))
     light_elevation_deg: Pair = field(default=(30.0, 80.0), metadata=bounds(0.0, 90.0))

@@ -142,9 +142,14 @@ def contact_sheet(ds, path: str | Path, samples: int = 8) -> Path:
 
     from tpods_vision.io import atomic_path
 
-    scored = sorted(range(len(ds)), key=lambda i: (-len(ds[i].visible_tags), i))
-    with_tags = [i for i in scored if ds[i].visible_tags]
-    pick = sorted((with_tags or scored)[: max(1, samples)])
+    # the image with the most visible tags of each frame, then the best frames first
+    best: dict[int, tuple[int, int]] = {}
+    for i, s in enumerate(ds):
+        n = len(s.visible_tags)
+        if s.frame not in best or n > best[s.frame][0]:
+            best[s.frame] = (n, i)
+    ranked = sorted(best.values(), key=lambda ni: (-ni[0], ni[1]))
+    pick = sorted(i for _, i in ranked[: max(1, samples)])
     n = len(pick)
     cols = min(4, n)
     rows = (n + cols - 1) // cols

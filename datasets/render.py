@@ -1,0 +1,121 @@
+"""Adapter from a recipe's sequence plan to ``rendering.Renderer`` and back.
+
+One :class:`DatasetRenderer` per worker process: it owns one ``rendering.Renderer``
+(GL context, textures, buffers created once) and, per sequence, sets the sensor's
+exposure and read noise, the light and the table texture drawn by
+:func:`datasets.plan.plan_sequence`. The scene seed (rig mounting errors, table
+texture pattern) is the dataset seed, so the physical rig and each table texture are
+the same in every sequence; the sensor noise of frame i comes from the plan's frame
+seed (``rng`` argument of ``Renderer.render``), never from the renderer's own
+time-derived default.
+
+The renderer's truth is reshaped here into the dataset's (cameras keyed by name,
+modules keyed ``module``); tags whose corners are not all in front of the camera
+(z > near) are dropped, since their "projections" are not image positions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from datasets.plan import SequencePlan
+from datasets.recipe import Recipe
+from tpods_vision.camera import CameraConfig
+from tpods_vision.geometry import invert
+from tpods_vision.params import ModuleParams
+from tpods_vision.rig import module_tags, tag_corners_t
+
+
+class DatasetRenderer:
+    """Renders the instants of sequence plans of one recipe.
+
+    Parameters
+    ----------
+    recipe : Recipe
+        The recipe (camera model, rig, sensor switches).
+    """
+
+    def __init__(self, recipe: Recipe):
+        from rendering.imaging import SensorConfig
+        from rendering.renderer import RenderConfig, Renderer
+        from rendering.scene import LightConfig, ModuleGeometry, SceneConfig, TableConfig
+
+        self.recipe = recipe
+        cam = recipe.camera
+        sensor = SensorConfig(color=cam.color, vignetting=cam.vignetting,
+                              shot_noise=cam.noise, motion_blur=True)
+        if not cam.noise:
+            sensor = replace(sensor, read_noise_e=0.0)
+        self._sensor0 = sensor
+        cfg = RenderConfig(camera=CameraConfig(resolution=cam.resolution,
+                                               distortion=cam.distortion),
+                           sensor=sensor, supersample=cam.supersample)
+        self.geometry = ModuleGeometry(params=ModuleParams(), rig=recipe.rig)
+        self.renderer = Renderer(cfg, self.geometry)
+        self._Scene, self._Light, self._Table = SceneConfig, LightConfig, TableConfig
+        self.near_m = cfg.near_m
+        edge = self.geometry.edge_m
+        self._tag_pts = {k: [(t.tag_id, t.T_b_t[:3, :3], t.T_b_t[:3, 3], tag_corners_t(t.edge_m))
+                             for t in module_tags(k, recipe.rig, edge)]
+                         for k in range(recipe.scene.modules)}
+
+    def _scene(self, plan: SequencePlan, i: int):
+        l_ = plan.light_dir_w
+        light = self._Light(directional=plan.light_intensity,
+                            azimuth_deg=float(np.degrees(np.arctan2(l_[1], l_[0]))),
+                            elevation_deg=float(np.degrees(np.arcsin(np.clip(l_[2], -1, 1)))))
+        table = self._Table(texture=plan.table_texture,
+                            texture_px=self.recipe.camera.table_texture_px)
+        base = self._Scene(seed=self.recipe.dataset.seed, light=light, table=table)
+        return base.with_states(plan.states[i])
+
+    def render_instant(self, plan: SequencePlan, i: int) -> tuple[dict[str, np.ndarray],
+                                                                   dict[str, Any]]:
+        """Images and dataset-shaped truth of index ``i`` of ``plan``.
+
+        Returns
+        -------
+        images : dict camera -> uint8 image
+        truth : dict with "modules" [{module, T_w_b, state}] and "cameras" {name: {module,
+            face, T_w_c, T_b_c, intrinsics, tags [{id, module, face, corners_px (4, 2),
+            visible, in_image, facing, occluded}]}}
+        """
+        cam = self.recipe.camera
+        full_well = self._sensor0.full_well_e
+        read_e = plan.read_noise_dn * full_well / 255.0 if cam.noise else 0.0
+        # per-sequence sensor settings; the optics (supersample, vignetting) never change,
+        # so the renderer's cached maps stay valid
+        self.renderer.cfg = replace(self.renderer.cfg, sensor=replace(
+            self._sensor0, exposure_s=plan.exposure_s, read_noise_e=read_e))
+        scene = self._scene(plan, i)
+        rng = np.random.default_rng(plan.frame_seeds[i])
+        res = self.renderer.render(scene, float(plan.times[i]), rng)
+        tr = res.truth
+        T_w_b = {m["index"]: np.asarray(m["T_w_b"]) for m in tr["modules"]}
+        cams = {}
+        for c in tr["cameras"]:
+            T_c_w = invert(np.asarray(c["T_w_c"]))
+            tags = []
+            for t in c["tags"]:
+                if not self._in_front(t["module"], t["id"], T_c_w @ T_w_b[t["module"]]):
+                    continue
+                tags.append({"id": t["id"], "module": t["module"], "face": t["face"],
+                             "corners_px": np.asarray(t["corners_px"], dtype=np.float64),
+                             "visible": t["visible"], "in_image": t["in_image"],
+                             "facing": t["facing"], "occluded": t["occluded"]})
+            cams[c["name"]] = {"module": c["module"], "face": c["face"], "T_w_c": c["T_w_c"],
+                               "T_b_c": c["T_b_c"], "intrinsics": c["intrinsics"],
+                               "tags": tags}
+        modules = [{"module": m["index"], "T_w_b": m["T_w_b"], "state": m["state"]}
+                   for m in tr["modules"]]
+        return res.images, {"modules": modules, "cameras": cams}
+
+    def _in_front(self, module: int, tag_id: int, T_c_b: np.ndarray) -> bool:
+        for tid, R, t, corners in self._tag_pts[module]:
+            if tid == tag_id:
+                p = corners @ (T_c_b[:3, :3] @ R).T + (T_c_b[:3, :3] @ t + T_c_b[:3, 3])
+                return bool(np.all(p[:, 2] > self.near_m))
+        raise KeyError(f"tag {tag_id} is not on module {module}")
