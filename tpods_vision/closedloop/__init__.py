@@ -1,0 +1,1 @@
+"""Closed-loop vision-in-the-loop runs: scenario -> sense -> estimate -> control -> dynamics."""

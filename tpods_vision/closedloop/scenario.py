@@ -1,0 +1,188 @@
+"""Scenario files for closed-loop runs (``configs/scenarios/*.toml``).
+
+A scenario names the modules and their initial planar states (world frame W: origin
+at the table centre, z up), which module observes (the chaser) and which is
+observed (the target), how the target moves, what the chaser must achieve, how it
+senses the target, its controller, thruster limits and failures, the duration and
+the seed. Every key is validated at load; an error names the file and key path.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from tpods_vision.config import ConfigError, bounds, choices, from_dict, read_toml
+
+
+@dataclass(frozen=True)
+class ModuleSpec:
+    """One module of the scene.
+
+    Attributes
+    ----------
+    role : {"chaser", "target", "passive"}
+        The chaser observes and is controlled; the target is observed; passive
+        modules only sit on the table (they occlude and are rendered).
+    state : 6 floats
+        Initial (x [m], y [m], psi [deg], u [m/s], v [m/s], r [deg/s]); angles in
+        degrees in the file, radians inside the code.
+    """
+
+    role: str = field(default="passive", metadata=choices("chaser", "target", "passive"))
+    state: tuple[float, float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class TargetMotion:
+    """Prescribed motion of the target (kinematic: the target is carried).
+
+    ``static``: stays at its initial pose. ``sine``: initial pose plus
+    ``amplitude_m`` (ax, ay) sin(2 pi t / period_s) per axis (the paper's 0.2 m /
+    30 s case). ``circle``: a circle of ``radius_m`` about the initial position,
+    one turn per ``period_s``. ``trajectory``: the energy-optimal transfer by
+    ``trajectory_to`` (dx, dy [m], dpsi [deg]) in ``trajectory_tf_s``.
+    """
+
+    motion: str = field(default="static",
+                        metadata=choices("static", "sine", "circle", "trajectory"))
+    amplitude_m: tuple[float, float] = (0.0, 0.2)
+    period_s: float = field(default=30.0, metadata=bounds(0.1, None))
+    radius_m: float = field(default=0.1, metadata=bounds(0.0, 2.0))
+    trajectory_to: tuple[float, float, float] = (0.1, -0.1, 0.0)
+    trajectory_tf_s: float = field(default=30.0, metadata=bounds(1.0, 600.0))
+
+
+@dataclass(frozen=True)
+class Goal:
+    """The chaser's goal, relative to the target.
+
+    ``standoff``: hold the target at ``standoff_m`` straight ahead of the chaser's
+    +x camera, the chaser facing it (relative heading held at its initial value).
+    ``rendezvous``: the stand-off shrinks linearly from ``standoff_m`` to
+    ``docking_m`` over ``approach_s``.
+    """
+
+    kind: str = field(default="standoff", metadata=choices("standoff", "rendezvous"))
+    standoff_m: float = field(default=0.4, metadata=bounds(0.05, 3.0))
+    docking_m: float = field(default=0.15, metadata=bounds(0.05, 3.0))
+    approach_s: float = field(default=20.0, metadata=bounds(0.1, None))
+
+
+@dataclass(frozen=True)
+class Sensing:
+    """How the chaser senses the target.
+
+    ``vision``: rendered cameras -> AprilTag detection -> PnP -> EKF at
+    ``camera_rate_hz``. ``mocap``: the paper's motion capture, both modules' poses
+    plus white noise (``mocap_pos_std_mm``, ``mocap_yaw_std_deg``) at
+    ``mocap_rate_hz``, through the same EKF. ``truth``: the exact relative state.
+    ``latency_s`` is the delay from capture to the filter (processing time).
+    """
+
+    mode: str = field(default="vision", metadata=choices("vision", "mocap", "truth"))
+    camera_rate_hz: float = field(default=10.0, metadata=bounds(0.1, 200.0))
+    mocap_rate_hz: float = field(default=50.0, metadata=bounds(0.1, 1000.0))
+    mocap_pos_std_mm: float = field(default=0.5, metadata=bounds(0.0, 100.0))
+    mocap_yaw_std_deg: float = field(default=0.2, metadata=bounds(0.0, 30.0))
+    latency_s: float = field(default=0.03, metadata=bounds(0.0, 1.0))
+    detector: str = field(default="apriltag", metadata=choices("apriltag", "aruco"))
+    resolution: str = field(default="QVGA", metadata=choices("VGA", "QVGA", "QQVGA"))
+
+
+@dataclass(frozen=True)
+class Control:
+    """The chaser's controller (names from ``tpods control``) and its period [s]."""
+
+    controller: str = "tracker"
+    period_s: float = field(default=0.1, metadata=bounds(0.001, 2.0))
+
+
+@dataclass(frozen=True)
+class Thrusters:
+    """Thruster limit override and failed thrusters (1-based, as T1..T4)."""
+
+    thrust_max_N: float | None = field(default=None, metadata=bounds(0.0, 10.0, lo_open=True))
+    failed: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A closed-loop run: modules, target motion, goal, sensing, control, duration, seed."""
+
+    name: str = "scenario"
+    description: str = ""
+    duration_s: float = field(default=20.0, metadata=bounds(0.01, 3600.0))
+    seed: int = field(default=0, metadata=bounds(0, None))
+    module_config: str | None = None
+    modules: tuple[ModuleSpec, ...] = (
+        ModuleSpec("chaser", (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)),
+        ModuleSpec("target", (0.5, 0.0, 0.0, 0.0, 0.0, 0.0)),
+    )
+    target: TargetMotion = TargetMotion()
+    goal: Goal = Goal()
+    sensing: Sensing = Sensing()
+    control: Control = Control()
+    thrusters: Thrusters = Thrusters()
+
+    def __post_init__(self) -> None:
+        roles = [m.role for m in self.modules]
+        if roles.count("chaser") != 1 or roles.count("target") != 1:
+            raise ValueError(f"modules: expected exactly one 'chaser' and one 'target', got "
+                             f"roles {roles}")
+        for f in self.thrusters.failed:
+            if f not in (1, 2, 3, 4):
+                raise ValueError(f"thrusters.failed: expected thruster numbers 1..4, got {f}")
+
+    @property
+    def chaser(self) -> int:
+        """Index of the chaser module."""
+        return [m.role for m in self.modules].index("chaser")
+
+    @property
+    def target_index(self) -> int:
+        """Index of the target module."""
+        return [m.role for m in self.modules].index("target")
+
+
+def _parse_modules(raw, source: str) -> tuple[ModuleSpec, ...]:
+    if not isinstance(raw, list) or not raw:
+        raise ConfigError(source, "modules", "a non-empty array of tables ([[modules]])", raw)
+    return tuple(from_dict(ModuleSpec, m, source=source, prefix=f"modules[{i}]")
+                 for i, m in enumerate(raw))
+
+
+def scenario_from_dict(data: dict, source: str = "<scenario>") -> Scenario:
+    """Validate a parsed scenario table (see :class:`Scenario`)."""
+    data = dict(data)
+    modules = _parse_modules(data.pop("modules"), source) if "modules" in data else None
+    sc = from_dict(Scenario, data, source=source)
+    if modules is not None:
+        try:
+            sc = replace(sc, modules=modules)
+        except ValueError as e:
+            raise ConfigError(source, "modules", str(e)) from None
+    return sc
+
+
+def load_scenario(path: str | Path | None) -> Scenario:
+    """Load a scenario file; ``None`` gives the built-in default (static target, vision)."""
+    if path is None:
+        return Scenario(name="default")
+    p = Path(path)
+    sc = scenario_from_dict(read_toml(p), source=str(p))
+    if sc.module_config and not Path(sc.module_config).is_absolute():
+        sc = replace(sc, module_config=str((p.parent / sc.module_config).resolve()))
+    return sc
+
+
+SCENARIO_DIR = Path(__file__).resolve().parents[2] / "configs" / "scenarios"
+
+
+def shipped_scenario(name: str) -> Path:
+    """Path of a shipped scenario by name (``configs/scenarios/<name>.toml``)."""
+    p = SCENARIO_DIR / f"{name}.toml"
+    if not p.is_file():
+        avail = sorted(q.stem for q in SCENARIO_DIR.glob("*.toml"))
+        raise ValueError(f"no shipped scenario {name!r}; available: {avail}")
+    return p
