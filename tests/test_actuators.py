@@ -165,3 +165,25 @@ def test_config_validation():
     bank.step(0.01)
     with pytest.raises(ValueError, match="before the bank time"):
         bank.command(np.zeros(4), 0.0)
+
+
+def test_command_just_after_a_processed_boundary_joins_that_period():
+    """Round-off in a caller's clock (t = 0.1 + 3 ns) must not delay the duty a period."""
+    bank = ThrusterBank(ActuatorConfig(), 1, TMAX)
+    bank.step(0.1 + 3e-9)                     # the boundary at 0.1 s is processed (duty 0)
+    bank.command([TMAX / 2], bank.t)
+    while bank.t < 0.2 - 1e-12:
+        bank.step(min(1e-3, 0.2 - bank.t))
+    # open from 0.106 to 0.15 + 0.015 = 0.165 s
+    assert bank.impulse_Ns[0] == pytest.approx(TMAX * 0.059, rel=1e-6)
+    # accumulated 1 ms steps (t = 0.1 + k ulp) behave like exact grid commands
+    a, b = ThrusterBank(ActuatorConfig(), 1, TMAX), ThrusterBank(ActuatorConfig(), 1, TMAX)
+    for _ in range(100):
+        a.step(1e-3)
+    b.step(0.1)
+    for bank in (a, b):
+        bank.command([TMAX * 0.3], bank.t)
+        for _ in range(100):
+            bank.step(1e-3)
+    assert a.impulse_Ns[0] == pytest.approx(b.impulse_Ns[0], rel=1e-9)
+    assert b.impulse_Ns[0] == pytest.approx(TMAX * (0.39 * 0.1), rel=1e-9)

@@ -67,6 +67,7 @@ import numpy as np
 from tpods_vision.config import bounds, choices
 
 _EPS_T = 1e-12  # time tolerance [s] for event coincidence
+_GRID_TOL = 1e-7  # a command this close after a PWM boundary [s] joins that period
 
 
 @dataclass(frozen=True)
@@ -305,7 +306,7 @@ class ThrusterBank:
             val = duty_from_thrust(cmd, self.thrust_max, cfg)
             p = cfg.period_s
             if cfg.pwm_sync == "free":
-                t_l = self._grid0 + np.ceil((t - self._grid0) / p - 1e-9) * p
+                t_l = self._grid0 + np.ceil((t - self._grid0 - _GRID_TOL) / p) * p
             else:
                 t_l = t
         else:
@@ -325,6 +326,21 @@ class ThrusterBank:
                 self._grid0 = tnow
                 self._k = np.where(m, -1.0, self._k)
                 self._next_bd = np.where(m, tnow, self._next_bd)
+            else:
+                # a command at (or, through accumulated round-off in the caller's clock,
+                # just after) a boundary already processed joins that period: redo the
+                # boundary with the new duty (the < _GRID_TOL of old duty is negligible)
+                p = cfg.period_s
+                last = self._next_bd - p
+                redo = m & (last <= tnow + _EPS_T) & (tnow - last < _GRID_TOL)
+                if redo.any():
+                    d = self._duty
+                    new_coil = np.where(redo, d > 0.0, self._coil)
+                    off = np.where((d > 0.0) & (d < 1.0), last + d * p, np.inf)
+                    self._next_off = np.where(redo, off, self._next_off)
+                    changed = new_coil != self._coil
+                    self._coil = new_coil
+                    self._valve_event_after_coil_change(changed, np.full(self.shape, tnow))
         else:
             self._cmd = np.where(m, self._pend, self._cmd)
         self._pend_mask = self._pend_mask & ~m
