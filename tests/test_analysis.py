@@ -130,3 +130,13 @@ def test_analyze_json(capsys):
     np.testing.assert_allclose(out["matrix"], Plant().B)
     assert cli.main(["analyze", "--config-name", "H"]) == 0
     assert "Kalman rank" in capsys.readouterr().out
+
+
+def test_modulation_plot_writes_png(tmp_path):
+    from tpods_vision.analysis import plot_thrust_modulation
+
+    out = tmp_path / "mod.png"
+    plot_thrust_modulation(str(out))
+    data = out.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+    assert list(tmp_path.iterdir()) == [out]       # no temporary file left behind

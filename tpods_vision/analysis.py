@@ -246,3 +246,62 @@ def eigenvalues(plant: Plant, state0: np.ndarray | Sequence[float] | None = None
     A, _ = linearize(plant, state0)
     lam = np.linalg.eigvals(A)
     return lam[np.lexsort((lam.imag, lam.real))]
+
+
+def plot_thrust_modulation(path: str, config=None, freqs: Sequence[float] = (10.0, 20.0),
+                           thrust_max_N: float = 0.025) -> None:
+    """PNG of the paper's modulation experiment (its "Thrust Modulation" figure).
+
+    Left: mean thrust [mN] vs PWM duty [%] at each frequency (``thrust_vs_duty``)
+    with the ideal line T = d Tmax. Right: simulated valve thrust [mN] over three
+    periods at 20 % / 50 % / 80 % duty at the highest frequency, showing the 6 ms
+    opening and 15 ms closing delays. Written atomically.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from dataclasses import replace as _replace
+
+    import matplotlib.pyplot as plt
+
+    from tpods_vision.actuators import ActuatorConfig, ThrusterBank, thrust_vs_duty
+    from tpods_vision.io import atomic_path
+
+    cfg = config or ActuatorConfig()
+    duties = np.round(np.arange(21) * 0.05, 10)
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for f, mk in zip(freqs, "os^v", strict=False):
+        frac = thrust_vs_duty(f, duties, cfg)
+        ax1.plot(100 * duties, 1e3 * thrust_max_N * frac, marker=mk, label=f"{f:g} Hz PWM")
+    ax1.plot(100 * duties, 1e3 * thrust_max_N * duties, "k--", lw=0.8, label="ideal d Tmax")
+    ax1.set_xlabel("duty cycle [%]")
+    ax1.set_ylabel("mean thrust [mN]")
+    ax1.set_title(f"Thrust vs duty ({cfg.valve_model} valve, "
+                  f"{1e3 * cfg.valve_open_s:g}/{1e3 * cfg.valve_close_s:g} ms)")
+    ax1.grid(True, alpha=0.3)
+    ax1.legend()
+    f = max(freqs)
+    pc = _replace(cfg, mode="pwm", pwm_hz=float(f), pwm_sync="free")
+    d = np.array([0.2, 0.5, 0.8])
+    bank = ThrusterBank(pc, d.size, thrust_max_N)
+    bank.command(d * thrust_max_N, 0.0)
+    dt = 2.5e-4
+    t = np.arange(int(round(3 / f / dt)) + 1) * dt
+    tr = [bank.thrust]
+    for _ in t[1:]:
+        bank.step(dt)
+        tr.append(bank.thrust)
+    tr = np.array(tr)
+    for i, di in enumerate(d):
+        coil = ((t * f) % 1.0) < di
+        ax2.plot(1e3 * t, 1e3 * tr[:, i] + 30 * i, label=f"{100 * di:g} % duty")
+        ax2.plot(1e3 * t, 1e3 * thrust_max_N * coil + 30 * i, ":", color="gray", lw=0.8)
+    ax2.set_xlabel("time [ms]")
+    ax2.set_ylabel("thrust [mN] (offset 30 mN per trace)")
+    ax2.set_title(f"Valve response at {f:g} Hz (dotted: coil command)")
+    ax2.grid(True, alpha=0.3)
+    ax2.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)

@@ -9,7 +9,7 @@ from dataclasses import replace
 import numpy as np
 
 from tpods_vision.actuators import thrust_vs_duty
-from tpods_vision.analysis import eigenvalues, failure_cases
+from tpods_vision.analysis import eigenvalues, failure_cases, plot_thrust_modulation
 from tpods_vision.module_config import load_module_config
 from tpods_vision.report import emit_json, table
 from tpods_vision.thrusters import CONFIGS
@@ -27,6 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pwm-hz", type=float, nargs="+", default=[10.0, 20.0],
                         metavar="HZ", help="PWM frequencies of the thrust-vs-duty table "
                         "(default: 10 20, the paper's experiment)")
+    parser.add_argument("--plot", metavar="PNG", help="also write the thrust-modulation "
+                        "figure (thrust vs duty, valve response) to this PNG")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -46,6 +48,8 @@ def run(args: argparse.Namespace) -> int:
         if not f > 0:
             raise ValueError(f"--pwm-hz: frequencies must be > 0 Hz, got {f}")
     fracs = {f: thrust_vs_duty(f, duties, cfg.actuators) for f in freqs}
+    if args.plot:
+        plot_thrust_modulation(args.plot, cfg.actuators, freqs, cfg.module.thrust_max_N)
     claims = []
     if tc.name == "X":
         by_failed = {c.failed: c for c in cases}
