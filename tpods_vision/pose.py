@@ -181,16 +181,25 @@ class PoseEstimator:
         for target in sorted(obs_by_target):
             obs = obs_by_target[target]
             if solver == "rig":
-                out.append(solve_joint(obs, self.cfg.pnp, t, target, kind="rig")[0])
+                out.append(self._joint(obs, t, target, "rig"))
             elif solver == "multi":
                 for cam in sorted({o.camera for o in obs}):
                     oc = [o for o in obs if o.camera == cam]
-                    out.append(solve_joint(oc, self.cfg.pnp, t, target, kind="multi")[0])
+                    out.append(self._joint(oc, t, target, "multi"))
             elif solver == "single":
                 out.extend(solve_single(o, self.cfg.pnp, t, target) for o in obs)
             else:
                 raise ValueError(f"solver must be 'rig', 'multi' or 'single', got {solver!r}")
         return out
+
+    def _joint(self, obs: list[TagObservation], t: float, target: int,
+               kind: str) -> PoseMeasurement:
+        # A single tag cannot resolve the planar (IPPE) ambiguity, which for vertical
+        # tags seen from the table plane is a yaw mirror that no tilt prior removes:
+        # report it as "single" with both candidates for the filter to choose.
+        if len(obs) == 1:
+            return solve_single(obs[0], self.cfg.pnp, t, target)
+        return solve_joint(obs, self.cfg.pnp, t, target, kind=kind)[0]
 
     def estimate(self, frameset: FrameSet, observer: int,
                  predicted: Mapping[int, np.ndarray] | None = None) -> list[PoseMeasurement]:
@@ -210,7 +219,8 @@ class PoseEstimator:
         -------
         list of PoseMeasurement
             "rig": one per target; "multi": one per (target, camera); "single": one
-            per tag. Sorted by target.
+            per tag. Sorted by target. A rig/multi solve that has only one tag returns
+            a "single" measurement (both IPPE candidates).
         """
         frames = frameset.for_module(observer)
         t0 = time.perf_counter()

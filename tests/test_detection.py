@@ -1,0 +1,182 @@
+"""Tag detection: pixel convention, corner order, corner accuracy, ROI search, bad images.
+
+Ground truth is independent of the detectors: tag corners projected with
+cv2.projectPoints (CameraIntrinsics.project) of the pose used to render the image.
+Images come from detection.render_planar_tags (homography warp of the tag36h11 texture,
+supersampled and box-filtered, through the lens distortion).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pupil_apriltags
+import pytest
+from scipy.spatial.transform import Rotation
+
+from tpods_vision.camera import openmv_h7
+from tpods_vision.detection import (
+    APRILTAG_TO_ARUCO,
+    AprilTagDetector,
+    ArucoDetector,
+    DetectorConfig,
+    RoiConfig,
+    RoiTracker,
+    make_detector,
+    merge_boxes,
+    render_planar_tags,
+)
+from tpods_vision.geometry import make_transform
+from tpods_vision.rig import tag_corners_t
+
+FACING = np.diag([1.0, -1.0, -1.0])  # tag x = camera x, tag y up = -camera y, z to camera
+EDGE = 0.056
+
+
+def tag_pose(rng: np.random.Generator, z: float, roll_deg: float | None = None,
+             tilt_deg: float = 30.0) -> np.ndarray:
+    """T_c_tag: tag at depth z, random lateral offset, yaw/pitch tilt and roll."""
+    roll = rng.uniform(-180, 180) if roll_deg is None else roll_deg
+    R = Rotation.from_euler("zyx", [roll, rng.uniform(-tilt_deg, tilt_deg),
+                                    rng.uniform(-tilt_deg / 2, tilt_deg / 2)],
+                            degrees=True).as_matrix()
+    t = np.array([rng.uniform(-0.15, 0.15) * z, rng.uniform(-0.1, 0.1) * z, z])
+    return make_transform(R @ FACING, t)
+
+
+def truth_corners(cam, T_c_t, edge=EDGE):
+    return cam.project(tag_corners_t(edge) @ T_c_t[:3, :3].T + T_c_t[:3, 3])
+
+
+def test_apriltag_reports_pixel_centres_at_half_and_detector_shifts_them(rng):
+    """Raw AprilTag corners sit +0.5 px from the OpenCV-convention truth; ours do not."""
+    cam = openmv_h7("QVGA", distorted=False)
+    raw_det = pupil_apriltags.Detector(families="tag36h11", quad_decimate=1.0, refine_edges=1)
+    ours = AprilTagDetector()
+    raw_err, our_err = [], []
+    for _ in range(12):
+        T = tag_pose(rng, rng.uniform(0.3, 0.5))
+        img = render_planar_tags(cam, [(3, EDGE, T)])
+        truth = truth_corners(cam, T)
+        (r,) = raw_det.detect(img)
+        raw_err.append(np.asarray(r.corners)[list(APRILTAG_TO_ARUCO)] - truth)
+        (d,) = ours.detect(img)
+        our_err.append(d.corners_px - truth)
+    raw_mean = np.mean(raw_err, axis=(0, 1))
+    our_mean = np.mean(our_err, axis=(0, 1))
+    # The raw bias is +0.5 px in u and v (AprilTag's pixel centre at i + 0.5) ...
+    np.testing.assert_allclose(raw_mean, [0.5, 0.5], atol=0.06)
+    # ... and after the -0.5 px correction the corners are unbiased.
+    assert np.all(np.abs(our_mean) < 0.06), our_mean
+
+
+@pytest.mark.parametrize("backend", ["apriltag", "aruco"])
+def test_corner_order_is_aruco_tl_tr_br_bl_at_every_roll(backend, rng):
+    """Corner k of a detection is tag corner k (rig.tag_corners_t) for any in-plane roll."""
+    cam = openmv_h7("QVGA", distorted=False)
+    det = make_detector(DetectorConfig(backend=backend))
+    for roll in (0.0, 90.0, 180.0, -90.0, 37.0, -143.0):
+        T = tag_pose(rng, 0.35, roll_deg=roll, tilt_deg=20.0)
+        img = render_planar_tags(cam, [(11, EDGE, T)])
+        (d,) = det.detect(img, camera="c")
+        assert d.tag_id == 11 and d.camera == "c"
+        err = np.hypot(*(d.corners_px - truth_corners(cam, T)).T)
+        assert err.max() < 1.0, (roll, err)
+
+
+def test_apriltag_corner_accuracy_with_distortion(rng):
+    """Corner RMS <= 0.15 px (the issue's goal) at 0.3-0.6 m on distorted QVGA frames."""
+    cam = openmv_h7("QVGA", distorted=True)
+    det = AprilTagDetector()
+    errs = []
+    for i in range(4):
+        T = tag_pose(rng, 0.3 + 0.1 * i)
+        img = render_planar_tags(cam, [(i, EDGE, T)], supersample=3)
+        (d,) = det.detect(img)
+        errs.append(d.corners_px - truth_corners(cam, T))
+    rms = float(np.sqrt(np.mean(np.sum(np.square(errs), axis=-1))))
+    assert rms <= 0.15, rms
+
+
+def test_aruco_backend_is_less_exact_but_unbiased(rng):
+    cam = openmv_h7("QVGA", distorted=False)
+    det = ArucoDetector()
+    errs = []
+    for _ in range(8):
+        T = tag_pose(rng, rng.uniform(0.3, 0.5))
+        (d,) = det.detect(render_planar_tags(cam, [(5, EDGE, T)]))
+        errs.append(d.corners_px - truth_corners(cam, T))
+    e = np.asarray(errs)
+    assert float(np.sqrt(np.mean(np.sum(e ** 2, axis=-1)))) < 0.8
+    assert np.all(np.abs(e.mean(axis=(0, 1))) < 0.15)
+
+
+def test_rgb_and_gray_give_the_same_corners(rng):
+    cam = openmv_h7("QVGA", distorted=False)
+    img = render_planar_tags(cam, [(2, EDGE, tag_pose(rng, 0.4))])
+    rgb = np.repeat(img[:, :, None], 3, axis=2)
+    (a,) = AprilTagDetector().detect(img)
+    (b,) = AprilTagDetector().detect(rgb)
+    np.testing.assert_allclose(a.corners_px, b.corners_px, atol=1e-9)
+
+
+@pytest.mark.parametrize("backend", ["apriltag", "aruco"])
+@pytest.mark.parametrize("image", [
+    np.zeros((0, 0), np.uint8),                 # empty
+    np.zeros((240, 320), np.uint8),             # black
+    np.full((240, 320), 255, np.uint8),         # saturated
+    np.full((240, 320, 3), 255, np.uint8),      # saturated RGB
+    np.zeros((3, 3), np.uint8),                 # too small
+    np.zeros((240, 320, 4), np.uint8),          # 4 channels
+    np.zeros((240, 320), np.float32),           # wrong dtype
+    np.zeros((2, 240, 320), np.uint8)[None],    # wrong rank
+], ids=["empty", "black", "saturated", "saturated_rgb", "tiny", "rgba", "float", "4d"])
+def test_degenerate_images_return_no_detections(backend, image):
+    det = make_detector(DetectorConfig(backend=backend))
+    assert det.detect(image) == []
+    assert det.detect(image, rois=[(0, 0, 50, 50)]) == []
+
+
+def test_wrong_sized_image_returns_nothing_through_the_tracker(rng):
+    cam = openmv_h7("QVGA", distorted=False)
+    img = render_planar_tags(cam.scaled(640, 480), [(2, EDGE, tag_pose(rng, 0.4))])
+    tr = RoiTracker(AprilTagDetector())
+    assert AprilTagDetector().detect(img)            # the VGA image does contain a tag
+    assert tr.detect(img, "c", intrinsics=cam) == []  # but it is not this camera's size
+
+
+def test_merge_boxes_clips_and_merges():
+    out = merge_boxes([(-5, -5, 20, 20), (10, 10, 40, 30), (100, 100, 130, 140),
+                       (300, 200, 400, 300)], 320, 240)
+    assert sorted(out) == [(0, 0, 40, 30), (100, 100, 130, 140), (300, 200, 320, 240)]
+
+
+def test_roi_search_matches_full_frame_and_recovers_on_loss(rng):
+    """ROI corners equal full-frame corners; a lost tag triggers a same-frame full search."""
+    cam = openmv_h7("QVGA", distorted=False)
+    det = AprilTagDetector()
+    tr = RoiTracker(det, RoiConfig(full_frame_every=5))
+    T = tag_pose(rng, 0.4, tilt_deg=15.0)
+    T2 = tag_pose(rng, 0.5, tilt_deg=15.0)
+    T2[0, 3] = -T[0, 3] - np.sign(T[0, 3]) * 0.05
+    frames = []
+    for k in range(6):
+        Tk = T.copy()
+        Tk[0, 3] += 0.0005 * k                   # slow drift: last detections predict well
+        frames.append(render_planar_tags(cam, [(1, EDGE, Tk), (4, EDGE, T2)]))
+    for k, img in enumerate(frames):
+        full = det.detect(img)
+        got = tr.detect(img, "c")
+        assert [d.tag_id for d in got] == [1, 4]
+        for a, b in zip(got, full, strict=True):
+            assert np.abs(a.corners_px - b.corners_px).max() < 0.05, k
+    # frame 0 full (nothing predicted), frames 1-3 ROI, frame 4 periodic full, 5 ROI
+    assert tr.stats.full_searches == 2 and tr.stats.roi_searches == 4
+    assert tr.stats.loss_searches == 0
+    # A wrong prediction (tag 1 predicted far from where it is) -> found by the
+    # on-loss full-frame search in the same call.
+    wrong = {1: got[0].corners_px + np.array([120.0, 0.0]) * np.sign(-got[0].centre_px[0]
+                                                                     + 160)}
+    wrong[1][:, 0] = np.clip(wrong[1][:, 0], 0, 319)
+    again = tr.detect(frames[-1], "c", predicted=wrong)
+    assert [d.tag_id for d in again] == [1, 4]
+    assert tr.stats.loss_searches == 1
