@@ -39,6 +39,9 @@ class TagTruth:
         pixel coordinates [px], OpenCV pixel-centre convention.
     visible : bool
         Inside the image, facing the camera and not occluded.
+    in_image, facing, occluded : bool
+        The three parts of ``visible``: all corners inside the image, outward normal
+        towards the camera, (partly) hidden by a module cube.
     """
 
     id: int
@@ -46,6 +49,9 @@ class TagTruth:
     face: str
     corners_px: np.ndarray
     visible: bool
+    in_image: bool = True
+    facing: bool = True
+    occluded: bool = False
 
 
 @dataclass(frozen=True)
@@ -206,7 +212,8 @@ class Dataset:
         mods = row["modules"]
         tags = tuple(TagTruth(int(t["id"]), int(t["module"]), t["face"],
                               np.asarray(t["corners_px"], dtype=np.float64).reshape(4, 2),
-                              bool(t["visible"])) for t in row["tags"])
+                              bool(t["visible"]), bool(t["in_image"]), bool(t["facing"]),
+                              bool(t["occluded"])) for t in row["tags"])
         return Sample(
             frame=int(row["frame"]), sequence=int(row["sequence"]), index=int(row["index"]),
             t=float(row["time_s"]), camera=row["camera"], module=int(row["module"]),

@@ -1,0 +1,69 @@
+"""Dataset generation: bit-identical for 1 and 2 local workers and for the Dask backend."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from datasets.generate import generate
+from datasets.recipe import recipe_from_dict
+
+# tiny: 2 sequences x 2 instants x 8 QQVGA cameras, coarse table texture
+TINY = {"dataset": {"name": "tiny", "seed": 7, "sequences": 2, "frames_per_sequence": 2},
+        "scene": {"motion": "constant_velocity", "speed_mps_std": 0.05,
+                  "yaw_rate_dps_std": 20.0, "range_m": [0.3, 0.8]},
+        "camera": {"resolution": "QQVGA", "supersample": 1, "table_texture_px": 64,
+                   "exposure_ms": [5.0, 20.0]}}
+
+
+def tree_bytes(root: Path) -> dict[str, bytes]:
+    """Every file under ``root`` by relative path."""
+    return {p.relative_to(root).as_posix(): p.read_bytes()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def one_worker(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("ds1")
+    res = generate(recipe_from_dict(TINY), out, workers=1, progress=False)
+    assert res.shards_generated == 2 and res.images_generated == 2 * 2 * 8
+    return out
+
+
+def test_two_workers_bit_identical(one_worker, tmp_path):
+    res = generate(recipe_from_dict(TINY), tmp_path, workers=2, progress=False)
+    assert res.shards_generated == 2
+    a, b = tree_bytes(one_worker), tree_bytes(tmp_path)
+    assert sorted(a) == sorted(b)
+    assert len(a) == 2 * 2 * 8 + 2 + 2 + 2  # images, tables, markers, recipe + manifest
+    assert all(a[k] == b[k] for k in a), [k for k in a if a[k] != b[k]]
+
+
+def test_dask_backend_bit_identical(one_worker, tmp_path):
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                      dashboard_address=None, silence_logs=40) as cluster, \
+            Client(cluster) as client:
+        res = generate(recipe_from_dict(TINY), tmp_path, client=client, progress=False)
+    assert res.shards_generated == 2
+    a, b = tree_bytes(one_worker), tree_bytes(tmp_path)
+    assert sorted(a) == sorted(b)
+    assert all(a[k] == b[k] for k in a), [k for k in a if a[k] != b[k]]
+
+
+def test_other_seed_differs_and_rerun_is_noop(one_worker, tmp_path):
+    # a finished dataset: running again generates nothing and changes nothing
+    before = tree_bytes(one_worker)
+    res = generate(recipe_from_dict(TINY), one_worker, workers=1, progress=False)
+    assert res.shards_generated == 0 and res.shards_done_before == 2
+    assert tree_bytes(one_worker) == before
+    # another recipe refuses the directory
+    other = dict(TINY, dataset=dict(TINY["dataset"], seed=8))
+    with pytest.raises(ValueError, match="different recipe"):
+        generate(recipe_from_dict(other), one_worker, progress=False)
+    # and makes other images (the seed is used)
+    generate(recipe_from_dict(other), tmp_path, progress=False)
+    img = "images/m0_px/000000.png"
+    assert tree_bytes(tmp_path)[img] != before[img]
