@@ -73,6 +73,16 @@ class PoseConfig:
     pnp: PnpConfig = field(default_factory=PnpConfig)
 
 
+def load_pose_config(path: str | Path | None = None) -> PoseConfig:
+    """``[pose]`` of a module TOML file (defaults for missing keys; None: all defaults).
+
+    Raises ``ConfigError`` naming the file and key path (e.g. ``pose.pnp.distortion``).
+    """
+    from tpods_vision.config import load
+
+    return load(PoseConfig, path, section="pose")
+
+
 def build_tag_map(modules: int | Iterable[int], rig: RigConfig | None = None,
                   edge_m: float = 0.10) -> TagMap:
     """id -> (module, TagSpec) for modules ``range(modules)`` or the given indices."""
