@@ -137,7 +137,7 @@ def test_ideal_mode_failed_thrusters_and_batch():
     for _ in range(250):
         out = batch.step(1e-3)
         ref = np.array([s.step(1e-3) for s in singles])
-        np.testing.assert_allclose(out, ref, rtol=0, atol=1e-18)
+        np.testing.assert_allclose(out, ref, rtol=1e-13, atol=1e-18)
     assert np.all(batch.impulse_Ns[:, 2] == 0.0)
     assert batch.impulse_Ns.shape == (3, 4)
 

@@ -395,6 +395,12 @@ class ThrusterBank:
         tau = cfg.lag_tau_s if cfg.uses_lag else 0.0
         if cfg.mode != "pwm":
             return self._step_continuous(dt, t_end, tau)
+        if tau <= 0 and self._pend_t >= t_end - _EPS_T and min(
+                self._next_bd.min(), self._next_off.min(),
+                self._next_valve.min()) >= t_end - _EPS_T:
+            # fast path: no event inside the step, one closed-form segment
+            x_int = self._segment(np.full(self.shape, dt))
+            return self._finish(x_int, x_int, t_end, dt)
         tc = np.full(self.shape, self.t)
         x_int = np.zeros(self.shape)       # integral of the opening
         f_int = np.zeros(self.shape)       # integral of the thrust fraction
@@ -443,9 +449,14 @@ class ThrusterBank:
                 self._next_valve = np.where(ev_v, np.inf, self._next_valve)
         else:  # pragma: no cover - guard against an event storm
             raise RuntimeError("ThrusterBank.step: too many events in one step")
-        self._x = np.where(self._alive, self._x, 0.0)
         if tau <= 0:
             f_int = x_int
+        return self._finish(x_int, f_int, t_end, dt)
+
+    def _finish(self, x_int: np.ndarray, f_int: np.ndarray, t_end: float, dt: float
+                ) -> np.ndarray:
+        """Accumulate a step's opening and thrust integrals; return the mean thrust."""
+        self._x = np.where(self._alive, self._x, 0.0)
         impulse = np.where(self._alive, f_int * self.thrust_max, 0.0)
         self._impulse += impulse
         self._open_s += np.where(self._alive, x_int, 0.0)
