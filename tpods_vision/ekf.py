@@ -152,7 +152,7 @@ class EstimatorConfig:
     init_max_speed_mps: float = field(default=0.2, metadata=bounds(0.0, None))
     init_max_rate_radps: float = field(default=0.5, metadata=bounds(0.0, None))
     init_vel_std_mps: float = field(default=0.05, metadata=bounds(0.0, None, lo_open=True))
-    init_rate_std_radps: float = field(default=0.02, metadata=bounds(0.0, None, lo_open=True))
+    init_rate_std_radps: float = field(default=0.02, metadata=bounds(0.0, None))
     gyro_enabled: bool = False
     gyro_noise_std_radps: float = field(default=2.3e-3, metadata=bounds(0.0, None, lo_open=True))
     gyro_bias_std_radps: float = field(default=0.17, metadata=bounds(0.0, None, lo_open=True))
@@ -667,8 +667,8 @@ class RelativeEKF:
         H = np.zeros((1, n))
         H[0, IDX_RO] = H[0, IDX_BG] = 1.0
         R = np.array([[self.cfg.gyro_noise_std_radps ** 2]])
-        y = rate - float(H @ kf.x[:, 0])
-        S = float(H @ kf.P @ H.T) + R[0, 0]
+        y = rate - float((H @ kf.x)[0, 0])
+        S = float((H @ kf.P @ H.T)[0, 0]) + R[0, 0]
         d2 = y * y / S
         if d2 > self._gate1:
             self.stats["gyro_gated"] += 1

@@ -19,7 +19,8 @@ Faults:
 * "single" captures (probability ``p_single``): a single-tag IPPE solve, noise scaled by
   ``single_std_scale``, returned with both IPPE candidates. The wrong candidate is the
   *mirror about the line of sight*: with gamma the direction of the visible face's
-  outward normal in O and beta the direction from the target to the observer, the tilt
+  outward normal in O and beta the direction from the tag centre c to the observer's
+  origin (the camera's 5 cm offset from it is neglected), the tilt
   delta = wrap(gamma - beta) becomes -delta, i.e. psi' = psi - 2 delta, and the body
   origin moves with the rotation about the tag centre c = p + (L/2)(cos gamma, sin gamma):
   p' = c - (L/2)(cos(gamma - 2 delta), sin(gamma - 2 delta)). With probability
@@ -138,13 +139,14 @@ def planar_cov(planar: np.ndarray, cfg: MeasModelConfig, scale: float = 1.0) -> 
 def flip_pose(planar: np.ndarray, edge_m: float = 0.10) -> np.ndarray:
     """The mirrored IPPE pose (..., 3) of true poses (..., 3) (module docstring geometry)."""
     p = np.asarray(planar, dtype=np.float64)
-    beta = np.arctan2(-p[..., 1], -p[..., 0])                # target -> observer
+    beta0 = np.arctan2(-p[..., 1], -p[..., 0])               # target origin -> observer
     gam_all = p[..., 2:3] + _FACE_YAWS                        # face normals in O
-    j = np.argmax(np.cos(gam_all - beta[..., None]), axis=-1)
+    j = np.argmax(np.cos(gam_all - beta0[..., None]), axis=-1)
     gam = np.take_along_axis(gam_all, j[..., None], axis=-1)[..., 0]
-    delta = wrap_angle(gam - beta)
     h = edge_m / 2.0
     cx, cy = p[..., 0] + h * np.cos(gam), p[..., 1] + h * np.sin(gam)
+    beta = np.arctan2(-cy, -cx)                               # tag centre -> observer
+    delta = wrap_angle(gam - beta)
     g2 = gam - 2.0 * delta
     out = np.empty_like(p)
     out[..., 0] = cx - h * np.cos(g2)
