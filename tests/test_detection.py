@@ -180,3 +180,15 @@ def test_roi_search_matches_full_frame_and_recovers_on_loss(rng):
     again = tr.detect(frames[-1], "c", predicted=wrong)
     assert [d.tag_id for d in again] == [1, 4]
     assert tr.stats.loss_searches == 1
+
+
+def test_camera_with_nothing_predicted_waits_for_the_periodic_search(rng):
+    cam = openmv_h7("QVGA", distorted=False)
+    empty = render_planar_tags(cam, [])
+    tagged = render_planar_tags(cam, [(1, EDGE, tag_pose(rng, 0.4, tilt_deg=10.0))])
+    tr = RoiTracker(AprilTagDetector(), RoiConfig(full_frame_every=4))
+    assert tr.detect(empty, "c") == []          # first frame: full search
+    # a tag appears: not searched (nothing predicted) until the periodic full search
+    got = [len(tr.detect(tagged, "c")) for _ in range(5)]
+    assert got == [0, 0, 0, 1, 1]               # full searches at frames 0 and 4
+    assert tr.stats.skipped == 3 and tr.stats.full_searches == 2 and tr.stats.roi_searches == 1

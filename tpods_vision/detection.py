@@ -378,6 +378,7 @@ class RoiStats:
     full_searches: int = 0
     roi_searches: int = 0
     loss_searches: int = 0
+    skipped: int = 0
 
 
 class RoiTracker:
@@ -385,9 +386,11 @@ class RoiTracker:
 
     Per camera it remembers the last detected corners. :meth:`detect` searches the
     windows around the predicted corners (given by the caller, e.g. projected from the
-    filter's predicted relative poses, else the last detections) and falls back to a
-    full-frame search every ``full_frame_every`` frames, when nothing is predicted, or,
-    on the same image, when a predicted tag is missing from its window (on loss).
+    filter's predicted relative poses, else the last detections). A full-frame search
+    runs on a camera's first frame, every ``full_frame_every`` frames, and, on the same
+    image, when a predicted tag is missing from its window (on loss). A camera where
+    nothing is predicted is not searched until its next periodic full search, so a
+    new target is found within ``full_frame_every`` frames.
     """
 
     def __init__(self, detector: TagDetector, cfg: RoiConfig | None = None):
@@ -433,12 +436,18 @@ class RoiTracker:
         boxes = {k: corners_box(v, self.cfg) for k, v in pred.items()}
         boxes = {k: b for k, b in boxes.items()
                  if b[2] > 0 and b[3] > 0 and b[0] < w and b[1] < h}
-        since = self._since_full.get(camera, self.cfg.full_frame_every)
-        full = (not self.cfg.enabled or not boxes or since + 1 >= self.cfg.full_frame_every)
+        since = self._since_full.get(camera)
+        full = (not self.cfg.enabled or since is None
+                or since + 1 >= self.cfg.full_frame_every)
         if full:
             dets = self.detector.detect(gray, camera)
             self.stats.full_searches += 1
             self._since_full[camera] = 0
+        elif not boxes:
+            # Nothing expected in this camera: wait for the periodic full search.
+            dets = []
+            self.stats.skipped += 1
+            self._since_full[camera] = since + 1
         else:
             dets = self.detector.detect(gray, camera, rois=list(boxes.values()))
             self.stats.roi_searches += 1
