@@ -21,6 +21,7 @@ All functions broadcast over leading axes: states (..., 6), thrusts (..., n).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -81,11 +82,35 @@ class Plant:
         """One classical RK4 step of length ``dt`` [s] with thrust held constant."""
         s = np.asarray(state, dtype=np.float64)
         w = self.wrench(thrust)
+        if s.ndim == 1:
+            return self._step_single(s, w, dt)
         k1 = self.f_wrench(s, w)
         k2 = self.f_wrench(s + 0.5 * dt * k1, w)
         k3 = self.f_wrench(s + 0.5 * dt * k2, w)
         k4 = self.f_wrench(s + dt * k3, w)
         return s + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    def _step_single(self, s: np.ndarray, w: np.ndarray, dt: float) -> np.ndarray:
+        """RK4 for one module in plain floats (the closed loop's hot path; same maths
+        as :meth:`f_wrench`, without numpy's per-call overhead)."""
+        ax, ay = float(w[0]) / self.params.mass_kg, float(w[1]) / self.params.mass_kg
+        al = float(w[2]) / self.params.izz
+        rotated = self.kinematics == "rotated"
+
+        def f(x):
+            _, _, psi, u, v, r = x
+            if rotated:
+                c, sn = math.cos(psi), math.sin(psi)
+                return (u * c - v * sn, u * sn + v * c, r, ax + r * v, ay - r * u, al)
+            return (u, v, r, ax + r * v, ay - r * u, al)
+
+        x0 = tuple(float(v) for v in s)
+        k1 = f(x0)
+        k2 = f(tuple(a + 0.5 * dt * b for a, b in zip(x0, k1, strict=True)))
+        k3 = f(tuple(a + 0.5 * dt * b for a, b in zip(x0, k2, strict=True)))
+        k4 = f(tuple(a + dt * b for a, b in zip(x0, k3, strict=True)))
+        return np.array([a + dt / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+                         for a, b1, b2, b3, b4 in zip(x0, k1, k2, k3, k4, strict=True)])
 
     def simulate(self, state0: np.ndarray, thrust_fn, t_end: float,
                  dt: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:

@@ -48,6 +48,10 @@ class ThrusterConfig:
             raise ValueError("directions_b rows must be unit vectors")
         object.__setattr__(self, "positions_b", p)
         object.__setattr__(self, "directions_b", e)
+        mz = p[:, 0] * e[:, 1] - p[:, 1] * e[:, 0]
+        B = np.vstack([e[:, 0], e[:, 1], mz])
+        B.setflags(write=False)
+        object.__setattr__(self, "_matrix", B)
 
     @property
     def n(self) -> int:
@@ -56,10 +60,8 @@ class ThrusterConfig:
 
     @property
     def matrix(self) -> np.ndarray:
-        """Force/moment matrix B (3 x n): (Fx, Fy, Mz) = B @ T, body frame."""
-        p, e = self.positions_b, self.directions_b
-        mz = p[:, 0] * e[:, 1] - p[:, 1] * e[:, 0]
-        return np.vstack([e[:, 0], e[:, 1], mz])
+        """Force/moment matrix B (3 x n): (Fx, Fy, Mz) = B @ T, body frame (read-only)."""
+        return self._matrix
 
 
 def x_config(arm_m: float = 0.05) -> ThrusterConfig:

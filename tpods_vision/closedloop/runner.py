@@ -65,6 +65,37 @@ class RunOutcome:
     timings_s: dict
 
 
+class KnownThrust:
+    """The chaser's own best knowledge of the thrust it produced (the EKF's known input).
+
+    The flight software knows the duty its PWM timer runs and the valve's measured
+    thrust-vs-duty characteristic (the paper's modulation experiment,
+    :func:`tpods_vision.actuators.thrust_vs_duty`): it feeds the filter
+    Tmax * curve(duty) rather than the raw command, which would ignore the 6 ms /
+    15 ms valve transients (a bias of up to ~9 % of Tmax per pulse). Failed
+    thrusters are known (diagnosed) and contribute zero. In "lag"/"ideal" modes the
+    saturated command is the best knowledge.
+    """
+
+    def __init__(self, config, thrust_max: float, failed: tuple[int, ...]):
+        from tpods_vision.actuators import thrust_vs_duty
+
+        self.config, self.tmax = config, float(thrust_max)
+        self.failed = [f - 1 for f in failed]
+        self.duties = np.linspace(0.0, 1.0, 101)
+        self.curve = thrust_vs_duty(config.pwm_hz, self.duties, config) \
+            if config.mode == "pwm" else self.duties
+
+    def __call__(self, bank: ThrusterBank, cmd: np.ndarray) -> np.ndarray:
+        if self.config.mode == "pwm":
+            out = self.tmax * np.interp(np.asarray(bank.duty).reshape(-1), self.duties,
+                                        self.curve)
+        else:
+            out = np.clip(np.asarray(cmd, dtype=float), 0.0, self.tmax)
+        out[self.failed] = 0.0
+        return out
+
+
 def _on_grid(k: int, every: int) -> bool:
     return every > 0 and k % every == 0
 
@@ -157,6 +188,7 @@ class ClosedLoopRunner:
         ctrl = self.controller_factory(sc.control.controller, plant, sc.control.period_s,
                                        sc.thrusters.failed)
         ekf = self.ekf_factory() if sc.sensing.mode != "truth" else None
+        known_thrust = KnownThrust(self.actuators, tmax, sc.thrusters.failed)
         rel0 = relative_state(states[ci], states[ti])
         ref, standoff_of_t = self._reference(rel0)
 
@@ -230,7 +262,7 @@ class ClosedLoopRunner:
                     if ekf is None:
                         z_est, P = z_true.copy(), np.zeros((7, 7))
                     else:
-                        ekf.predict_thrust(t, cmd)
+                        ekf.predict_thrust(t, known_thrust(bank, cmd))
                         z_est = np.asarray(ekf.x, dtype=float)[:7].copy() if ekf.initialised \
                             else np.full(7, np.nan)
                         P = np.asarray(ekf.P, dtype=float)[:7, :7].copy()

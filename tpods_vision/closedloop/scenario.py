@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 from tpods_vision.config import ConfigError, bounds, choices, from_dict, read_toml
 
@@ -108,7 +109,12 @@ class Thrusters:
 
 @dataclass(frozen=True)
 class Scenario:
-    """A closed-loop run: modules, target motion, goal, sensing, control, duration, seed."""
+    """A closed-loop run: modules, target motion, goal, sensing, control, duration, seed.
+
+    ``estimator`` overrides keys of the ``[estimator]`` section
+    (:class:`tpods_vision.ekf.EstimatorConfig`) for this run; it is validated
+    against that class when the run starts.
+    """
 
     name: str = "scenario"
     description: str = ""
@@ -124,6 +130,7 @@ class Scenario:
     sensing: Sensing = Sensing()
     control: Control = Control()
     thrusters: Thrusters = Thrusters()
+    estimator: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         roles = [m.role for m in self.modules]

@@ -42,9 +42,8 @@ class _RenderSource:
 
 def build_vision(sc: Scenario, module_cfg_path: str | None):
     """The vision sensor of a scenario: renderer + pose stage (imports ``rendering``)."""
-    from rendering.renderer import Renderer, RenderConfig
+    from rendering.renderer import RenderConfig, Renderer
     from rendering.scene import ModuleState, SceneConfig
-
     from tpods_vision.closedloop.vision import VisionSensor
     from tpods_vision.module_config import load_section
     from tpods_vision.pose import PoseConfig, PoseEstimator, build_tag_map
@@ -66,9 +65,10 @@ def build_vision(sc: Scenario, module_cfg_path: str | None):
 def execute(sc: Scenario, out: Path | None, progress: bool = True,
             plots: bool = True) -> RunOutcome:
     """Run a scenario (and write its directory when ``out`` is given)."""
-    from tpods_vision.control.controllers import make_controller
+    from tpods_vision.config import from_dict
     from tpods_vision.control.allocation import Allocator
     from tpods_vision.control.config import ControllerConfig
+    from tpods_vision.control.controllers import make_controller
     from tpods_vision.ekf import EstimatorConfig, RelativeEKF
     from tpods_vision.io import to_jsonable
     from tpods_vision.module_config import load_module_config, load_section
@@ -80,6 +80,9 @@ def execute(sc: Scenario, out: Path | None, progress: bool = True,
             plant.params, thrust_max_N=sc.thrusters.thrust_max_N))
     ccfg = load_section(ControllerConfig, "controller", sc.module_config)
     ecfg = load_section(EstimatorConfig, "estimator", sc.module_config)
+    if sc.estimator:
+        ecfg = from_dict(EstimatorConfig, sc.estimator, source=f"scenario {sc.name!r}",
+                         prefix="estimator", base=ecfg)
 
     def controller_factory(name, plant_, period, failed):
         c = make_controller(name, plant_, period, ccfg)

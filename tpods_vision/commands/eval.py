@@ -1,0 +1,116 @@
+"""``tpods eval`` (and top-level ``python eval.py``): the default evaluation suite.
+
+Runs the default scenario set (a static target at 0.5 m and a target on the
+paper's 0.2 m / 30 s sinusoid, each with vision and with motion-capture feedback),
+prints one table (estimation error against ground truth by range bin, NEES/NIS,
+detection rate, closed-loop tracking error, fuel, per-stage time, real-time
+factor), writes every run and a ``report.md`` embedding the plots.
+``--dataset DIR`` instead runs the pose stage over a stored dataset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+
+from tpods_vision.io import write_text
+from tpods_vision.report import emit_json, table
+
+#: (shipped scenario, sensing mode, controller period [s], duration [s])
+DEFAULT_SET = (
+    ("static-0.5m", "vision", 0.1, 15.0),
+    ("static-0.5m", "mocap", 0.02, 15.0),
+    ("sine", "vision", 0.1, 30.0),
+    ("sine", "mocap", 0.02, 30.0),
+)
+
+HEADERS = ["run", "pos RMSE mm", "yaw RMSE deg", "RMSE by range mm", "NEES", "NIS",
+           "det rate", "track RMS mm", "impulse Ns", "valve s", "render ms", "detect ms",
+           "pnp ms", "ekf ms", "ctrl ms", "RTF"]
+
+
+def _row(name: str, s: dict) -> list:
+    ms = s.get("ms_per_step", {})
+    bins = s.get("est_rmse_pos_mm_by_range") or {}
+    return [name, s.get("est_rmse_pos_mm"), s.get("est_rmse_yaw_deg"),
+            " ".join(f"{k}:{v:.2f}" for k, v in bins.items()) or None, s.get("nees_mean"),
+            s.get("nis_mean"), s.get("detection_rate"), s.get("track_rms_mm"),
+            s.get("impulse_Ns"), s.get("valve_open_s"), ms.get("render"), ms.get("detect"),
+            ms.get("pnp"), ms.get("ekf"), ms.get("control"), s.get("rtf")]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataset", type=Path, help="evaluate the pose stage over a dataset "
+                   "directory instead of running the closed-loop suite")
+    p.add_argument("--out", type=Path, default=Path("runs/eval"),
+                   help="output directory of the suite (default runs/eval)")
+    p.add_argument("--duration-scale", type=float, default=1.0,
+                   help="scale every run's duration (e.g. 0.3 for a quick look)")
+    p.add_argument("--only", choices=["vision", "mocap"], help="run one sensing mode only")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.dataset is not None:
+        from datasets.evaluate import run_dataset_eval
+
+        return run_dataset_eval(args)
+    from tpods_vision.commands.run import execute, resolve_scenario
+
+    results = []
+    t0 = time.perf_counter()
+    for name, mode, period, duration in DEFAULT_SET:
+        if args.only and mode != args.only:
+            continue
+        sc = resolve_scenario(name)
+        sc = dataclasses.replace(
+            sc, name=f"{name}-{mode}", duration_s=duration * args.duration_scale,
+            sensing=dataclasses.replace(sc.sensing, mode=mode),
+            control=dataclasses.replace(sc.control, period_s=period))
+        out = args.out / sc.name
+        outcome = execute(sc, out, progress=True)
+        results.append((sc.name, out, outcome))
+    wall = time.perf_counter() - t0
+    rows = [_row(n, o.summary) for n, _, o in results]
+    ratio = _vision_vs_mocap(results)
+    text = table(HEADERS, rows, title="tpods eval: closed-loop vision vs motion capture "
+                 "(errors against ground truth; times per controller step)")
+    report = _report_md(results, text, ratio, wall)
+    write_text(args.out / "report.md", report)
+    if args.json:
+        emit_json({"runs": {n: {"out": str(d), "complete": o.complete, "summary": o.summary}
+                            for n, d, o in results},
+                   "tracking_ratio_vision_over_mocap": ratio, "wall_time_s": wall,
+                   "report": str(args.out / "report.md")})
+    else:
+        print(text)
+        for k, v in ratio.items():
+            print(f"tracking error vision / mocap ({k}): {v:.2f}")
+        print(f"total wall time {wall:.1f} s; report: {args.out / 'report.md'}")
+    return 0 if all(o.complete for _, _, o in results) else 130
+
+
+def _vision_vs_mocap(results) -> dict:
+    by = {n: o.summary for n, _, o in results}
+    out = {}
+    for base in {n.rsplit("-", 1)[0] for n in by}:
+        v, m = by.get(f"{base}-vision"), by.get(f"{base}-mocap")
+        if v and m and m.get("track_rms_mm"):
+            out[base] = v["track_rms_mm"] / m["track_rms_mm"]
+    return out
+
+
+def _report_md(results, text: str, ratio: dict, wall: float) -> str:
+    lines = ["# tpods eval report", "", "```", text, "```", ""]
+    for k, v in sorted(ratio.items()):
+        lines.append(f"- tracking error, vision / mocap, {k}: **{v:.2f}**")
+    lines += [f"- total wall time: {wall:.1f} s", ""]
+    for name, out, o in results:
+        lines += [f"## {name}", "", f"complete: {o.complete}; directory `{out.name}/`", ""]
+        for png in ("trajectory.png", "errors.png", "thrusts.png", "frames.png"):
+            if (out / png).exists():
+                lines.append(f"![{name} {png}]({out.name}/{png})")
+        lines.append("")
+    return "\n".join(lines) + "\n"
