@@ -8,7 +8,7 @@ Public API::
     datasets.generate(recipe, out, workers=1, scheduler=None) -> GenerateResult
     datasets.verify(DIR) -> VerifyReport
     datasets.export_bop(dataset, out) -> counts
-    datasets.pose_records(dataset) -> iterator of pose-evaluation records
+    datasets.pose_records(dataset) -> iterator of tpods_vision.pose.pose_accuracy_table records
 
 Submodules are imported on first use, so ``import datasets`` stays cheap.
 """

@@ -26,7 +26,7 @@ import platform
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -175,10 +175,55 @@ def generate_shard(out: str, recipe_json: str, sequence: int,
     return text.decode("utf-8")
 
 
+_PROGRESS: Any = None  # per-worker queue of finished-frame counts (local pool only)
+
+
+def _init_worker(queue: Any) -> None:
+    """Process-pool initializer: remember the progress queue."""
+    global _PROGRESS
+    _PROGRESS = queue
+
+
 def _shard_entry(out: str, recipe_json: str, sequence: int) -> int:
-    """Process-pool entry point: generate one shard, return its frame count."""
-    marker = json.loads(generate_shard(out, recipe_json, sequence))
+    """Pool / Dask entry point: generate one shard, return its frame count."""
+    q = _PROGRESS
+    marker = json.loads(generate_shard(out, recipe_json, sequence,
+                                       on_frame=None if q is None else q.put))
     return int(marker["frames"])
+
+
+def _run_local(out: str, recipe_json: str, pending: list[int], workers: int,
+               bar: Any) -> None:
+    """Shards on a pool of ``spawn`` processes; per-frame progress through a queue."""
+    import queue as _queue
+
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    shown = 0
+
+    def drain() -> None:
+        nonlocal shown
+        while True:
+            try:
+                k = q.get_nowait()
+            except _queue.Empty:
+                return
+            bar.update(k)
+            shown += k
+
+    with ProcessPoolExecutor(max_workers=min(workers, len(pending)), mp_context=ctx,
+                             initializer=_init_worker, initargs=(q,)) as pool:
+        remaining = {pool.submit(_shard_entry, out, recipe_json, s) for s in pending}
+        total = 0
+        while remaining:
+            done, remaining = wait(remaining, timeout=0.2, return_when=FIRST_COMPLETED)
+            for f in done:
+                total += f.result()
+            drain()
+    time.sleep(0.05)
+    drain()
+    if total > shown:  # messages still in flight: the count returned is authoritative
+        bar.update(total - shown)
 
 
 def _remove_temporaries(out: Path) -> None:
@@ -301,12 +346,7 @@ def generate(recipe: Recipe, out: str | Path, workers: int = 1, scheduler: str |
             for s in pending:
                 generate_shard(str(out), rj, s, on_frame=bar.update)
         else:
-            ctx = mp.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=min(workers, len(pending)),
-                                     mp_context=ctx) as pool:
-                futs = [pool.submit(_shard_entry, str(out), rj, s) for s in pending]
-                for f in as_completed(futs):
-                    bar.update(f.result())
+            _run_local(str(out), rj, pending, workers, bar)
     finally:
         bar.close()
     manifest = build_manifest(out, recipe)

@@ -110,18 +110,28 @@ def test_manifest_layout_matches_rig(ds):
 
 
 def test_pose_records(ds):
-    recs = list(datasets.pose_records(ds, require_visible=True))
-    assert recs and all(r.tags for r in recs)
-    r = recs[0]
-    assert r.observer not in r.T_o_t and len(r.T_o_t) == 2
-    tgt = next(t.module for t in r.tags if t.visible)
-    obs = r.truth_observations(tgt)
-    assert obs and all(o.intrinsics == r.intrinsics for o in obs)
-    # the layout puts the observation's corners where the truth says (closed loop)
-    o = obs[0]
-    T_c_g = invert(r.T_o_c) @ r.T_o_t[tgt] @ o.T_t_g
-    uv = r.intrinsics.project(tag_corners_t(o.edge_m) @ T_c_g[:3, :3].T + T_c_g[:3, 3])
-    np.testing.assert_allclose(uv, o.corners_px, atol=1e-9)
+    recs = list(datasets.pose_records(ds))
+    assert recs
+    for r in recs:
+        assert r["observer"] not in r["T_o_t"] and len(r["T_o_t"]) == 2
+        assert [f["camera"] for f in r["frames"]] == [f"m{r['observer']}/{f}"
+                                                      for f in ("+x", "+y", "-x", "-y")]
+        assert any(f["tags"] for f in r["frames"])
+        near = min(np.linalg.norm(T[:3, 3]) for T in r["T_o_t"].values())
+        lo, hi = map(float, r["group"]["range_m"].split("-"))
+        assert lo <= near < hi and r["group"]["resolution"] == "QQVGA"
+        # the tags' corners are where the true pose and the layout put them
+        layout = {t["id"]: t for m in ds.manifest["tags"].values() for t in m}
+        for f in r["frames"]:
+            for tid, c in f["tags"].items():
+                lay = layout[tid]
+                T_c_g = (invert(f["T_b_c"]) @ r["T_o_t"][tid // 5]
+                         @ np.asarray(lay["T_b_t"]))
+                uv = f["intrinsics"].project(tag_corners_t(lay["edge_m"]) @ T_c_g[:3, :3].T
+                                             + T_c_g[:3, 3])
+                np.testing.assert_allclose(uv, c, atol=1e-9)
+    n_all = len(list(datasets.pose_records(ds, require_visible=False)))
+    assert n_all == 4 * 3 >= len(recs)
 
 
 def test_bop_export_consistent(ds, tmp_path):
