@@ -16,19 +16,21 @@ import time
 import numpy as np
 
 from tpods_vision.dynamics import Plant
+from tpods_vision.module_config import load_module_config
 from tpods_vision.report import emit_json, table
 
 
 def _rate(fn, module_steps: int, min_time: float = 0.5) -> float:
-    """Best-of-3 module-steps per second of ``fn`` (each call does ``module_steps``)."""
+    """Best-of-5 module-steps per second of ``fn`` (each call does ``module_steps``);
+    the best of several repeats is the least disturbed by other load on the machine."""
     best = np.inf
-    for _ in range(3):
+    for _ in range(5):
         reps, t0 = 0, time.perf_counter()
         while True:
             fn()
             reps += 1
             el = time.perf_counter() - t0
-            if el >= min_time / 3:
+            if el >= min_time / 5:
                 break
         best = min(best, el / reps)
     return module_steps / best
@@ -69,6 +71,25 @@ def main(argv: list[str] | None = None) -> int:
     results["loop_N10000"] = r_loop
     rows.append(["python loop of (6,)", n, r_loop, 1e6 / r_loop])
     speedup = results["batch_N10000"] / r_loop
+    # actuated: PWM/valve ThrusterBank (event-exact) feeding the RK4 step, as a
+    # closed-loop simulation runs it (new random command every 100 steps = 10 Hz)
+    cfg = load_module_config()
+    for n_act in (1, 1000):
+        batch_shape = () if n_act == 1 else (n_act,)
+        bank = cfg.thruster_bank(batch=batch_shape)
+        st = np.zeros(batch_shape + (6,))
+        state = {"s": st, "k": 0}
+
+        def actuated(bank=bank, state=state, shape=batch_shape):
+            for _ in range(args.steps):
+                if state["k"] % 100 == 0:
+                    bank.command(rng.uniform(0, 0.025, size=shape + (4,)), bank.t)
+                state["s"] = plant.step(state["s"], bank.step(dt), dt)
+                state["k"] += 1
+
+        r = _rate(actuated, n_act * args.steps)
+        results[f"actuated_N{n_act}"] = r
+        rows.append(["bank + step (PWM)", n_act, r, 1e6 / r])
     machine = {"platform": platform.platform(), "cpu_count": os.cpu_count(),
                "python": sys.version.split()[0], "numpy": np.__version__}
     if args.json:
