@@ -39,6 +39,13 @@ remaining columns cannot positively span R^3, so the module is *not* controllabl
 with unidirectional thrusters (it cannot, e.g., stop a rotation in one sense
 without translating), which the paper's rank argument ("the system is reachable")
 misses; only the full set of four is positively controllable.
+
+Operating points. The paper's point (u0 = v0 = r0 = 0, zero net wrench) is an
+equilibrium, where the tests above are the textbook ones. At a moving point the
+linearisation is only a frozen-time model of a non-equilibrium trajectory: e.g. the
+H and offset-H configurations reach rank 6 there (heading errors couple into y
+through the rotated velocity), which is the linear trace of "translation ... can not
+be achieved without the rotation of the module", not a claim of full authority.
 """
 
 from __future__ import annotations
