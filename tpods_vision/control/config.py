@@ -10,8 +10,12 @@ half of one thruster's 25 mN on a 0.1 m / 30 deg step:
 * speeds 1.5 cm/s and 6 deg/s: damping (the 0.1 m step peaks near 3 cm/s);
 * thrust command 0.5 Tmax (12.5 mN), leaving head-room for the null-space shift
   that keeps every thrust non-negative (allocation.py);
-* integral states (PI-NZSP-SDR, tracker): 3 cm s and 5 deg s, slow enough not to
-  add overshoot on steps, fast enough to remove a constant disturbance in ~20 s.
+* integral states (PI-NZSP-SDR, tracker): 0.5 m s and 60 deg s. Smaller values
+  (stronger integral action, e.g. 0.03 m s) stiffen the whole PI-SDR gain and give
+  about 20 % overshoot on the raw steps and a diverging saturated oscillation on the
+  sine; larger ones leave the PWM dead-zone error for tens of seconds. No value
+  found makes PI-NZSP-SDR meet the overshoot bounds of Table 3 on raw steps (see
+  the report); the tracker, which shapes steps, is insensitive to this choice.
 """
 
 from __future__ import annotations
@@ -51,6 +55,9 @@ class ControllerConfig:
         Tracker: advance the feed-forward by tau + period/2 (lag and ZOH delay).
     tracker_integral : bool
         Tracker: use the PI (integral-augmented) gains.
+    tracker_error_limit_m, tracker_error_limit_deg : float
+        Tracker: bound on the pose error fed back [m, deg] (nested saturation; the
+        integrators hold beyond it). 0 m disables the bound.
     pwm_compensation : bool
         Pass commands through the inverse PWM/valve curve with sigma-delta minimum
         pulses (modulation.py) when the actuators are PWM-driven valves.
@@ -63,11 +70,13 @@ class ControllerConfig:
     v_max_mps: float = field(default=0.015, metadata=_POS)
     r_max_degps: float = field(default=6.0, metadata=_POS)
     thrust_max_frac: float = field(default=0.5, metadata=bounds(0.0, 10.0, lo_open=True))
-    int_xy_max_ms: float = field(default=0.03, metadata=_POS)
-    int_psi_max_degs: float = field(default=5.0, metadata=_POS)
+    int_xy_max_ms: float = field(default=0.5, metadata=_POS)
+    int_psi_max_degs: float = field(default=60.0, metadata=_POS)
     lag_in_design: bool = True
     antiwindup: str = field(default="conditional", metadata=choices("conditional", "none"))
     tracker_accel_frac: float = field(default=0.5, metadata=bounds(0.0, 1.0, lo_open=True))
     tracker_lead: bool = True
     tracker_integral: bool = True
     pwm_compensation: bool = True
+    tracker_error_limit_m: float = field(default=0.02, metadata=bounds(0.0, None))
+    tracker_error_limit_deg: float = field(default=10.0, metadata=bounds(0.0, None, lo_open=True))

@@ -123,6 +123,7 @@ class StateFeedbackController:
         self.use_ref_velocity = use_ref_velocity
         self.pi12, self.pi22 = pi12, pi22
         self.gain_columns = gain_columns
+        self.error_limit: tuple[float, float] | None = None
         self.Kx = self.K[:, :6]
         self.KT = self.K[:, 6:6 + n_lag]
         self.Ki = self.K[:, 6 + n_lag:] if integral else np.zeros((self.K.shape[0], 3))
@@ -160,6 +161,20 @@ class StateFeedbackController:
         x = np.asarray(x, dtype=np.float64).reshape(6)
         x_ref, T_ref_now, u_ff = self._reference(t, x, ref)
         e = body_error(x, x_ref, self.use_ref_velocity)
+        big = False
+        if self.error_limit is not None:
+            # nested saturation: a saturated linear feedback on a chain of more than two
+            # integrators (here pose, velocity, lag, integral) is not globally stable;
+            # bounding the pose error keeps the demand within the thrusters' reach, so
+            # a far-away module approaches at bounded speed instead of winding up.
+            lim_p, lim_psi = self.error_limit
+            n_p = float(np.hypot(e[0], e[1]))
+            if n_p > lim_p:
+                e[0:2] *= lim_p / n_p
+                big = True
+            if abs(e[2]) > lim_psi:
+                e[2] = np.sign(e[2]) * lim_psi
+                big = True
         if self.pi12 is not None:
             # Algorithm 2, literally, in local coordinates centred on the current body
             # pose and heading: x_loc = (0, 0, 0, u, v, r, T_hat), y_m = set point seen
@@ -175,7 +190,7 @@ class StateFeedbackController:
         z_prev = self.z.copy()
         if self.integral:
             e_w = np.r_[x[0:2] - x_ref[0:2], wrap_angle(x[2] - x_ref[2])]
-            if self.prev_e_int is not None:     # trapezoid rule between samples
+            if self.prev_e_int is not None and not big:   # trapezoid rule between samples
                 self.z = self.z + 0.5 * self.period_s * (e_w + self.prev_e_int)
             self.prev_e_int = e_w
             R = rot2(x[2])

@@ -85,6 +85,9 @@ class Tracker(StateFeedbackController):
         self.a_lim = np.array([a_xy, a_xy, a_psi]) * cfg.tracker_accel_frac
         tau = plant.params.actuator_tau_s
         self.lead_s = (tau + 0.5 * period_s) if cfg.tracker_lead else 0.0
+        if cfg.tracker_error_limit_m > 0:
+            self.error_limit = (cfg.tracker_error_limit_m,
+                                np.radians(cfg.tracker_error_limit_deg))
 
     def reset(self) -> None:
         super().reset()
