@@ -187,3 +187,11 @@ def test_command_just_after_a_processed_boundary_joins_that_period():
             bank.step(1e-3)
     assert a.impulse_Ns[0] == pytest.approx(b.impulse_Ns[0], rel=1e-9)
     assert b.impulse_Ns[0] == pytest.approx(TMAX * (0.39 * 0.1), rel=1e-9)
+
+
+@pytest.mark.parametrize("model", ["delay", "ramp", "first-order"])
+def test_instant_valve_gives_ideal_pwm(model):
+    """With zero opening/closing times every model reduces to mean thrust = duty x Tmax."""
+    cfg = ActuatorConfig(valve_model=model, valve_open_s=0.0, valve_close_s=0.0)
+    for f in (10.0, 20.0, 50.0):
+        np.testing.assert_allclose(thrust_vs_duty(f, DUTIES, cfg), DUTIES, atol=1e-12)
