@@ -1,0 +1,176 @@
+"""Closed-loop runs end to end: vision, mocap and truth sensing; failures; bad input;
+interruption; determinism."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from tpods_vision.closedloop.relative import (
+    control_state,
+    desired_control_pose,
+    mocap_relative,
+    relative_state,
+)
+from tpods_vision.closedloop.scenario import load_scenario, scenario_from_dict
+from tpods_vision.commands.run import execute, resolve_scenario
+from tpods_vision.config import ConfigError
+
+
+def _short(name: str, mode: str, duration: float, **kw):
+    sc = resolve_scenario(name)
+    return dataclasses.replace(sc, duration_s=duration,
+                               sensing=dataclasses.replace(sc.sensing, mode=mode), **kw)
+
+
+def test_relative_state_round_trip():
+    """control_state(relative_state) is the chaser's pose in the target frame,
+    checked against composing the 2-D transforms directly."""
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        c = rng.normal(size=6)
+        tg = rng.normal(size=6)
+        tg[5] = 0.0
+        z = relative_state(c, tg)
+        q = control_state(z)
+
+        def T(x, y, p):
+            return np.array([[np.cos(p), -np.sin(p), x], [np.sin(p), np.cos(p), y],
+                             [0, 0, 1]])
+
+        T_t_c = np.linalg.inv(T(*tg[:3])) @ T(*c[:3])
+        np.testing.assert_allclose(q[:2], T_t_c[:2, 2], atol=1e-12)
+        np.testing.assert_allclose(np.arctan2(T_t_c[1, 0], T_t_c[0, 0]), q[2], atol=1e-12)
+        # the chaser's velocity relative to the (non-rotating) target frame in its axes
+        Rc = T(0, 0, c[2])[:2, :2]
+        Rt = T(0, 0, tg[2])[:2, :2]
+        v_rel_w = Rc @ c[3:5] - Rt @ tg[3:5]
+        np.testing.assert_allclose(q[3:5], Rc.T @ v_rel_w, atol=1e-12)
+
+
+def test_desired_pose_puts_target_ahead():
+    q = desired_control_pose(0.4, 0.3)
+    # chaser at q in the target frame; the target origin seen from the chaser
+    R = np.array([[np.cos(q[2]), -np.sin(q[2])], [np.sin(q[2]), np.cos(q[2])]])
+    np.testing.assert_allclose(R.T @ (-q[:2]), [0.4, 0.0], atol=1e-12)
+
+
+def test_mocap_covariance_matches_monte_carlo():
+    rng = np.random.default_rng(0)
+    a, b = np.array([0.1, -0.2, 0.4]), np.array([0.6, 0.1, 0.2])
+    sp, sy = 0.002, 0.01
+    rel, cov = mocap_relative(a, b, sp, sy)
+    n = 20000
+    na = rng.normal(size=(n, 3)) * [sp, sp, sy]
+    nb = rng.normal(size=(n, 3)) * [sp, sp, sy]
+    samples = np.array([mocap_relative(a + x, b + y, sp, sy)[0] for x, y in zip(na, nb)])
+    emp = np.cov(samples.T)
+    np.testing.assert_allclose(np.sqrt(np.diag(emp)), np.sqrt(np.diag(cov)), rtol=0.05)
+
+
+def test_truth_mode_converges_to_standoff(tmp_path):
+    sc = _short("static-0.5m", "truth", 25.0)
+    out = execute(sc, tmp_path / "run", progress=False, plots=False)
+    s = out.summary
+    assert out.complete
+    assert s["track_final_mm"] < 10.0
+    assert s["impulse_Ns"] > 0 and s["valve_open_s"] > 0
+
+
+def test_mocap_run_outputs_and_consistency(tmp_path):
+    sc = _short("static-0.5m", "mocap", 12.0)
+    sc = dataclasses.replace(sc, control=dataclasses.replace(sc.control, period_s=0.02))
+    d = tmp_path / "run"
+    out = execute(sc, d, progress=False, plots=True)
+    s = out.summary
+    meta = json.loads((d / "run.json").read_text())
+    assert meta["complete"] is True and meta["seed"] == sc.seed
+    tab = pq.read_table(d / "log.parquet")
+    assert tab.num_rows == len(out.log) == int(12.0 / 0.02) + 1
+    for f in ("relative_truth.tum", "relative_est.tum", "trajectory.png", "errors.png",
+              "thrusts.png"):
+        assert (d / f).stat().st_size > 0
+    line = (d / "relative_truth.tum").read_text().splitlines()[5].split()
+    assert len(line) == 8
+    # 3-dof pose NEES averages near 3 (chi-square); generous for one 12 s run
+    assert 0.5 < s["nees_mean"] < 9.0
+    assert s["est_rmse_pos_mm"] < 3.0
+
+
+def test_vision_run_end_to_end(tmp_path):
+    """Rendered cameras -> AprilTag -> PnP -> EKF -> controller: the estimate stays
+    within a few sigma of truth and the chaser closes on its stand-off."""
+    sc = _short("static-0.5m", "vision", 6.0)
+    out = execute(sc, tmp_path / "run", progress=False, plots=False)
+    log = out.log
+    assert out.summary["detection_rate"] > 0.9
+    est = np.array([[r["est_px"], r["est_py"]] for r in log[10:]])
+    tru = np.array([[r["true_px"], r["true_py"]] for r in log[10:]])
+    sd = np.sqrt(np.array([[r["var_px"], r["var_py"]] for r in log[10:]]))
+    assert np.all(np.isfinite(est))
+    frac_in = np.mean(np.all(np.abs(est - tru) <= 4 * sd + 1e-3, axis=1))
+    assert frac_in > 0.9
+    rng0 = np.hypot(*tru[0])
+    rng1 = np.hypot(*tru[-1])
+    assert abs(rng1 - 0.4) < abs(rng0 - 0.4)      # closing on the 0.4 m stand-off
+
+
+def test_same_seed_same_bits(tmp_path):
+    sc = _short("static-0.5m", "mocap", 3.0)
+    from tpods_vision.closedloop.output import log_columns
+
+    a = log_columns(execute(sc, None, progress=False).log)
+    b = log_columns(execute(sc, None, progress=False).log)
+    assert a.keys() == b.keys()
+    for k in a:     # bit-identical, NaN where the track was not yet initialised
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_failed_thruster_reported_honestly(tmp_path):
+    """With T1 failed the X configuration loses positive controllability: the run
+    completes and its tracking error is reported, far worse than the healthy run."""
+    sc = _short("static-0.5m", "truth", 20.0)
+    bad = dataclasses.replace(sc, thrusters=dataclasses.replace(sc.thrusters, failed=(1,)))
+    ok = execute(sc, None, progress=False)
+    ko = execute(bad, tmp_path / "failed", progress=False, plots=False)
+    assert ko.complete
+    assert all(r["thrust_T1"] == 0.0 for r in ko.log)
+    assert ko.summary["track_rms_mm"] > 2 * ok.summary["track_rms_mm"]
+
+
+def test_bad_scenario_names_the_key(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text('[sensing]\nmode = "radar"\n')
+    with pytest.raises(ConfigError, match=r"bad.toml.*sensing\.mode"):
+        load_scenario(p)
+    p.write_text('[[modules]]\nrole = "chaser"\nstate = [0, 0, 0, 0, 0]\n'
+                 '[[modules]]\nrole = "target"\n')
+    with pytest.raises(ConfigError, match=r"modules\[0\]\.state"):
+        load_scenario(p)
+    with pytest.raises(ConfigError, match="goal.standof_m"):
+        scenario_from_dict({"goal": {"standof_m": 1.0}}, "x.toml")
+
+
+def test_interrupted_run_is_marked_incomplete(tmp_path, monkeypatch):
+    from tpods_vision.closedloop import runner as runner_mod
+
+    calls = {"n": 0}
+    orig = runner_mod.ClosedLoopRunner._mocap
+
+    def flaky(self, t, states):
+        calls["n"] += 1
+        if calls["n"] == 40:
+            raise KeyboardInterrupt
+        return orig(self, t, states)
+
+    monkeypatch.setattr(runner_mod.ClosedLoopRunner, "_mocap", flaky)
+    d = tmp_path / "run"
+    out = execute(_short("static-0.5m", "mocap", 10.0), d, progress=False, plots=False)
+    assert not out.complete
+    meta = json.loads((d / "run.json").read_text())
+    assert meta["complete"] is False
+    assert pq.read_table(d / "log.parquet").num_rows == len(out.log) > 0
