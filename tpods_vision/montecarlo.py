@@ -27,12 +27,15 @@ Figures (N runs, K grid steps, pose error e = (x, y, psi) estimate - truth, psi 
   single-frame PnP solution (the correct candidate, injected faults excluded) at the
   same instants.
 * Fraction of (run, step, component) with |e_i| <= 3 sqrt(P_ii).
+* ``rmse_rate_o_dps``: RMSE of the observer's own yaw-rate estimate r_o (what the gyro
+  improves most).
+* ``diverged``: runs whose position error exceeds 50 mm at any step after ``settle_s``.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -258,6 +261,7 @@ class MCResult:
     reinit: int
     injected: int
     diverged: int
+    rmse_rate_o_dps: float = math.nan
 
     def summary(self) -> dict:
         """The ``tpods estimate --json`` object."""
@@ -270,7 +274,7 @@ class MCResult:
             "raw_rmse_pos_mm": self.raw_rmse_pos_mm, "raw_rmse_yaw_deg": self.raw_rmse_yaw_deg,
             "frac_3sigma": list(self.frac_3sigma), "gated": self.gated,
             "accepted": self.accepted, "reinit": self.reinit, "injected": self.injected,
-            "diverged": self.diverged,
+            "diverged": self.diverged, "rmse_rate_o_dps": self.rmse_rate_o_dps,
         }
 
 
@@ -307,6 +311,7 @@ def run_montecarlo(sc: Scenario, runs: int | None = None, plant: Plant | None = 
     est = np.full((R, K, 3), np.nan)
     cov = np.full((R, K, 3, 3), np.nan)
     nis = np.full((R, K), np.nan)
+    rate_o = np.full((R, K), np.nan)
     counters = np.zeros(3, dtype=np.int64)
     bar = None
     if progress:
@@ -332,13 +337,17 @@ def run_montecarlo(sc: Scenario, runs: int | None = None, plant: Plant | None = 
             elif f.initialised:
                 est[r, k] = f.relative_pose()
                 cov[r, k] = f.relative_pose_cov()
+                rate_o[r, k] = f.x[5]
         counters += [f.counters["accepted"], f.counters["gated"], f.counters["reinit"]]
         if bar is not None:
             bar.update(1)
     if bar is not None:
         bar.close()
-    return _figures(scn, R, t_eval, est, cov, nis, rel[:, eval_idx], batch, rel[:, cap_idx],
-                    counters)
+    res = _figures(scn, R, t_eval, est, cov, nis, rel[:, eval_idx], batch, rel[:, cap_idx],
+                   counters)
+    settled = res.valid & (t_eval >= scn.settle_s)
+    e_ro = rate_o[:, settled] - rel[:, eval_idx][:, settled, 5]
+    return replace(res, rmse_rate_o_dps=float(np.rad2deg(np.sqrt(np.mean(e_ro**2)))))
 
 
 def _figures(scn: ScenarioConfig, R: int, t_eval, est, cov, nis, truth_eval, batch,

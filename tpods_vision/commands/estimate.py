@@ -71,10 +71,10 @@ def run(args: argparse.Namespace) -> int:
                      f"{r.nees_bounds[1]:.2f}]", r.nees_inside, r.nis_mean,
                      f"[{r.nis_bounds[0]:.2f}, {r.nis_bounds[1]:.2f}]", r.rmse_pos_mm,
                      r.raw_rmse_pos_mm, r.rmse_pos_mm / r.raw_rmse_pos_mm, r.rmse_yaw_deg,
-                     r.raw_rmse_yaw_deg, min(r.frac_3sigma), r.gated, r.injected, r.reinit,
-                     r.diverged])
+                     r.raw_rmse_yaw_deg, r.rmse_rate_o_dps, min(r.frac_3sigma), r.gated,
+                     r.injected, r.reinit, r.diverged])
     print(table(["scenario", "runs", "NEES", "95% bounds", "in", "NIS", "95% bounds",
-                 "pos mm", "raw mm", "ratio", "yaw deg", "raw deg", "3sig", "gated",
+                 "pos mm", "raw mm", "ratio", "yaw deg", "raw deg", "r_o dps", "3sig", "gated",
                  "faults", "reinit", "diverged"], rows,
                 title="Relative-navigation EKF, Monte Carlo (3-dof pose NEES/NIS, "
                       "figures after settle_s)"))
