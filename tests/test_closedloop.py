@@ -67,7 +67,8 @@ def test_mocap_covariance_matches_monte_carlo():
     n = 20000
     na = rng.normal(size=(n, 3)) * [sp, sp, sy]
     nb = rng.normal(size=(n, 3)) * [sp, sp, sy]
-    samples = np.array([mocap_relative(a + x, b + y, sp, sy)[0] for x, y in zip(na, nb)])
+    samples = np.array([mocap_relative(a + x, b + y, sp, sy)[0]
+                        for x, y in zip(na, nb, strict=True)])
     emp = np.cov(samples.T)
     np.testing.assert_allclose(np.sqrt(np.diag(emp)), np.sqrt(np.diag(cov)), rtol=0.05)
 
