@@ -45,3 +45,25 @@ def emit_json(obj: Any, stream=None) -> None:
     stream = stream or sys.stdout
     json.dump(to_jsonable(obj), stream, indent=2)
     stream.write("\n")
+
+
+def machine_info() -> dict:
+    """The machine a benchmark ran on: platform, CPU model and count, GL renderer-free
+    versions of Python and numpy (for the header of every bench/ script)."""
+    import os
+    import platform
+
+    import numpy as np
+
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {"platform": platform.platform(), "cpu": cpu, "cpus": os.cpu_count(),
+            "python": platform.python_version(), "numpy": np.__version__,
+            "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
