@@ -79,9 +79,20 @@ class _Ctrl:
 def test_load_section_for_foreign_owners(tmp_path):
     assert "controller" in EXTRA_SECTIONS
     p = write(tmp_path, "[controller]\nq_pos = 4.0\n[module]\nmass_kg = 3.0\n")
-    c = load_section(_Ctrl, "controller", p)
-    assert c == _Ctrl(q_pos=4.0, horizon=10)
+    c = load_section(_Ctrl, "controller", p, defaults=None)   # the shipped file has the
+    assert c == _Ctrl(q_pos=4.0, horizon=10)                  # real controller's keys
     assert load_module_config(p).module.mass_kg == 3.0
     bad = write(tmp_path, "[controller]\nq_pos = -1.0\n", "bad.toml")
     with pytest.raises(ConfigError, match=r"bad\.toml: key 'controller\.q_pos'"):
-        load_section(_Ctrl, "controller", bad)
+        load_section(_Ctrl, "controller", bad, defaults=None)
+    shipped = write(tmp_path, "[controller]\nhorizon = 3\n", "shipped.toml")
+    assert load_section(_Ctrl, "controller", p, defaults=shipped) == _Ctrl(4.0, 3)
+
+
+def test_cli_reports_config_error(tmp_path, capsys):
+    from tpods_vision import cli
+
+    p = write(tmp_path, "[actuators]\nvalve_model = 'magic'\n")
+    assert cli.main(["analyze", "--config", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert str(p) in err and "actuators.valve_model" in err
