@@ -1,0 +1,145 @@
+"""Module meshes (trimesh), AprilTag tag36h11 textures (OpenCV's dictionary), table texture.
+
+Vertex layout used by the renderer (float32, interleaved, one row per vertex):
+``position (3) [m, body frame], normal (3), uv (2), layer (1), albedo (1)``.
+``layer`` indexes the tag texture array (layer 0 is plain white, for the cube body);
+``albedo`` multiplies the texture. Triangles are wound counter-clockwise seen from
+outside (trimesh convention).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import trimesh
+
+from tpods_vision.rig import TagSpec
+
+# OpenCV's tag36h11 is the AprilTag family: 6 x 6 data bits inside a one-cell black
+# border, so the black square (the tag edge s of CONVENTIONS.md) is 8 cells.
+TAG_CELLS = 8
+_DICT = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+N_TAG36H11 = int(_DICT.bytesList.shape[0])
+
+
+def tag_image(tag_id: int, px_per_cell: int = 32, quiet_cells: int = 1) -> np.ndarray:
+    """tag36h11 image of ``tag_id`` with a white quiet zone, uint8 (N, N).
+
+    N = (8 + 2 * quiet_cells) * px_per_cell. Row 0 is the tag's top edge (the side of
+    its corners 0 and 1 in ArUco order).
+    """
+    if not 0 <= tag_id < N_TAG36H11:
+        raise ValueError(f"tag id must be in [0, {N_TAG36H11}), got {tag_id}")
+    if px_per_cell < 1 or quiet_cells < 0:
+        raise ValueError("px_per_cell must be >= 1 and quiet_cells >= 0")
+    img = _DICT.generateImageMarker(int(tag_id), TAG_CELLS * px_per_cell, borderBits=1)
+    q = quiet_cells * px_per_cell
+    return cv2.copyMakeBorder(img, q, q, q, q, cv2.BORDER_CONSTANT, value=255)
+
+
+def _pack(pos, nrm, uv, layer, albedo) -> np.ndarray:
+    n = len(pos)
+    return np.column_stack([pos, nrm, uv, np.full(n, layer, dtype=np.float64),
+                            np.full(n, albedo, dtype=np.float64)]).astype(np.float32)
+
+
+def cube_vertices(edge_m: float, albedo: float) -> np.ndarray:
+    """Flat-shaded cube of edge ``edge_m`` centred at the body origin (36, 10) float32."""
+    box = trimesh.creation.box(extents=(edge_m, edge_m, edge_m))
+    tri = box.vertices[box.faces].reshape(-1, 3)                       # (36, 3)
+    nrm = np.repeat(box.face_normals, 3, axis=0)
+    return _pack(tri, nrm, np.full((len(tri), 2), 0.5), 0, albedo)
+
+
+def tag_quad_vertices(tag: TagSpec, layer: int, quiet_cells: int = 1) -> np.ndarray:
+    """Two triangles (6, 10) of a tag including its quiet zone, in the body frame.
+
+    The quad spans (8 + 2 q) / 8 times the tag edge; uv (0, 0) is the top-left of the
+    tag image (tag frame (-S/2, +S/2)), v grows downwards (image rows).
+    """
+    half = tag.edge_m / 2.0 * (TAG_CELLS + 2 * quiet_cells) / TAG_CELLS
+    # tag frame corners: TL, TR, BR, BL and their texture coordinates
+    c_t = np.array([[-half, half, 0.0], [half, half, 0.0], [half, -half, 0.0],
+                    [-half, -half, 0.0]])
+    uv = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    R, t = tag.T_b_t[:3, :3], tag.T_b_t[:3, 3]
+    c_b = c_t @ R.T + t
+    idx = [0, 3, 2, 0, 2, 1]        # counter-clockwise seen from +z_t (outside)
+    nrm = np.repeat(R[:, 2][None, :], 6, axis=0)
+    return _pack(c_b[idx], nrm, uv[idx], layer, 1.0)
+
+
+def module_vertices(tags: list[TagSpec], layers: list[int], edge_m: float, body_albedo: float,
+                    quiet_cells: int = 1) -> tuple[np.ndarray, int]:
+    """Vertices of one module: the cube then its tag quads.
+
+    Returns
+    -------
+    vertices : (36 + 6 n, 10) float32
+    n_cube : int
+        Number of cube vertices (the tags follow; they are drawn with a depth offset).
+    """
+    cube = cube_vertices(edge_m, body_albedo)
+    quads = [tag_quad_vertices(t, la, quiet_cells) for t, la in zip(tags, layers, strict=True)]
+    return np.concatenate([cube, *quads]), len(cube)
+
+
+def tag_layers(tag_ids: list[int], px_per_cell: int = 32, quiet_cells: int = 1) -> np.ndarray:
+    """Texture-array data (1 + n, N, N) uint8: layer 0 white, then one layer per tag."""
+    imgs = [tag_image(i, px_per_cell, quiet_cells) for i in tag_ids]
+    n = (TAG_CELLS + 2 * quiet_cells) * px_per_cell
+    white = np.full((n, n), 255, dtype=np.uint8)
+    return np.stack([white, *imgs])
+
+
+def table_texture(cfg, rng: np.random.Generator) -> np.ndarray:
+    """Procedural table texture, uint8 (N, N, 3) reflectance x 255 (``cfg``: TableConfig).
+
+    "granite": sum of value-noise octaves (random grids, bicubically upsampled) plus
+    fine speckle, mean ``albedo``, standard deviation ``contrast * albedo``.
+    "checker": 5 cm squares of albedo (1 +- contrast) with a little noise.
+    """
+    n = int(cfg.texture_px)
+    if cfg.texture == "granite":
+        acc = np.zeros((n, n), dtype=np.float64)
+        for octave in range(2, 9):
+            g = 2**octave
+            grid = rng.standard_normal((g, g))
+            acc += cv2.resize(grid, (n, n), interpolation=cv2.INTER_CUBIC) / np.sqrt(octave)
+        acc += 0.8 * rng.standard_normal((n, n))
+        acc = (acc - acc.mean()) / acc.std()
+        refl = cfg.albedo * (1.0 + cfg.contrast * acc)
+        tint = np.array([1.0, 0.97, 0.92])
+    else:
+        squares = int(round(cfg.size_m / 0.05))
+        ij = (np.arange(n) * squares // n)
+        chk = ((ij[:, None] + ij[None, :]) % 2) * 2.0 - 1.0
+        refl = cfg.albedo * (1.0 + cfg.contrast * chk) + 0.02 * rng.standard_normal((n, n))
+        tint = np.ones(3)
+    rgb = np.clip(refl[..., None] * tint * 255.0, 0, 255)
+    return np.round(rgb).astype(np.uint8)
+
+
+def table_vertices(size_m: float) -> np.ndarray:
+    """The table quad at z = 0 (6, 8) float32: position (3), normal (3), uv (2)."""
+    h = size_m / 2.0
+    p = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
+    uv = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    idx = [0, 1, 2, 0, 2, 3]
+    nrm = np.tile([0.0, 0.0, 1.0], (6, 1))
+    return np.column_stack([p[idx], nrm, uv[idx]]).astype(np.float32)
+
+
+def board_vertices(width_m: float, height_m: float) -> np.ndarray:
+    """A board quad in its own frame (6, 8) float32 (see ``Renderer.render_board``).
+
+    Board frame (OpenCV's board convention): origin at the top-left corner of the
+    image, x along image columns, y along image rows (down), z = x cross y, into the
+    board; the printed side faces -z. uv = (x / width, y / height).
+    """
+    p = np.array([[0.0, 0.0, 0.0], [width_m, 0.0, 0.0], [width_m, height_m, 0.0],
+                  [0.0, height_m, 0.0]])
+    uv = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    idx = [0, 1, 2, 0, 2, 3]
+    nrm = np.tile([0.0, 0.0, -1.0], (6, 1))
+    return np.column_stack([p[idx], nrm, uv[idx]]).astype(np.float32)

@@ -1,0 +1,556 @@
+"""The renderer: every camera of every module for one instant, in one call.
+
+Per :meth:`Renderer.render` call:
+
+1. Pass 1 (rasterise): for each camera and each exposure sub-instant, the table and
+   the other modules are drawn through the camera's supersampled virtual pinhole
+   (:func:`rendering.imaging.pinhole_cover`) into one tile of a single atlas
+   framebuffer (RGBA8 + 24-bit depth; grayscale cameras write BT.601 luma). The
+   observing module itself is not drawn for its own cameras (they sit on its faces,
+   looking away from it).
+2. One read-back of the atlas (one byte per texel for grayscale).
+3. Image formation per camera on the CPU (:func:`rendering.imaging.form_image`):
+   average the exposure sub-instants (motion blur), remap through OpenCV's
+   distortion, vignetting, ``ss x ss`` box filter; then noise and quantisation with
+   a generator spawned per camera (:func:`rendering.imaging.expose`).
+
+GL resources (context, programs, textures, buffers, framebuffers, maps) are created
+once and reused; only uniforms change between calls.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tpods_vision.camera import CameraConfig, CameraIntrinsics
+from tpods_vision.config import bounds, from_dict, read_toml
+from tpods_vision.frames import CameraFrame, FrameSet
+from tpods_vision.geometry import invert
+from tpods_vision.rig import (
+    SIDE_FACES,
+    TagSpec,
+    camera_extrinsics,
+    module_tags,
+    perturbed_extrinsics,
+)
+
+from . import gl, meshes
+from .imaging import (
+    PinholeTile,
+    ResampleMap,
+    SensorConfig,
+    expose,
+    form_image,
+    pinhole_cover,
+    resample_map,
+    undistort_normalised,
+)
+from .scene import ModuleGeometry, SceneConfig, module_pose, propagate_planar
+from .visibility import tag_visibility
+
+# seed-sequence spawn keys (first element) of the parts of a render
+_KEY_MOUNT, _KEY_NOISE, _KEY_TABLE = 1, 2, 3
+ANISOTROPY = 1.0  # llvmpipe: anisotropic filtering is costly; see bench notes
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Renderer settings (a ``[render]`` table: ``[render.camera]``, ``[render.sensor]``).
+
+    Attributes
+    ----------
+    camera : CameraConfig
+        Intrinsics of every camera (resolution mode, distortion on/off, or a
+        calibration file): the *true* camera; frames carry the same intrinsics.
+    sensor : SensorConfig
+        Image formation after rasterisation.
+    supersample : int
+        Sub-samples per output pixel along each axis (anti-aliasing box filter).
+    near_m, far_m : float
+        Clip planes [m].
+    tag_px_per_cell : int
+        Texels per tag36h11 cell in the tag textures (mipmapped).
+    quiet_zone_cells : int
+        White border around each tag's black square [cells].
+    """
+
+    camera: CameraConfig = CameraConfig()
+    sensor: SensorConfig = SensorConfig()
+    supersample: int = field(default=2, metadata=bounds(1, 8))
+    near_m: float = field(default=0.01, metadata=bounds(1e-4, 10.0))
+    far_m: float = field(default=20.0, metadata=bounds(0.1, 1e4))
+    tag_px_per_cell: int = field(default=16, metadata=bounds(1, 128))
+    quiet_zone_cells: int = field(default=1, metadata=bounds(0, 4))
+
+    @classmethod
+    def load(cls, path: str | Path | None, section: str = "render") -> RenderConfig:
+        """From the ``[render]`` table of a TOML file (``None``: defaults)."""
+        if path is None:
+            return cls()
+        data = read_toml(path).get(section, {})
+        return from_dict(cls, data, source=str(path), prefix=section)
+
+
+@dataclass(frozen=True)
+class RenderResult:
+    """Images and ground truth of one instant.
+
+    Attributes
+    ----------
+    images : dict[str, numpy.ndarray]
+        Keyed by camera name "m{k}/{face}"; uint8 (H, W) grayscale or (H, W, 3) RGB.
+    frameset : FrameSet
+        The same images as a :class:`tpods_vision.frames.FrameSet` (with ``truth``).
+    truth : dict
+        JSON-serialisable ground truth (see :meth:`Renderer.render`).
+    """
+
+    images: dict[str, np.ndarray]
+    frameset: FrameSet
+    truth: dict
+
+
+@dataclass
+class _Camera:
+    name: str
+    module: int
+    face: str
+    T_b_c_true: np.ndarray
+    T_b_c_nominal: np.ndarray
+
+
+def _intrinsics_dict(intr: CameraIntrinsics) -> dict:
+    return {"width": intr.width, "height": intr.height, "fx": intr.fx, "fy": intr.fy,
+            "cx": intr.cx, "cy": intr.cy, "dist": list(intr.dist)}
+
+
+def _grid(n: int, w: int, h: int, max_size: int) -> tuple[int, int]:
+    """Columns and rows of a near-square atlas of ``n`` tiles of w x h within max_size."""
+    gx = max(1, min(n, int(np.ceil(np.sqrt(n * h / w)))))
+    gx = min(gx, max(1, max_size // w))
+    gy = int(np.ceil(n / gx))
+    if gy * h > max_size:
+        raise ValueError(f"{n} tiles of {w}x{h} px do not fit a {max_size}^2 texture; "
+                         "lower supersample or blur_samples_max")
+    return gx, gy
+
+
+class Renderer:
+    """Offscreen renderer of all module cameras (moderngl, standalone EGL context).
+
+    Parameters
+    ----------
+    render_cfg : RenderConfig, optional
+    module_cfg : ModuleGeometry or path to a module TOML file, optional
+        Cube size and rig (camera placement, tag layout); the same for every module.
+
+    Raises
+    ------
+    rendering.gl.EGLUnavailableError
+        If no EGL context can be created (the message lists the system packages).
+    """
+
+    def __init__(self, render_cfg: RenderConfig | None = None,
+                 module_cfg: ModuleGeometry | str | Path | None = None):
+        import moderngl
+
+        self.cfg = render_cfg or RenderConfig()
+        if module_cfg is None or isinstance(module_cfg, (str, Path)):
+            module_cfg = ModuleGeometry.load(module_cfg)
+        self.module = module_cfg
+        self.intrinsics: CameraIntrinsics = self.cfg.camera.intrinsics()
+        self.ctx = gl.get_context()
+        self._mgl = moderngl
+        ctx = self.ctx
+        self.max_tex = int(ctx.info["GL_MAX_TEXTURE_SIZE"])
+        self.prog_scene = ctx.program(vertex_shader=gl.SCENE_VS, fragment_shader=gl.SCENE_FS)
+        self.prog_plane = ctx.program(vertex_shader=gl.PLANE_VS, fragment_shader=gl.PLANE_FS)
+        self.prog_scene["tags"] = 0
+        self.prog_plane["tex"] = 0
+        self._optics: dict[tuple, tuple[PinholeTile, object, tuple]] = {}
+        self._atlases: dict[tuple, tuple] = {}
+        self._modules: list[tuple] = []       # per module: (vao, n_cube, n_total, tags)
+        self._tag_tex = None
+        self._n_tag_modules = 0
+        self._table_key = None
+        self._table = None
+        self._board_vao = None
+        self.tile, self._rmap, self.cover_xy = self._optics_for(self.intrinsics)
+
+    # ----------------------------------------------------------------- resources
+    def _optics_for(self, intr: CameraIntrinsics) -> tuple[PinholeTile, ResampleMap, tuple]:
+        """Pinhole tile, distortion/vignetting map and normalised cover for intrinsics."""
+        key = (intr, self.cfg.supersample, self.cfg.sensor.vignetting)
+        if key not in self._optics:
+            tile = pinhole_cover(intr, self.cfg.supersample)
+            rmap = resample_map(intr, tile, self.cfg.sensor.vignetting)
+            # normalised extent of the tile (texel edges), for visibility checks
+            cover = ((-0.5 - tile.cx) / tile.fx, (tile.width - 0.5 - tile.cx) / tile.fx,
+                     (-0.5 - tile.cy) / tile.fy, (tile.height - 0.5 - tile.cy) / tile.fy)
+            self._optics[key] = (tile, rmap, cover)
+        return self._optics[key]
+
+    def _atlas(self, n_tiles: int, tile: PinholeTile) -> tuple:
+        """(framebuffer, tile origins, size) of an atlas of ``n_tiles`` pinhole tiles."""
+        key = (n_tiles, tile.width, tile.height)
+        if key not in self._atlases:
+            gx, gy = _grid(n_tiles, tile.width, tile.height, self.max_tex)
+            size = (gx * tile.width, gy * tile.height)
+            color = self.ctx.renderbuffer(size, 4)
+            depth = self.ctx.depth_renderbuffer(size)
+            fbo = self.ctx.framebuffer(color_attachments=[color], depth_attachment=depth)
+            origins = [((i % gx) * tile.width, (i // gx) * tile.height)
+                       for i in range(n_tiles)]
+            self._atlases[key] = (fbo, origins, size)
+        return self._atlases[key]
+
+    def _ensure_modules(self, n: int, body_albedo: float) -> None:
+        """Meshes and tag textures for modules 0 .. n-1 (built once, grown on demand)."""
+        ctx, mgl = self.ctx, self._mgl
+        if n > self._n_tag_modules:
+            ids = []
+            for k in range(n):
+                ids += [t.tag_id for t in module_tags(k, self.module.rig, self.module.edge_m)]
+            layers = meshes.tag_layers(ids, self.cfg.tag_px_per_cell, self.cfg.quiet_zone_cells)
+            rgb = np.repeat(layers[..., None], 3, axis=-1)
+            if self._tag_tex is not None:
+                self._tag_tex.release()
+            tex = ctx.texture_array((layers.shape[2], layers.shape[1], layers.shape[0]), 3,
+                                    rgb.tobytes())
+            tex.build_mipmaps()
+            tex.filter = (mgl.LINEAR_MIPMAP_LINEAR, mgl.LINEAR)
+            tex.repeat_x = tex.repeat_y = False
+            tex.anisotropy = ANISOTROPY
+            self._tag_tex = tex
+            self._n_tag_modules = n
+            self._tag_layer = {tid: i + 1 for i, tid in enumerate(ids)}
+            for vao, *_ in self._modules:
+                vao.release()
+            self._modules = []
+        if len(self._modules) < n or self._body_albedo != body_albedo:
+            self._modules = []
+            for k in range(n):
+                tags = module_tags(k, self.module.rig, self.module.edge_m)
+                verts, n_cube = meshes.module_vertices(
+                    tags, [self._tag_layer[t.tag_id] for t in tags], self.module.edge_m,
+                    body_albedo, self.cfg.quiet_zone_cells)
+                vbo = ctx.buffer(verts.tobytes())
+                vao = ctx.vertex_array(self.prog_scene, [(vbo, "3f 3f 2f 1f 1f", "in_pos",
+                                                          "in_nrm", "in_uv", "in_layer",
+                                                          "in_albedo")])
+                self._modules.append((vao, n_cube, len(verts), tags))
+            self._body_albedo = body_albedo
+
+    _body_albedo: float = -1.0
+
+    def _ensure_table(self, scene: SceneConfig) -> None:
+        key = (scene.seed, scene.table)
+        if self._table_key == key:
+            return
+        ctx, mgl = self.ctx, self._mgl
+        if self._table is not None:
+            for r in self._table:
+                r.release()
+        rng = np.random.default_rng(np.random.SeedSequence(scene.seed, spawn_key=(_KEY_TABLE,)))
+        img = meshes.table_texture(scene.table, rng)
+        tex = ctx.texture((img.shape[1], img.shape[0]), 3, img.tobytes())
+        tex.build_mipmaps()
+        tex.filter = (mgl.LINEAR_MIPMAP_LINEAR, mgl.LINEAR)
+        tex.anisotropy = ANISOTROPY
+        vbo = ctx.buffer(meshes.table_vertices(scene.table.size_m).tobytes())
+        vao = ctx.vertex_array(self.prog_plane, [(vbo, "3f 3f 2f", "in_pos", "in_nrm",
+                                                  "in_uv")])
+        self._table = (tex, vbo, vao)
+        self._table_key = key
+
+    # ----------------------------------------------------------------- cameras
+    def cameras(self, scene: SceneConfig) -> list[_Camera]:
+        """Cameras of the scene, module-major, faces in ``rig.SIDE_FACES`` order.
+
+        True extrinsics carry mounting errors drawn (if the rig asks for them) from
+        ``SeedSequence(scene.seed, spawn_key=(1, k, j))``: fixed for a scene.
+        """
+        rig = self.module.rig
+        cams = []
+        for k in range(len(scene.modules)):
+            for j, face in enumerate(SIDE_FACES):
+                T_nom = camera_extrinsics(face, rig, self.module.edge_m)
+                T_true = T_nom
+                if rig.mount_error_deg > 0 or rig.mount_error_mm > 0:
+                    rng = np.random.default_rng(
+                        np.random.SeedSequence(scene.seed, spawn_key=(_KEY_MOUNT, k, j)))
+                    T_true = perturbed_extrinsics(T_nom, rig, rng)
+                cams.append(_Camera(f"m{k}/{face}", k, face, T_true, T_nom))
+        return cams
+
+    def _blur_instants(self, scene: SceneConfig, cams: list[_Camera],
+                       poses0: np.ndarray) -> np.ndarray:
+        """Exposure sub-instant offsets [s] from the frame time (midpoint rule)."""
+        s = self.cfg.sensor
+        if not s.motion_blur or s.exposure_s <= 0 or s.blur_samples_max == 1:
+            return np.zeros(1)
+        states = scene.states()
+        if not np.any(states[:, 3:]):
+            return np.zeros(1)
+        h = self.module.edge_m / 2
+        cube = np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)])
+        half = s.exposure_s / 2
+        T0 = np.array([module_pose(propagate_planar(st, -half)[0], 2 * h) for st in states])
+        T1 = np.array([module_pose(propagate_planar(st, half)[0], 2 * h) for st in states])
+        f = max(self.intrinsics.fx, self.intrinsics.fy)
+        worst = 0.0
+        for cam in cams:
+            Tc0 = invert(T0[cam.module] @ cam.T_b_c_true)
+            Tc1 = invert(T1[cam.module] @ cam.T_b_c_true)
+            for m in range(len(states)):
+                if m == cam.module:
+                    continue
+                p0 = cube @ (Tc0 @ T0[m])[:3, :3].T + (Tc0 @ T0[m])[:3, 3]
+                p1 = cube @ (Tc1 @ T1[m])[:3, :3].T + (Tc1 @ T1[m])[:3, 3]
+                ok = (p0[:, 2] > self.cfg.near_m) & (p1[:, 2] > self.cfg.near_m)
+                if not np.any(ok):
+                    continue
+                d = p0[ok, :2] / p0[ok, 2:] - p1[ok, :2] / p1[ok, 2:]
+                worst = max(worst, f * float(np.max(np.linalg.norm(d, axis=1))))
+        n = int(np.clip(np.ceil(worst / s.blur_step_px), 1, s.blur_samples_max))
+        return ((np.arange(n) + 0.5) / n - 0.5) * s.exposure_s
+
+    # ----------------------------------------------------------------- drawing
+    def _set_light(self, prog, light: tuple[np.ndarray, float, float]) -> None:
+        direction, ambient, directional = light
+        prog["light_dir"].value = tuple(float(v) for v in direction)
+        prog["ambient"].value = float(ambient)
+        prog["directional"].value = float(directional)
+
+    def _draw_scene(self, P: np.ndarray, T_c_w: np.ndarray, T_w_bs: np.ndarray,
+                    skip_module: int, scene: SceneConfig) -> None:
+        """Draw the table and all modules but ``skip_module`` into the current viewport."""
+        tex, _, vao = self._table
+        tex.use(0)
+        PV = P @ T_c_w
+        self.prog_plane["mvp"].write(gl.gl_mat4(PV))
+        self.prog_plane["R_w_b"].write(gl.gl_mat3(np.eye(3)))
+        self.prog_plane["two_sided"].value = 0.0
+        vao.render(self._mgl.TRIANGLES)
+        self._tag_tex.use(0)
+        for k, (mvao, n_cube, n_tot, _) in enumerate(self._modules[: len(T_w_bs)]):
+            if k == skip_module:
+                continue
+            self.prog_scene["mvp"].write(gl.gl_mat4(PV @ T_w_bs[k]))
+            self.prog_scene["R_w_b"].write(gl.gl_mat3(T_w_bs[k][:3, :3]))
+            self.ctx.polygon_offset = (0.0, 0.0)
+            mvao.render(self._mgl.TRIANGLES, vertices=n_cube)
+            # tags are coplanar with the cube faces: pull them forward in depth only
+            # (geometry unchanged, so their corners stay exactly where projected)
+            self.ctx.polygon_offset = (-1.0, -4.0)
+            mvao.render(self._mgl.TRIANGLES, vertices=n_tot - n_cube, first=n_cube)
+        self.ctx.polygon_offset = (0.0, 0.0)
+
+    def _form(self, n_cams: int, blur_n: int, draw, intr: CameraIntrinsics,
+              sensor: SensorConfig, rngs: list, background: float,
+              light: tuple[np.ndarray, float, float]) -> list[np.ndarray]:
+        """Rasterise ``n_cams`` cameras x ``blur_n`` sub-instants into the atlas, read it
+        back once and form the images. ``draw(c, k, P)`` draws camera c, sub-instant k
+        with projection P into the current viewport; ``light`` is (unit direction
+        towards the light, ambient, directional)."""
+        ctx, mgl = self.ctx, self._mgl
+        tile, rmap, _ = self._optics_for(intr)
+        color = sensor.color != "gray"
+        scene_fbo, origins, size = self._atlas(n_cams * blur_n, tile)
+        P = gl.projection_from_intrinsics(tile.fx, tile.fy, tile.cx, tile.cy, tile.width,
+                                          tile.height, self.cfg.near_m, self.cfg.far_m)
+        scene_fbo.use()
+        ctx.enable_only(mgl.DEPTH_TEST)
+        scene_fbo.viewport = (0, 0, size[0], size[1])
+        scene_fbo.clear(background, background, background, 1.0, depth=1.0)
+        for prog in (self.prog_scene, self.prog_plane):
+            self._set_light(prog, light)
+            prog["gray"].value = 0 if color else 1
+        for c in range(n_cams):
+            for k in range(blur_n):
+                x0, y0 = origins[c * blur_n + k]
+                scene_fbo.viewport = (x0, y0, tile.width, tile.height)
+                draw(c, k, P)
+        nc = 3 if color else 1
+        raw = scene_fbo.read(components=nc, viewport=(0, 0, size[0], size[1]))
+        atlas = np.frombuffer(raw, dtype=np.uint8).reshape(size[1], size[0], nc)
+        if not color:
+            atlas = atlas[..., 0]
+        images = []
+        for c in range(n_cams):
+            tiles = [atlas[y0: y0 + tile.height, x0: x0 + tile.width]
+                     for x0, y0 in origins[c * blur_n: (c + 1) * blur_n]]
+            images.append(expose(form_image(tiles, rmap), sensor, rngs[c]))
+        return images
+
+    # ----------------------------------------------------------------- public API
+    def render(self, scene: SceneConfig, t: float = 0.0,
+               rng: np.random.Generator | None = None) -> RenderResult:
+        """Render all cameras of all modules of ``scene`` at time ``t`` [s].
+
+        Module states in ``scene`` hold at ``t`` (mid-exposure); during the exposure
+        each module moves with its constant body velocities.
+
+        Parameters
+        ----------
+        scene : SceneConfig
+        t : float
+            Frame time [s] (timestamps and, when ``rng`` is None, the noise seed:
+            ``SeedSequence(scene.seed, spawn_key=(2, round(t * 1e6)))``).
+        rng : numpy.random.Generator, optional
+            Parent generator for the sensor noise; one child is spawned per camera.
+
+        Returns
+        -------
+        RenderResult
+            ``truth`` = {"t", "modules": [{"index", "T_w_b", "state"}], "cameras":
+            [{"name", "module", "face", "T_w_c", "T_b_c", "T_b_c_nominal",
+            "intrinsics", "tags": [{"id", "module", "face", "corners_px", "in_image",
+            "facing", "occluded", "visible", "distance_m", "view_angle_deg"}]}]};
+            corners_px are distorted, OpenCV pixel centres, ArUco corner order.
+        """
+        states = scene.states()
+        K = len(states)
+        self._ensure_modules(K, scene.body_albedo)
+        self._ensure_table(scene)
+        edge = self.module.edge_m
+        cams = self.cameras(scene)
+        T_w_b = np.array([module_pose(s, edge) for s in states])
+        offsets = self._blur_instants(scene, cams, T_w_b)
+        n_blur = len(offsets)
+        # module poses at each sub-instant: (n_blur, K, 4, 4)
+        T_sub = np.array([[module_pose(propagate_planar(s, dt)[0], edge) for s in states]
+                          for dt in offsets])
+        T_c_w_sub = [[invert(T_sub[k, cam.module] @ cam.T_b_c_true) for k in range(n_blur)]
+                     for cam in cams]
+
+        def draw(c: int, k: int, P: np.ndarray) -> None:
+            self._draw_scene(P, T_c_w_sub[c][k], T_sub[k], cams[c].module, scene)
+
+        if rng is None:
+            seq = np.random.SeedSequence(scene.seed,
+                                         spawn_key=(_KEY_NOISE, int(round(t * 1e6))))
+            rngs = [np.random.default_rng(s) for s in seq.spawn(len(cams))]
+        else:
+            rngs = rng.spawn(len(cams))
+        light = (scene.light.direction_w(), scene.light.ambient, scene.light.directional)
+        imgs = self._form(len(cams), n_blur, draw, self.intrinsics, self.cfg.sensor, rngs,
+                          scene.background, light)
+        images = {cam.name: im for cam, im in zip(cams, imgs, strict=True)}
+        truth = self._truth(scene, t, cams, T_w_b)
+        frames = tuple(CameraFrame(module=cam.module, camera=cam.name, image=images[cam.name],
+                                   t=float(t), intrinsics=self.intrinsics,
+                                   T_b_c=cam.T_b_c_nominal.copy()) for cam in cams)
+        return RenderResult(images=images, frameset=FrameSet(float(t), frames, truth),
+                            truth=truth)
+
+    def _truth(self, scene: SceneConfig, t: float, cams: list[_Camera],
+               T_w_b: np.ndarray) -> dict:
+        states = scene.states()
+        tags_by_module: list[list[TagSpec]] = [m[3] for m in self._modules[: len(states)]]
+        out_cams = []
+        for cam in cams:
+            T_w_c = T_w_b[cam.module] @ cam.T_b_c_true
+            occluders = np.array([T_w_b[m] for m in range(len(states)) if m != cam.module])
+            tags = []
+            for m in range(len(states)):
+                if m == cam.module:
+                    continue
+                for tag in tags_by_module[m]:
+                    v = tag_visibility(tag, T_w_b[m], T_w_c, self.intrinsics, self.cover_xy,
+                                       occluders.reshape(-1, 4, 4), self.module.edge_m,
+                                       self.cfg.near_m)
+                    tags.append({"id": tag.tag_id, "module": m, "face": tag.face, **v})
+            out_cams.append({"name": cam.name, "module": cam.module, "face": cam.face,
+                             "T_w_c": T_w_c.tolist(), "T_b_c": cam.T_b_c_true.tolist(),
+                             "T_b_c_nominal": cam.T_b_c_nominal.tolist(),
+                             "intrinsics": _intrinsics_dict(self.intrinsics), "tags": tags})
+        return {"t": float(t),
+                "modules": [{"index": k, "T_w_b": T_w_b[k].tolist(),
+                             "state": states[k].tolist()} for k in range(len(states))],
+                "cameras": out_cams}
+
+    def render_board(self, image: np.ndarray, T_c_board: np.ndarray,
+                     board_size_m: tuple[float, float],
+                     intrinsics: CameraIntrinsics | None = None,
+                     sensor: SensorConfig | None = None, rng: np.random.Generator | None = None,
+                     background: float = 0.3, ambient: float = 1.0) -> np.ndarray:
+        """Image of a flat printed board (e.g. a ChArUco target) through the camera model.
+
+        Board frame (OpenCV's board convention, as ``cv2.aruco.CharucoBoard`` object
+        points): origin at the top-left corner of ``image``, x along its columns, y
+        along its rows (down), z into the board; the printed side faces -z, i.e. the
+        camera. ``image`` covers ``board_size_m = (width_m, height_m)`` exactly, so
+        board point (x, y, 0) shows pixel (x / width_m * cols - 0.5, ...) of it.
+
+        Parameters
+        ----------
+        image : uint8 (H, W) or (H, W, 3)
+            The printed pattern (reflectance x 255).
+        T_c_board : (4, 4)
+            Board pose in the camera frame.
+        board_size_m : (width, height) [m]
+        intrinsics : CameraIntrinsics, optional
+            The camera (default: the renderer's).
+        sensor : SensorConfig, optional
+            Image formation (default: the renderer's; motion blur does not apply).
+        rng : numpy.random.Generator, optional
+            Needed when the sensor adds noise.
+        background : float
+            Radiance behind the board.
+        ambient : float
+            Uniform illumination of the board (radiance = reflectance x ambient).
+
+        Returns
+        -------
+        numpy.ndarray
+            uint8 (H, W) or (H, W, 3) as :meth:`render` produces.
+        """
+        import cv2
+
+        ctx, mgl = self.ctx, self._mgl
+        intr = intrinsics or self.intrinsics
+        sensor = sensor or self.cfg.sensor
+        img = np.asarray(image)
+        if img.dtype != np.uint8 or img.ndim not in (2, 3):
+            raise ValueError(f"board image must be uint8 (H, W) or (H, W, 3), got "
+                             f"{img.dtype} {img.shape}")
+        if img.ndim == 2:
+            img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+        tex = ctx.texture((img.shape[1], img.shape[0]), 3, np.ascontiguousarray(img).tobytes())
+        tex.build_mipmaps()
+        tex.filter = (mgl.LINEAR_MIPMAP_LINEAR, mgl.LINEAR)
+        tex.anisotropy = ANISOTROPY
+        tex.repeat_x = tex.repeat_y = False
+        w_m, h_m = board_size_m
+        vbo = ctx.buffer(meshes.board_vertices(w_m, h_m).tobytes())
+        vao = ctx.vertex_array(self.prog_plane, [(vbo, "3f 3f 2f", "in_pos", "in_nrm",
+                                                  "in_uv")])
+        T_c_board = np.asarray(T_c_board, dtype=np.float64)
+
+        def draw(c: int, k: int, P: np.ndarray) -> None:
+            tex.use(0)
+            self.prog_plane["mvp"].write(gl.gl_mat4(P @ T_c_board))
+            self.prog_plane["R_w_b"].write(gl.gl_mat3(T_c_board[:3, :3]))
+            self.prog_plane["two_sided"].value = 1.0
+            vao.render(mgl.TRIANGLES)
+
+        try:
+            out = self._form(1, 1, draw, intr, sensor, [rng], background,
+                             (np.array([0.0, 0.0, -1.0]), ambient, 0.0))[0]
+        finally:
+            vao.release()
+            vbo.release()
+            tex.release()
+        return out
+
+    def undistort_cover(self) -> tuple[float, float, float, float]:
+        """Normalised (x_min, x_max, y_min, y_max) that the pinhole tiles cover."""
+        return self.cover_xy
+
+    def normalised(self, uv: np.ndarray) -> np.ndarray:
+        """Undistorted normalised coordinates of distorted pixels (for tests/tools)."""
+        return undistort_normalised(self.intrinsics, uv)

@@ -1,0 +1,139 @@
+"""Ground-truth visibility of a tag in a camera: in the image, facing it, not occluded.
+
+* in_image: all four corners are in front of the camera (Z > near), inside the
+  pinhole cover of the lens (so OpenCV's distortion polynomial is used only where it
+  is valid and monotonic) and their distorted projections lie inside the image
+  (pixel edges -0.5 .. W - 0.5, OpenCV pixel-centre convention).
+* facing: the tag's outward normal points towards the camera centre,
+  ``n . (c - p) > 0`` at the tag centre p.
+* occluded: any of a 3 x 3 grid of points on the tag's black square (corners, edge
+  midpoints, centre) is hidden from the camera centre by a module cube. Occlusion
+  is found by exact ray casting against every module's box (slab method in the box's
+  body frame), independent of the rasteriser; the observing module's own cube is
+  skipped (the camera sits on it, looking away from it).
+* visible = in_image and facing and not occluded.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tpods_vision.camera import CameraIntrinsics
+from tpods_vision.geometry import invert, transform_points
+from tpods_vision.rig import TagSpec, tag_corners_t
+
+
+def tag_sample_points_t(edge_m: float) -> np.ndarray:
+    """3 x 3 grid of points (9, 3) on the tag's black square, tag frame [m]."""
+    g = np.array([-0.5, 0.0, 0.5]) * edge_m
+    xx, yy = np.meshgrid(g, g)
+    return np.column_stack([xx.ravel(), yy.ravel(), np.zeros(9)])
+
+
+def segments_blocked(origin_w: np.ndarray, points_w: np.ndarray, T_w_boxes: np.ndarray,
+                     half_extent: float, eps: float = 1e-6) -> np.ndarray:
+    """Whether the segment from ``origin_w`` to each point crosses any of the boxes.
+
+    Parameters
+    ----------
+    origin_w : (3,) ray origin in the world [m].
+    points_w : (N, 3) segment end points in the world [m].
+    T_w_boxes : (M, 4, 4) poses of axis-aligned cubes (in their own frame) of
+        half edge ``half_extent`` [m].
+    eps : float
+        Relative tolerance at the ends (a point on a box surface is not blocked by it).
+
+    Returns
+    -------
+    (N,) bool
+        Slab test: the segment p(t) = o + t (q - o), t in (eps, 1 - eps), meets the
+        box where ``max_k t_near_k <= min_k t_far_k`` over the three slabs.
+    """
+    points_w = np.asarray(points_w, dtype=np.float64).reshape(-1, 3)
+    blocked = np.zeros(len(points_w), dtype=bool)
+    if len(T_w_boxes) == 0:
+        return blocked
+    T_b_w = invert(np.asarray(T_w_boxes, dtype=np.float64))
+    for T in T_b_w:
+        o = transform_points(T, origin_w)                  # (3,)
+        q = transform_points(T, points_w)                  # (N, 3)
+        d = q - o
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / d
+            t1 = (-half_extent - o) * inv
+            t2 = (half_extent - o) * inv
+        tn = np.minimum(t1, t2)
+        tf = np.maximum(t1, t2)
+        # a slab parallel to the segment: inside it for all t, or never
+        par = d == 0
+        inside = np.abs(o) <= half_extent
+        tn = np.where(par, np.where(inside, -np.inf, np.inf), tn)
+        tf = np.where(par, np.where(inside, np.inf, -np.inf), tf)
+        t_enter = np.max(tn, axis=1)
+        t_exit = np.min(tf, axis=1)
+        hit = (t_enter <= t_exit) & (t_exit > eps) & (t_enter < 1.0 - eps)
+        blocked |= hit
+    return blocked
+
+
+def tag_visibility(tag: TagSpec, T_w_b_tag: np.ndarray, T_w_c: np.ndarray,
+                   intr: CameraIntrinsics, cover_xy: tuple[float, float, float, float],
+                   T_w_occluders: np.ndarray, edge_m: float, near: float = 0.01) -> dict:
+    """Ground truth of one tag in one camera.
+
+    Parameters
+    ----------
+    tag : TagSpec
+        The tag (pose T_b_t in its module's body frame).
+    T_w_b_tag : (4, 4) pose of the tag's module.
+    T_w_c : (4, 4) camera pose.
+    intr : CameraIntrinsics
+        True intrinsics (with distortion).
+    cover_xy : (x_min, x_max, y_min, y_max)
+        Normalised-coordinate extent of the rendered pinhole cover.
+    T_w_occluders : (M, 4, 4) module cubes that may occlude (the observer excluded).
+    edge_m : float
+        Cube edge [m].
+    near : float
+        Near-plane distance [m].
+
+    Returns
+    -------
+    dict
+        corners_px (4, 2) distorted pixels in ArUco order (projected even when not in
+        the image), in_image, facing, occluded, visible, distance_m (camera centre to
+        tag centre), view_angle_deg (between the tag normal and the line of sight).
+    """
+    T_c_w = invert(T_w_c)
+    T_w_t = T_w_b_tag @ tag.T_b_t
+    corners_w = transform_points(T_w_t, tag_corners_t(tag.edge_m))
+    corners_c = transform_points(T_c_w, corners_w)
+    z = corners_c[:, 2]
+    zs = np.where(z > near, z, near)
+    xy = corners_c[:, :2] / zs[:, None]
+    uv = intr.project(np.column_stack([xy, np.ones(4)]))
+    in_front = bool(np.all(z > near))
+    x0, x1, y0, y1 = cover_xy
+    in_cover = bool(np.all((xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0)
+                           & (xy[:, 1] <= y1)))
+    in_px = bool(np.all((uv[:, 0] >= -0.5) & (uv[:, 0] <= intr.width - 0.5)
+                        & (uv[:, 1] >= -0.5) & (uv[:, 1] <= intr.height - 0.5)))
+    in_image = in_front and in_cover and in_px
+    centre_w = T_w_t[:3, 3]
+    normal_w = T_w_t[:3, 2]
+    cam_w = T_w_c[:3, 3]
+    los = cam_w - centre_w
+    dist = float(np.linalg.norm(los))
+    cosang = float(normal_w @ los / dist) if dist > 0 else -1.0
+    facing = cosang > 0.0
+    samples_w = transform_points(T_w_t, tag_sample_points_t(tag.edge_m))
+    occluded = bool(np.any(segments_blocked(cam_w, samples_w, T_w_occluders, edge_m / 2)))
+    return {
+        "corners_px": uv.tolist(),
+        "in_image": in_image,
+        "facing": bool(facing),
+        "occluded": occluded,
+        "visible": bool(in_image and facing and not occluded),
+        "distance_m": dist,
+        "view_angle_deg": float(np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))),
+    }
