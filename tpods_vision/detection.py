@@ -30,8 +30,9 @@ when a predicted tag is not found in its window.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol, runtime_checkable
 
 import cv2
@@ -109,12 +110,17 @@ class RoiConfig:
         Window margin as a fraction of the predicted tag's bounding-box size.
     margin_px : float
         Minimum window margin [px] (covers prediction error and the tag's white border).
+    discovery_decimate : float
+        AprilTag ``quad_decimate`` of the full-frame discovery search (1 = the full-
+        resolution detector itself); found tags are re-detected at full resolution in
+        their windows.
     """
 
     enabled: bool = True
     full_frame_every: int = field(default=10, metadata=bounds(1, 10000))
     margin_frac: float = field(default=0.5, metadata=bounds(0.0, 10.0))
     margin_px: float = field(default=8.0, metadata=bounds(0.0, 1000.0))
+    discovery_decimate: float = field(default=2.0, metadata=bounds(1.0, 8.0))
 
 
 @dataclass(frozen=True)
@@ -361,6 +367,19 @@ def make_detector(cfg: DetectorConfig | None = None) -> TagDetector:
     raise ValueError(f"detector backend must be 'apriltag' or 'aruco', got {cfg.backend!r}")
 
 
+def make_tracker(detector_cfg: DetectorConfig | None = None,
+                 roi_cfg: RoiConfig | None = None) -> RoiTracker:
+    """A :class:`RoiTracker` with the configured detector and, for the AprilTag backend
+    with ``discovery_decimate`` > 1, a decimated discovery detector."""
+    detector_cfg = detector_cfg or DetectorConfig()
+    roi_cfg = roi_cfg or RoiConfig()
+    det = make_detector(detector_cfg)
+    disc = None
+    if detector_cfg.backend == "apriltag" and roi_cfg.discovery_decimate > 1.0:
+        disc = AprilTagDetector(replace(detector_cfg, quad_decimate=roi_cfg.discovery_decimate))
+    return RoiTracker(det, roi_cfg, disc)
+
+
 def corners_box(corners_px: np.ndarray, cfg: RoiConfig) -> Box:
     """Search window around projected tag corners (4, 2) [px], with the configured margin."""
     lo = corners_px.min(axis=0)
@@ -379,6 +398,24 @@ class RoiStats:
     roi_searches: int = 0
     loss_searches: int = 0
     skipped: int = 0
+    full_s: float = 0.0      # wall time of periodic/first full-frame searches [s]
+    other_s: float = 0.0     # wall time of all other frames (ROI, on-loss, skipped) [s]
+
+    @property
+    def full_ms(self) -> float:
+        """Mean time of a scheduled full-frame search [ms]."""
+        return 1e3 * self.full_s / max(self.full_searches, 1)
+
+    @property
+    def other_ms(self) -> float:
+        """Mean time of the frames between full searches [ms] (ROI, loss, skipped)."""
+        return 1e3 * self.other_s / max(self.frames - self.full_searches, 1)
+
+    def steady_ms(self, full_frame_every: int) -> float:
+        """Steady-state mean time per camera frame [ms]: one scheduled full search per
+        ``full_frame_every`` frames, the rest at the measured between-search cost."""
+        n = full_frame_every
+        return (self.full_ms + (n - 1) * self.other_ms) / n
 
 
 class RoiTracker:
@@ -388,17 +425,34 @@ class RoiTracker:
     windows around the predicted corners (given by the caller, e.g. projected from the
     filter's predicted relative poses, else the last detections). A full-frame search
     runs on a camera's first frame, every ``full_frame_every`` frames, and, on the same
-    image, when a predicted tag is missing from its window (on loss). A camera where
+    image, when a tag detected in the previous frame is missing from its window (on
+    loss). A camera where
     nothing is predicted is not searched until its next periodic full search, so a
     new target is found within ``full_frame_every`` frames.
+
+    With a ``discovery`` detector (e.g. AprilTag at ``quad_decimate`` 2, about four
+    times cheaper), full-frame searches run with it and every tag it finds is then
+    re-detected at full resolution in its window on the same image, so the reported
+    corners always come from ``detector``.
     """
 
-    def __init__(self, detector: TagDetector, cfg: RoiConfig | None = None):
+    def __init__(self, detector: TagDetector, cfg: RoiConfig | None = None,
+                 discovery: TagDetector | None = None):
         self.detector = detector
+        self.discovery = discovery
         self.cfg = cfg or RoiConfig()
         self._last: dict[str, dict[int, np.ndarray]] = {}
         self._since_full: dict[str, int] = {}
         self.stats = RoiStats()
+
+    def _full(self, gray: np.ndarray, camera: str) -> list[Detection]:
+        if self.discovery is None:
+            return self.detector.detect(gray, camera)
+        coarse = self.discovery.detect(gray, camera)
+        if not coarse:
+            return []
+        return self.detector.detect(gray, camera,
+                                    rois=[corners_box(d.corners_px, self.cfg) for d in coarse])
 
     def reset(self) -> None:
         """Forget all tracks (the next frame of every camera is a full search)."""
@@ -417,7 +471,8 @@ class RoiTracker:
         camera : str
             Camera name (the tracking key).
         predicted : mapping tag id -> (4, 2) corners [px], optional
-            Predicted distorted corners; defaults to the last detections of this camera.
+            Predicted distorted corners; they override, and add to, the last detections
+            of this camera (the default prediction).
         intrinsics : CameraIntrinsics, optional
             If given, an image whose size differs from (height, width) yields nothing.
         """
@@ -429,7 +484,10 @@ class RoiTracker:
         if gray is None:
             return []
         h, w = gray.shape
-        pred = dict(predicted) if predicted is not None else self._last.get(camera, {})
+        last = self._last.get(camera, {})
+        pred = dict(last)
+        if predicted is not None:
+            pred.update(predicted)
         pred = {k: np.asarray(v, dtype=np.float64) for k, v in pred.items()
                 if np.all(np.isfinite(v))}
         # Only predictions whose window overlaps the image can be searched.
@@ -439,8 +497,9 @@ class RoiTracker:
         since = self._since_full.get(camera)
         full = (not self.cfg.enabled or since is None
                 or since + 1 >= self.cfg.full_frame_every)
+        t0 = time.perf_counter()
         if full:
-            dets = self.detector.detect(gray, camera)
+            dets = self._full(gray, camera)
             self.stats.full_searches += 1
             self._since_full[camera] = 0
         elif not boxes:
@@ -453,10 +512,18 @@ class RoiTracker:
             self.stats.roi_searches += 1
             self._since_full[camera] = since + 1
             found = {d.tag_id for d in dets}
-            if not set(boxes) <= found:
-                dets = self.detector.detect(gray, camera)
+            # On loss: a tag detected in this camera's previous frame and searched
+            # again is missing. (Predicted tags never detected yet, e.g. at grazing
+            # view, are searched in their windows but do not force a full search.)
+            if (set(last) & set(boxes)) - found:
+                dets = self._full(gray, camera)
                 self.stats.loss_searches += 1
                 self._since_full[camera] = 0
+        dt = time.perf_counter() - t0
+        if full:
+            self.stats.full_s += dt
+        else:
+            self.stats.other_s += dt
         self._last[camera] = {d.tag_id: d.corners_px for d in dets}
         return dets
 

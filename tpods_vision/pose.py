@@ -20,20 +20,20 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from tpods_vision.camera import CameraIntrinsics
-from tpods_vision.config import choices
+from tpods_vision.config import bounds, choices
 from tpods_vision.detection import (
     Detection,
     DetectorConfig,
     RoiConfig,
-    RoiTracker,
-    make_detector,
+    RoiStats,
+    make_tracker,
 )
 from tpods_vision.frames import CameraFrame, FrameSet
 from tpods_vision.geometry import check_transform, invert
@@ -63,11 +63,19 @@ class PoseConfig:
         "rig" (one solve over all cameras per target), "multi" (one per camera and
         target) or "single" (one IPPE pair per tag).
     detector : DetectorConfig
+    max_view_angle_deg : float
+        Tags predicted at a larger angle from their normal get no search window.
+    predict_from_last : bool
+        Without a caller's prediction, place windows with the last measured pose of
+        each target (constant-position prediction), so tags not yet detected on a
+        tracked target are searched too.
     roi : RoiConfig
     pnp : PnpConfig
     """
 
     solver: str = field(default="rig", metadata=choices("rig", "multi", "single"))
+    max_view_angle_deg: float = field(default=75.0, metadata=bounds(0.0, 90.0))
+    predict_from_last: bool = True
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     roi: RoiConfig = field(default_factory=RoiConfig)
     pnp: PnpConfig = field(default_factory=PnpConfig)
@@ -132,17 +140,19 @@ class PoseEstimator:
     def __init__(self, cfg: PoseConfig | None = None, tag_map: Mapping | None = None):
         self.cfg = cfg or PoseConfig()
         self.tag_map = _normalise_tag_map(tag_map if tag_map is not None else build_tag_map(4))
-        self.detector = make_detector(self.cfg.detector)
-        self.tracker = RoiTracker(self.detector, self.cfg.roi)
+        self.tracker = make_tracker(self.cfg.detector, self.cfg.roi)
+        self.detector = self.tracker.detector
         self.last_detections: dict[str, list[Detection]] = {}
+        self._last_pose: dict[int, dict[int, np.ndarray]] = {}
         self.last_timing = StageTiming(0.0, 0.0, 0)
 
     def predicted_corners(self, frame: CameraFrame, observer: int,
                           predicted: Mapping[int, np.ndarray]) -> dict[int, np.ndarray]:
         """Distorted corners (4, 2) [px] of every tag the camera should see.
 
-        A tag is predicted visible if all its corners are in front of the camera and
-        its face points towards it; corners may fall partly outside the image.
+        A tag is predicted visible if all its corners are in front of the camera, it is
+        viewed within ``max_view_angle_deg`` of its normal, its bounding box overlaps
+        the image and its shortest side is at least ``detector.min_side_px``.
         """
         T_c_o = invert(np.asarray(frame.T_b_c, dtype=np.float64))
         out = {}
@@ -151,9 +161,19 @@ class PoseEstimator:
                 continue
             T_c_g = T_c_o @ np.asarray(predicted[mod], dtype=np.float64) @ spec.T_b_t
             p = tag_corners_t(spec.edge_m) @ T_c_g[:3, :3].T + T_c_g[:3, 3]
-            if np.any(p[:, 2] <= 0.02) or float(T_c_g[:3, 2] @ -T_c_g[:3, 3]) <= 0:
+            to_cam = -T_c_g[:3, 3] / np.linalg.norm(T_c_g[:3, 3])
+            if np.any(p[:, 2] <= 0.02) or float(T_c_g[:3, 2] @ to_cam) <= np.cos(
+                    np.radians(self.cfg.max_view_angle_deg)):
                 continue
-            out[tid] = frame.intrinsics.project(p)
+            uv = frame.intrinsics.project(p)
+            lo, hi = uv.min(axis=0), uv.max(axis=0)
+            if (hi[0] < 0 or hi[1] < 0 or lo[0] > frame.intrinsics.width - 1
+                    or lo[1] > frame.intrinsics.height - 1):
+                continue
+            side = np.linalg.norm(uv - np.roll(uv, -1, axis=0), axis=1).min()
+            if side < self.cfg.detector.min_side_px:
+                continue
+            out[tid] = uv
         return out
 
     def detect(self, frames: Sequence[CameraFrame], observer: int,
@@ -211,6 +231,23 @@ class PoseEstimator:
             return solve_single(obs[0], self.cfg.pnp, t, target)
         return solve_joint(obs, self.cfg.pnp, t, target, kind=kind)[0]
 
+    def _prediction(self, observer: int, predicted: Mapping[int, np.ndarray] | None
+                    ) -> Mapping[int, np.ndarray] | None:
+        if predicted is not None or not self.cfg.predict_from_last:
+            return predicted
+        return self._last_pose.get(observer) or None
+
+    def remember(self, observer: int, measurements: Sequence[PoseMeasurement]) -> None:
+        """Keep each target's best measured pose as the next prediction (the pose of a
+        multi-tag/rig solve wins over single-tag ones)."""
+        if not self.cfg.predict_from_last:
+            return
+        best: dict[int, tuple[int, np.ndarray]] = {}
+        for m in measurements:
+            if m.target not in best or m.n_tags > best[m.target][0]:
+                best[m.target] = (m.n_tags, m.best.T_o_t)
+        self._last_pose[observer] = {k: v[1] for k, v in best.items()}
+
     def estimate(self, frameset: FrameSet, observer: int,
                  predicted: Mapping[int, np.ndarray] | None = None) -> list[PoseMeasurement]:
         """PoseMeasurements of every target the observer's cameras see.
@@ -234,11 +271,12 @@ class PoseEstimator:
         """
         frames = frameset.for_module(observer)
         t0 = time.perf_counter()
-        dets = self.detect(frames, observer, predicted)
+        dets = self.detect(frames, observer, self._prediction(observer, predicted))
         t1 = time.perf_counter()
         obs = self.observations(frames, dets)
         res = self.solve(obs, frameset.t)
         t2 = time.perf_counter()
+        self.remember(observer, res)
         self.last_detections = dets
         self.last_timing = StageTiming(t1 - t0, t2 - t1, len(frames))
         return res
@@ -288,14 +326,48 @@ class _Acc:
     tags_found: int = 0
     corner_sq: list = field(default_factory=list)
     det_s: float = 0.0
+    full_s: float = 0.0
     pnp_s: float = 0.0
     cam_frames: int = 0
+    roi: RoiStats | None = None
     sol: dict = field(default_factory=lambda: {k: [] for k in SOLVERS})
+    one_tag: dict = field(default_factory=lambda: {k: 0 for k in SOLVERS})
+
+
+def record_from_frameset(frameset: FrameSet, observer: int,
+                         group: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """A :func:`pose_accuracy_table` record from a FrameSet whose ``truth`` follows the
+    renderer's layout ({"modules": [{"index", "T_w_b"}], "cameras": [{"name", "tags":
+    [{"id", "module", "corners_px", "visible"}]}]}).
+
+    The record's ``T_o_t`` is inv(T_w_o) T_w_t for every other module; its tags are
+    the truth-visible tags of other modules.
+    """
+    truth = frameset.truth
+    if not truth or "modules" not in truth or "cameras" not in truth:
+        raise ValueError("record_from_frameset: frameset.truth needs 'modules' and 'cameras'")
+    T_w = {int(m["index"]): np.asarray(m["T_w_b"], dtype=np.float64) for m in truth["modules"]}
+    if observer not in T_w:
+        raise ValueError(f"record_from_frameset: observer {observer} not in truth['modules']")
+    T_o_w = invert(T_w[observer])
+    cams = {c["name"]: c for c in truth["cameras"]}
+    frames = []
+    for f in frameset.for_module(observer):
+        tags = {}
+        for tg in cams.get(f.camera, {}).get("tags", []):
+            if tg.get("visible", True) and int(tg.get("module", -1)) != observer:
+                tags[int(tg["id"])] = np.asarray(tg["corners_px"], dtype=np.float64)
+        frames.append({"camera": f.camera, "image": f.image, "intrinsics": f.intrinsics,
+                       "T_b_c": f.T_b_c, "tags": tags})
+    return {"group": dict(group or {}), "observer": observer, "t": frameset.t,
+            "frames": frames,
+            "T_o_t": {k: T_o_w @ T for k, T in T_w.items() if k != observer}}
 
 
 def pose_accuracy_table(records: Iterable[Mapping[str, Any]], cfg: PoseConfig | None = None,
                         tag_map: Mapping | None = None, roi_sequences: bool = False,
-                        progress: bool = False) -> list[dict[str, Any]]:
+                        progress: bool = False,
+                        time_full_frame: bool = False) -> list[dict[str, Any]]:
     """Run the pose stage over stored frames and tabulate accuracy against ground truth.
 
     Record format (one per observer and capture instant; dicts, numpy or lists)::
@@ -332,16 +404,22 @@ def pose_accuracy_table(records: Iterable[Mapping[str, Any]], cfg: PoseConfig | 
         sequence); otherwise every record is a full-frame search.
     progress : bool
         tqdm progress bar on stderr.
+    time_full_frame : bool
+        Also time a full-frame search of every camera frame (column det_full_ms).
 
     Returns
     -------
     list of dict
         One row per group: the group keys, n_frames, det_rate, corner_rms_px,
-        sigma_px (per-axis), and per solver s: s_n, s_pos_med_mm, s_pos_rms_mm,
+        sigma_px (per-axis), and per solver s: s_n (solves; multi/rig only those with
+        two or more tags, s_one_tag counts the others, which are single-tag solves),
+        s_pos_med_mm, s_pos_rms_mm,
         s_bound_med_mm (median |e| the bound predicts), s_bound_rms_mm, s_ratio (RMS
         error / RMS bound), s_med_ratio (median error / bound median), s_rot_med_deg,
-        s_flip_rate (rotation error > max(5 deg, 5 bound sigmas)); det_ms and pnp_ms per
-        camera frame (PnP time of the configured solver).
+        s_flip_rate (rotation error > max(5 deg, 5 bound sigmas)); per camera frame
+        [ms]: det_ms (measured over these records), det_roi_ms (frames between full
+        searches), det_steady_ms (one full search per ``full_frame_every`` frames),
+        pnp_ms (the configured solver).
     """
     cfg = cfg or PoseConfig()
     est = PoseEstimator(cfg, tag_map if tag_map is not None else build_tag_map(range(64)))
@@ -351,7 +429,7 @@ def pose_accuracy_table(records: Iterable[Mapping[str, Any]], cfg: PoseConfig | 
     if progress:
         from tqdm import tqdm
 
-        it = tqdm(records, desc="pose accuracy", unit="rec", file=None)
+        it = tqdm(records, desc="pose accuracy", unit="rec")
     for ri, rec in enumerate(it):
         where = f"record {ri}"
         try:
@@ -376,11 +454,23 @@ def pose_accuracy_table(records: Iterable[Mapping[str, Any]], cfg: PoseConfig | 
                               for k, v in f.get("tags", {}).items()}
         if not roi_sequences:
             est.tracker.reset()
+            est._last_pose.clear()
+        before = replace(est.tracker.stats)
         t0 = time.perf_counter()
-        dets = est.detect(frames, observer)
+        dets = est.detect(frames, observer, est._prediction(observer, None))
         t1 = time.perf_counter()
+        after = est.tracker.stats
+        acc.roi = acc.roi or RoiStats()
+        for k in ("frames", "full_searches", "roi_searches", "loss_searches", "skipped",
+                  "full_s", "other_s"):
+            setattr(acc.roi, k, getattr(acc.roi, k) + getattr(after, k) - getattr(before, k))
         acc.det_s += t1 - t0
         acc.cam_frames += len(frames)
+        if time_full_frame:
+            t0 = time.perf_counter()
+            for f in frames:
+                est.detector.detect(f.image, f.camera)
+            acc.full_s += time.perf_counter() - t0
         acc.n_frames += 1
         for cam, tt in true_tags.items():
             tt = {k: v for k, v in tt.items() if k in est.tag_map
@@ -404,7 +494,12 @@ def pose_accuracy_table(records: Iterable[Mapping[str, Any]], cfg: PoseConfig | 
                           for m in ms]
             if solver == cfg.solver:
                 acc.pnp_s += time.perf_counter() - t2
+                est.remember(observer, [m for m, _ in solved])
             for m, used in solved:
+                if solver != "single" and m.kind == "single":
+                    # one tag only: reported in the single-tag columns
+                    acc.one_tag[solver] += 1
+                    continue
                 Tt = truth[m.target]
                 crlb1 = cramer_rao_bound(used, Tt, 1.0, cfg.pnp)
                 pe, re = pose_errors(m.best.T_o_t, Tt)
@@ -422,6 +517,8 @@ def pose_accuracy_table(records: Iterable[Mapping[str, Any]], cfg: PoseConfig | 
         for s in SOLVERS:
             a = acc.sol[s]
             row[f"{s}_n"] = len(a)
+            if s != "single":
+                row[f"{s}_one_tag"] = acc.one_tag[s]
             if len(a) == 0:
                 for k in ("pos_med_mm", "pos_rms_mm", "bound_med_mm", "bound_rms_mm",
                           "ratio", "med_ratio", "rot_med_deg", "flip_rate"):
@@ -449,6 +546,12 @@ def pose_accuracy_table(records: Iterable[Mapping[str, Any]], cfg: PoseConfig | 
             row[f"{s}_flip_rate"] = float(np.mean(re > np.maximum(np.radians(5.0),
                                                                   5.0 * bound_rot)))
         row["det_ms"] = 1e3 * acc.det_s / max(acc.cam_frames, 1)
+        st = acc.roi
+        row["det_roi_ms"] = st.other_ms if st is not None else float("nan")
+        row["det_steady_ms"] = (st.steady_ms(cfg.roi.full_frame_every) if st is not None
+                                else float("nan"))
         row["pnp_ms"] = 1e3 * acc.pnp_s / max(acc.cam_frames, 1)
+        if time_full_frame:
+            row["det_full_ms"] = 1e3 * acc.full_s / max(acc.cam_frames, 1)
         rows.append(row)
     return rows

@@ -1,0 +1,122 @@
+"""Pose-measurement accuracy and speed over rendered frames (issue 6).
+
+Scenes: observer module 0 at the world origin (psi = 0), target module 1 straight
+ahead of the observer's +x camera at centre-to-centre range r, turned so that the
+camera sees its faces at heading h (0 = the +x face square on, 45 = a cube corner:
+two tags), with small per-frame jitter (a slowly moving target, so the region-of-
+interest tracker runs in steady state). Frames of one condition are consecutive.
+
+For every resolution and range: detection rate, corner RMS error, position error of
+each solver (single tag, multi-tag, whole rig) against ground truth and against its
+Cramer-Rao bound (corner noise = measured corner error), flip rate, and per camera
+frame the detection time (ROI steady state and full frame) and the PnP time.
+
+Usage::
+
+    .venv/bin/python bench/pose.py            # full table (QVGA and VGA)
+    .venv/bin/python bench/pose.py --quick    # fewer ranges/frames
+    .venv/bin/python bench/pose.py --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+from tpods_vision.camera import CameraConfig
+from tpods_vision.detection import DetectorConfig
+from tpods_vision.pose import PoseConfig, pose_accuracy_table, record_from_frameset
+from tpods_vision.report import emit_json, table
+
+
+def machine() -> dict:
+    """Platform facts printed with the figures."""
+    return {"platform": platform.platform(), "cpus": os.cpu_count(),
+            "python": platform.python_version(), "numpy": np.__version__}
+
+
+def scenes(ranges, headings, frames, seed):
+    """(group, SceneConfig, t) in condition order; jitter from one SeedSequence."""
+    from rendering.scene import ModuleState, SceneConfig
+
+    ss = np.random.SeedSequence(seed)
+    for r, ch in zip(ranges, ss.spawn(len(ranges)), strict=True):
+        for h, hh in zip(headings, ch.spawn(len(headings)), strict=True):
+            rng = np.random.default_rng(hh)
+            x0, y0 = r, rng.uniform(-0.05, 0.05) * r
+            for k in range(frames):
+                x = x0 + 0.002 * k
+                y = y0 + 0.001 * k
+                psi = 180.0 + h + 0.3 * k + rng.normal(0, 0.2)
+                scene = SceneConfig(seed=seed, modules=(ModuleState(0.0, 0.0, 0.0),
+                                                        ModuleState(x, y, psi)))
+                yield {"range_m": r}, scene, 0.1 * k
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="3 ranges, 2 headings, 3 frames")
+    ap.add_argument("--frames", type=int, default=6, help="frames per condition")
+    ap.add_argument("--resolutions", default="QVGA,VGA")
+    ap.add_argument("--backend", default="apriltag", choices=["apriltag", "aruco"])
+    ap.add_argument("--seed", type=int, default=6)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    from tqdm import tqdm
+
+    from rendering.renderer import RenderConfig, Renderer
+
+    ranges = [0.25, 0.35, 0.5, 0.75, 1.0, 1.5, 2.0]
+    headings = [0.0, 20.0, 40.0, -45.0]
+    frames = args.frames
+    if args.quick:
+        ranges, headings, frames = [0.35, 0.75, 1.5], [20.0, 40.0], 3
+    cfg = PoseConfig(detector=DetectorConfig(backend=args.backend))
+    all_rows = []
+    render_s = 0.0
+    for res in args.resolutions.split(","):
+        rend = Renderer(RenderConfig(camera=CameraConfig(resolution=res)))
+        records = []
+        todo = list(scenes(ranges, headings, frames, args.seed))
+        for group, scene, t in tqdm(todo, desc=f"render {res}", file=sys.stderr):
+            t0 = time.perf_counter()
+            out = rend.render(scene, t)
+            render_s += time.perf_counter() - t0
+            records.append(record_from_frameset(out.frameset, 0, {"res": res, **group}))
+        rows = pose_accuracy_table(records, cfg, roi_sequences=True, time_full_frame=True,
+                                   progress=True)
+        all_rows.extend(rows)
+    if args.json:
+        emit_json({"machine": machine(), "backend": args.backend, "ranges_m": ranges,
+                   "headings_deg": headings, "frames_per_condition": frames,
+                   "rows": all_rows})
+        return 0
+    cols = [("res", "res"), ("range_m", "range m"), ("det_rate", "det"),
+            ("corner_rms_px", "corner px")]
+    for s in ("single", "multi", "rig"):
+        cols += [(f"{s}_n", f"{s[:3]} n"), (f"{s}_pos_med_mm", f"{s[:3]} med mm"),
+                 (f"{s}_bound_med_mm", "bound mm"), (f"{s}_med_ratio", "x bound"),
+                 (f"{s}_rot_med_deg", "rot deg"), (f"{s}_flip_rate", "flip")]
+    cols += [("det_steady_ms", "det ms"), ("det_roi_ms", "roi ms"), ("det_full_ms", "full ms"),
+             ("pnp_ms", "pnp ms")]
+    print(table([c[1] for c in cols], [[r.get(k) for k, _ in cols] for r in all_rows],
+                title=f"pose accuracy ({args.backend}; {frames} frames x {len(headings)} "
+                      f"headings per range; medians; bound = CRLB at the measured corner "
+                      f"noise; ms per camera frame: det = steady state with ROI, one full search "
+                      f"per "
+                      f"{cfg.roi.full_frame_every} frames)", digits=3))
+    print("multi/rig columns: solves with >= 2 tags; one-tag targets are single-tag solves "
+          f"(multi one-tag: {sum(r['multi_one_tag'] for r in all_rows)}, "
+          f"rig one-tag: {sum(r['rig_one_tag'] for r in all_rows)})")
+    print("machine:", machine(), f"(render time {render_s:.1f} s, not included above; "
+          "the machine is shared: timings are pessimistic)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
