@@ -11,7 +11,8 @@ time-derived default.
 
 The renderer's truth is reshaped here into the dataset's (cameras keyed by name,
 modules keyed ``module``); tags whose corners are not all in front of the camera
-(z > near) are dropped, since their "projections" are not image positions.
+(z > near) and inside the lens's valid field are dropped, since their "projections"
+are not image positions.
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ class DatasetRenderer:
         self.renderer = Renderer(cfg, self.geometry)
         self._Scene, self._Light, self._Table = SceneConfig, LightConfig, TableConfig
         self.near_m = cfg.near_m
+        self._cover = self.renderer.undistort_cover()
         edge = self.geometry.edge_m
         self._tag_pts = {k: [(t.tag_id, t.T_b_t[:3, :3], t.T_b_t[:3, 3], tag_corners_t(t.edge_m))
                              for t in module_tags(k, recipe.rig, edge)]
@@ -114,8 +116,19 @@ class DatasetRenderer:
         return res.images, {"modules": modules, "cameras": cams}
 
     def _in_front(self, module: int, tag_id: int, T_c_b: np.ndarray) -> bool:
+        """All four corners in front of the camera and inside the lens's valid field.
+
+        The valid field is the renderer's pinhole cover (normalised x/z, y/z range in
+        which OpenCV's distortion polynomial is used and monotonic); outside it the
+        polynomial's "projections" run to 1e8 px and mean nothing.
+        """
+        x0, x1, y0, y1 = self._cover
         for tid, R, t, corners in self._tag_pts[module]:
             if tid == tag_id:
                 p = corners @ (T_c_b[:3, :3] @ R).T + (T_c_b[:3, :3] @ t + T_c_b[:3, 3])
-                return bool(np.all(p[:, 2] > self.near_m))
+                if not np.all(p[:, 2] > self.near_m):
+                    return False
+                xy = p[:, :2] / p[:, 2:]
+                return bool(np.all((xy[:, 0] >= x0) & (xy[:, 0] <= x1)
+                                   & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)))
         raise KeyError(f"tag {tag_id} is not on module {module}")

@@ -141,6 +141,7 @@ def test_bop_export_consistent(ds, tmp_path):
     intr = ds.intrinsics("m0/+x")
     assert (cam["fx"], cam["cy"], cam["width"]) == (intr.fx, intr.cy, intr.width)
     cams = list(ds.manifest["cameras"])
+    n_checked = 0
     for seq in (0, 1):
         base = tmp_path / "train_pbr" / f"{seq:06d}"
         sc = json.loads((base / "scene_camera.json").read_text())
@@ -168,9 +169,11 @@ def test_bop_export_consistent(ds, tmp_path):
                 p_c = p_b @ R.T + t
                 uv_bop = (p_c[:, :2] / p_c[:, 2:]) @ K[:2, :2].T + K[:2, 2]
                 # BOP pinhole projection == native distorted corners undistorted onto K
-                und = cv2.undistortPointsIter(tag.corners_px.reshape(-1, 1, 2), s.intrinsics.K,
-                                              s.intrinsics.D, None, s.intrinsics.K,
-                                              (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
-                                               100, 1e-12)).reshape(4, 2)
+                crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
+                und = cv2.undistortPoints(tag.corners_px.reshape(-1, 1, 2), s.intrinsics.K,
+                                          s.intrinsics.D, R=None, P=s.intrinsics.K,
+                                          criteria=crit).reshape(4, 2)
                 if tag.in_image:
                     np.testing.assert_allclose(uv_bop, und, atol=1e-4)
+                    n_checked += 1
+    assert n_checked > 10
