@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from tpods_vision.camera import CameraConfig, CameraIntrinsics
-from tpods_vision.config import bounds, from_dict, read_toml
+from tpods_vision.config import bounds
 from tpods_vision.frames import CameraFrame, FrameSet
 from tpods_vision.geometry import invert
 from tpods_vision.rig import (
@@ -62,9 +62,10 @@ class RenderConfig:
 
     Attributes
     ----------
-    camera : CameraConfig
+    camera : CameraConfig or None
         Intrinsics of every camera (resolution mode, distortion on/off, or a
         calibration file): the *true* camera; frames carry the same intrinsics.
+        ``None``: the module config's ``[camera]`` section.
     sensor : SensorConfig
         Image formation after rasterisation.
     supersample : int
@@ -77,7 +78,7 @@ class RenderConfig:
         White border around each tag's black square [cells].
     """
 
-    camera: CameraConfig = CameraConfig()
+    camera: CameraConfig | None = None
     sensor: SensorConfig = SensorConfig()
     supersample: int = field(default=2, metadata=bounds(1, 8))
     near_m: float = field(default=0.01, metadata=bounds(1e-4, 10.0))
@@ -86,12 +87,11 @@ class RenderConfig:
     quiet_zone_cells: int = field(default=1, metadata=bounds(0, 4))
 
     @classmethod
-    def load(cls, path: str | Path | None, section: str = "render") -> RenderConfig:
-        """From the ``[render]`` table of a TOML file (``None``: defaults)."""
-        if path is None:
-            return cls()
-        data = read_toml(path).get(section, {})
-        return from_dict(cls, data, source=str(path), prefix=section)
+    def load(cls, path: str | Path | None = None) -> RenderConfig:
+        """The ``[render]`` section: code defaults < ``configs/module.toml`` < ``path``."""
+        from tpods_vision.module_config import load_section
+
+        return load_section(cls, "render", path)
 
 
 @dataclass(frozen=True)
@@ -144,8 +144,10 @@ class Renderer:
     Parameters
     ----------
     render_cfg : RenderConfig, optional
-    module_cfg : ModuleGeometry or path to a module TOML file, optional
-        Cube size and rig (camera placement, tag layout); the same for every module.
+    module_cfg : ModuleConfig, ModuleGeometry or path to a module TOML file, optional
+        Cube size, rig (camera placement, tag layout) and ``[camera]``, the same for
+        every module (default: ``load_module_config()``, the shipped
+        ``configs/module.toml``).
 
     Raises
     ------
@@ -157,11 +159,19 @@ class Renderer:
                  module_cfg: ModuleGeometry | str | Path | None = None):
         import moderngl
 
+        from tpods_vision.module_config import load_module_config
+
         self.cfg = render_cfg or RenderConfig()
         if module_cfg is None or isinstance(module_cfg, (str, Path)):
-            module_cfg = ModuleGeometry.load(module_cfg)
-        self.module = module_cfg
-        self.intrinsics: CameraIntrinsics = self.cfg.camera.intrinsics()
+            module_cfg = load_module_config(module_cfg)
+        cam_cfg = self.cfg.camera
+        if isinstance(module_cfg, ModuleGeometry):
+            self.module = module_cfg
+        else:  # tpods_vision.module_config.ModuleConfig
+            self.module = ModuleGeometry(params=module_cfg.module, rig=module_cfg.rig)
+            cam_cfg = cam_cfg or module_cfg.camera
+        self.camera_cfg: CameraConfig = cam_cfg or CameraConfig()
+        self.intrinsics: CameraIntrinsics = self.camera_cfg.intrinsics()
         self.ctx = gl.get_context()
         self._mgl = moderngl
         ctx = self.ctx

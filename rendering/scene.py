@@ -179,8 +179,9 @@ class SceneConfig:
 class ModuleGeometry:
     """What the renderer needs of a module: its size and its rig (cameras and tags).
 
-    Read from the ``[module]`` and ``[rig]`` sections of ``configs/module.toml`` by
-    :meth:`load`; the defaults are the core's :class:`ModuleParams` / :class:`RigConfig`.
+    The renderer builds it from a ``tpods_vision.module_config.ModuleConfig``
+    (``[module]`` and ``[rig]`` of ``configs/module.toml``); the defaults are the core's
+    :class:`ModuleParams` / :class:`RigConfig`.
     """
 
     params: ModuleParams = ModuleParams()
@@ -190,17 +191,6 @@ class ModuleGeometry:
     def edge_m(self) -> float:
         """Cube edge L [m]."""
         return self.params.edge_m
-
-    @classmethod
-    def load(cls, path: str | Path | None) -> ModuleGeometry:
-        """From a module TOML file (sections ``[module]``, ``[rig]``; others ignored)."""
-        if path is None:
-            return cls()
-        data = read_toml(path)
-        params = from_dict(ModuleParams, data.get("module", {}), source=str(path),
-                           prefix="module")
-        rig = from_dict(RigConfig, data.get("rig", {}), source=str(path), prefix="rig")
-        return cls(params=params, rig=rig)
 
 
 def module_pose(state: np.ndarray, edge_m: float) -> np.ndarray:

@@ -1,0 +1,56 @@
+"""A :class:`tpods_vision.frames.FrameSource` backed by the renderer."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from tpods_vision.frames import FrameSet
+
+from .renderer import Renderer
+from .scene import SceneConfig, propagate_planar
+
+SceneFn = Callable[[float], SceneConfig]
+
+
+class RenderedFrameSource:
+    """Renders every camera of a scene on request: ``frames_at(t) -> FrameSet``.
+
+    Parameters
+    ----------
+    renderer : Renderer
+        Created once (GL resources are reused across frames).
+    scene_fn : callable ``t [s] -> SceneConfig``, or a SceneConfig
+        The scene at time t (module states at t). A plain SceneConfig is advanced at
+        constant body velocities from t = 0 (:func:`constant_velocity`).
+
+    Notes
+    -----
+    Noise is seeded from the scene seed and ``t`` (see :meth:`Renderer.render`), so
+    ``frames_at(t)`` returns the same bits every time it is called with the same t,
+    whatever the order of calls or the number of worker processes.
+    """
+
+    def __init__(self, renderer: Renderer, scene_fn: SceneFn | SceneConfig):
+        self.renderer = renderer
+        self.scene_fn: SceneFn = (constant_velocity(scene_fn)
+                                  if isinstance(scene_fn, SceneConfig) else scene_fn)
+
+    def frames_at(self, t: float) -> FrameSet:
+        """Images of all cameras of all modules at time ``t`` [s], with ``truth``."""
+        return self.renderer.render(self.scene_fn(float(t)), float(t)).frameset
+
+
+def constant_velocity(scene: SceneConfig, t0: float = 0.0) -> SceneFn:
+    """Scene function moving each module of ``scene`` (its states at ``t0``) at constant
+    body velocities (exact SE(2) exponential, :func:`rendering.scene.propagate_planar`)."""
+    states = scene.states()
+
+    def fn(t: float) -> SceneConfig:
+        new = states.copy()
+        for k, s in enumerate(states):
+            new[k, :3] = propagate_planar(s, t - t0)[0]
+        return scene.with_states(new)
+
+    return fn
+
+

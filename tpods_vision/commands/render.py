@@ -1,0 +1,87 @@
+"""``tpods render``: every camera of a scene to PNG, with a JSON ground-truth file.
+
+Writes ``<out>/<module>_<face>.png`` per camera (e.g. ``m0_+x.png``) and
+``<out>/truth.json`` (the :class:`rendering.renderer.RenderResult` truth: camera
+poses T_w_c, intrinsics and, per tag, distorted corners in OpenCV pixel-centre
+convention with in_image / facing / occluded / visible flags). Every file appears
+whole or not at all.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+from pathlib import Path
+
+from tpods_vision.report import emit_json, table
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scene", metavar="FILE", help="scene TOML (default: "
+                        "configs/scenes/default.toml, two modules)")
+    parser.add_argument("--config", metavar="FILE", help="module TOML overriding "
+                        "configs/module.toml ([module], [rig], [camera], [render])")
+    parser.add_argument("--out", metavar="DIR", default="render_out",
+                        help="output folder (default: render_out)")
+    parser.add_argument("-t", "--time", type=float, default=0.0, metavar="S",
+                        help="frame time [s]: noise seed; module states are the scene's")
+    parser.add_argument("--resolution", choices=["VGA", "QVGA", "QQVGA"], default=None,
+                        help="override [camera].resolution")
+    parser.add_argument("--no-distortion", action="store_true", help="pinhole cameras")
+    parser.add_argument("--ideal", action="store_true",
+                        help="no motion blur, vignetting or noise")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def run(args: argparse.Namespace) -> int:
+    import cv2
+
+    from rendering.renderer import RenderConfig, Renderer
+    from rendering.scene import load_scene
+    from tpods_vision.io import write_bytes, write_json
+    from tpods_vision.module_config import load_module_config
+
+    module_cfg = load_module_config(args.config)
+    cfg = RenderConfig.load(args.config)
+    cam = cfg.camera or module_cfg.camera
+    if args.resolution:
+        cam = replace(cam, resolution=args.resolution)
+    if args.no_distortion:
+        cam = replace(cam, distortion=False)
+    sensor = cfg.sensor.effects_off() if args.ideal else cfg.sensor
+    cfg = replace(cfg, camera=cam, sensor=sensor)
+    scene = load_scene(args.scene)
+    renderer = Renderer(cfg, module_cfg)
+    res = renderer.render(scene, args.time)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    files = {}
+    for name, img in res.images.items():
+        path = out / (name.replace("/", "_") + ".png")
+        bgr = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+        ok, png = cv2.imencode(".png", bgr)
+        if not ok:
+            raise OSError(f"{path}: could not encode PNG")
+        write_bytes(path, png.tobytes())
+        files[name] = str(path)
+    truth_path = out / "truth.json"
+    write_json(truth_path, res.truth)
+    rows = []
+    for c in res.truth["cameras"]:
+        vis = [t["id"] for t in c["tags"] if t["visible"]]
+        occ = [t["id"] for t in c["tags"] if t["in_image"] and t["facing"] and t["occluded"]]
+        rows.append([c["name"], files[c["name"]], " ".join(map(str, vis)) or "-",
+                     " ".join(map(str, occ)) or "-"])
+    if args.json:
+        emit_json({"scene": args.scene or "configs/scenes/default.toml", "t": args.time,
+                   "images": files, "truth": str(truth_path),
+                   "visible_tags": {r[0]: [t["id"] for t in c["tags"] if t["visible"]]
+                                    for r, c in zip(rows, res.truth["cameras"],
+                                                    strict=True)}})
+    else:
+        i = renderer.intrinsics
+        print(table(["camera", "png", "visible tags", "occluded tags"], rows,
+                    title=f"tpods render: {len(files)} cameras, {i.width}x{i.height} "
+                          f"{cfg.sensor.color}, t = {args.time} s"))
+        print(f"ground truth: {truth_path}")
+    return 0
