@@ -1,8 +1,10 @@
 """Benchmark: batch RK4 integration throughput of the planar module dynamics.
 
-Prints module-steps per second of ``Plant.step`` on a (N, 6) batch for N = 1, 100 and
-10 000, and of a Python loop over N = 10 000 single modules, plus the speed-up per
-module, and the machine. Usage: ``.venv/bin/python bench/dynamics.py [--json]``.
+Prints module-steps per second of the batch forms ``Plant.step_batch`` and
+``Plant.step`` on (N, 6) states for N = 1, 100 and 10 000, of a Python loop over
+N = 10 000 single modules (``Plant.step`` on (6,), its scalar fast path), the
+speed-up per module, the actuated step (ThrusterBank + RK4), and the machine.
+Usage: ``.venv/bin/python bench/dynamics.py [--json]``.
 """
 
 from __future__ import annotations
@@ -50,15 +52,16 @@ def main(argv: list[str] | None = None) -> int:
         s = rng.normal(size=(n, 6)) * [1, 1, 3, 0.1, 0.1, 0.5]
         thr = rng.uniform(0, 0.025, size=(n, 4))
 
-        def batch(s=s, thr=thr):
-            x = s
-            for _ in range(args.steps):
-                x = plant.step(x, thr, dt)
-            return x
+        for label, fn in (("step_batch", plant.step_batch), ("step (N, 6)", plant.step)):
+            def batch(s=s, thr=thr, fn=fn):
+                x = s
+                for _ in range(args.steps):
+                    x = fn(x, thr, dt)
+                return x
 
-        r = _rate(batch, n * args.steps)
-        results[f"batch_N{n}"] = r
-        rows.append(["batch (N, 6)", n, r, 1e6 / r])
+            r = _rate(batch, n * args.steps)
+            results[f"{label.split()[0]}_N{n}"] = r
+            rows.append([label, n, r, 1e6 / r])
     n = 10_000
     s = rng.normal(size=(n, 6))
     thr = rng.uniform(0, 0.025, size=(n, 4))
@@ -70,7 +73,20 @@ def main(argv: list[str] | None = None) -> int:
     r_loop = _rate(loop, n, min_time=1.0)
     results["loop_N10000"] = r_loop
     rows.append(["python loop of (6,)", n, r_loop, 1e6 / r_loop])
-    speedup = results["batch_N10000"] / r_loop
+    speedup_best = results["step_batch_N10000"] / r_loop
+    # the same comparison as interleaved pairs (one batch step of 10 000, one loop of
+    # 10 000 single steps): the median ratio is robust to load changing between them
+    ratios = []
+    for _ in range(7):
+        t0 = time.perf_counter()
+        plant.step_batch(s, thr, dt)
+        t_b = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        loop()
+        ratios.append((time.perf_counter() - t0) / t_b)
+    speedup = float(np.median(ratios))
+    results["speedup_interleaved_median"] = speedup
+    results["speedup_best_of"] = speedup_best
     # actuated: PWM/valve ThrusterBank (event-exact) feeding the RK4 step, as a
     # closed-loop simulation runs it (new random command every 100 steps = 10 Hz)
     cfg = load_module_config()
@@ -98,8 +114,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(table(["form", "N", "module-steps/s", "us / module-step"], rows,
                 title="Plant.step (RK4) throughput"))
-    print(f"\nbatch vs Python loop at N = 10 000: {speedup:.0f}x faster per module "
-          f"(goal >= 50x)")
+    print(f"\nstep_batch vs Python loop at N = 10 000: {speedup:.0f}x faster per module "
+          f"(median of 7 interleaved pairs; best-of timings: {speedup_best:.0f}x; "
+          "goal >= 50x)")
     print("machine: " + ", ".join(f"{k}={v}" for k, v in machine.items()) +
           " (shared, loaded machine: timings are pessimistic)")
     return 0

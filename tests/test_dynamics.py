@@ -90,3 +90,21 @@ def test_batch_step_equals_loop(rng):
 def test_wrap_angle():
     a = np.array([-np.pi, np.pi, 3 * np.pi + 0.1, -0.1])
     np.testing.assert_allclose(wrap_angle(a), [-np.pi, -np.pi, -np.pi + 0.1, -0.1], atol=1e-12)
+
+
+@pytest.mark.parametrize("kin", ["rotated", "paper"])
+@pytest.mark.parametrize("r_scale,dt", [(1.0, 1e-3), (1.0, 0.05), (400.0, 1e-3), (50.0, 0.05)])
+def test_step_batch_equals_step(rng, kin, r_scale, dt):
+    """The re-arranged batch RK4 (angle addition, small-angle series or numpy fallback,
+    chunks) gives Plant.step's result to rounding."""
+    plant = Plant(kinematics=kin)
+    s = rng.normal(size=(3000, 6)) * [1, 1, 3, 0.1, 0.1, 0.5 * r_scale]
+    T = rng.uniform(0, 0.025, size=(3000, 4))
+    ref = plant.step(s, T, dt)
+    out = plant.step_batch(s, T, dt, chunk=700)
+    np.testing.assert_allclose(out, ref, rtol=1e-13, atol=1e-14)
+    # broadcasting: one thrust for all, nested batch shapes, a single module
+    np.testing.assert_allclose(plant.step_batch(s, T[0], dt), plant.step(s, T[0], dt),
+                               rtol=1e-13, atol=1e-14)
+    assert plant.step_batch(s.reshape(30, 100, 6), T.reshape(30, 100, 4), dt).shape == (30, 100, 6)
+    np.testing.assert_allclose(plant.step_batch(s[0], T[0], dt), ref[0], rtol=1e-13, atol=1e-14)

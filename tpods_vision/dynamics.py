@@ -112,6 +112,92 @@ class Plant:
         return np.array([a + dt / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
                          for a, b1, b2, b3, b4 in zip(x0, k1, k2, k3, k4, strict=True)])
 
+    def step_batch(self, states: np.ndarray, thrust: np.ndarray, dt: float,
+                   chunk: int = 2048) -> np.ndarray:
+        """RK4 step of many modules at once: the same result as :meth:`step` (to a few
+        ulp), faster for large batches (Monte Carlo).
+
+        Parameters
+        ----------
+        states : ndarray, shape (..., 6)
+            States (x, y, psi, u, v, r) [m, m, rad, m/s, m/s, rad/s].
+        thrust : ndarray, shape (..., n) or (n,)
+            Thrusts [N], held over the step.
+        dt : float
+            Step [s].
+        chunk : int
+            Modules per block (keeps the temporaries in cache).
+
+        Notes
+        -----
+        The maths is classical RK4 on ``f_wrench``, re-arranged: since r' = Mz/Izz is
+        constant over the step, the stage yaw rates are r, r + dt/2 a, r + dt/2 a and
+        r + dt a, and the stage headings are psi + d with d2 = dt/2 r,
+        d3 = dt/2 (r + dt/2 a), d4 = 2 d3. cos/sin of the stage headings come from
+        cos/sin psi by the angle-addition formulas, with cos/sin d from their Taylor
+        series to degree 10/11 when |d| < 0.1 rad (truncation < 1e-21) and from
+        numpy otherwise: two transcendental evaluations per module instead of eight.
+        """
+        s = np.asarray(states, dtype=np.float64)
+        w = self.wrench(thrust)
+        shp = np.broadcast_shapes(s.shape[:-1], w.shape[:-1])
+        flat_s = np.broadcast_to(s, shp + (6,)).reshape(-1, 6)
+        flat_w = np.broadcast_to(w, shp + (3,)).reshape(-1, 3)
+        out = np.empty_like(flat_s)
+        for i in range(0, flat_s.shape[0], max(int(chunk), 1)):
+            out[i:i + chunk] = self._rk4_block(flat_s[i:i + chunk], flat_w[i:i + chunk], dt)
+        return out.reshape(shp + (6,))
+
+    def _rk4_block(self, s: np.ndarray, w: np.ndarray, dt: float) -> np.ndarray:
+        x, y, psi, u, v, r = (np.ascontiguousarray(c) for c in s.T)
+        ax = w[:, 0] / self.params.mass_kg
+        ay = w[:, 1] / self.params.mass_kg
+        al = w[:, 2] / self.params.izz
+        h = 0.5 * dt
+        r2 = r + h * al
+        r4 = r + dt * al
+        rotated = self.kinematics == "rotated"
+        if rotated:
+            c1, s1 = np.cos(psi), np.sin(psi)
+            d2, d3 = h * r, h * r2
+            big = max(float(np.max(np.abs(d2), initial=0.0)),
+                      float(np.max(np.abs(d3), initial=0.0)))
+            if big < 0.1:
+                cd2, sd2 = _cos_sin_small(d2)
+                cd3, sd3 = _cos_sin_small(d3)
+            else:
+                cd2, sd2, cd3, sd3 = np.cos(d2), np.sin(d2), np.cos(d3), np.sin(d3)
+            cd4, sd4 = cd3 * cd3 - sd3 * sd3, 2.0 * sd3 * cd3
+            cs = ((c1, s1), (c1 * cd2 - s1 * sd2, s1 * cd2 + c1 * sd2),
+                  (c1 * cd3 - s1 * sd3, s1 * cd3 + c1 * sd3),
+                  (c1 * cd4 - s1 * sd4, s1 * cd4 + c1 * sd4))
+        acc_x = acc_y = acc_u = acc_v = 0.0
+        pu, pv = u, v
+        stages = ((1.0, r, h), (2.0, r2, h), (2.0, r2, dt), (1.0, r4, 0.0))
+        for i, (cw, rs, nxt) in enumerate(stages):
+            if rotated:
+                c, sn = cs[i]
+                dx, dy = pu * c - pv * sn, pu * sn + pv * c
+            else:
+                dx, dy = pu, pv
+            du = ax + rs * pv
+            dv = ay - rs * pu
+            acc_x = acc_x + cw * dx
+            acc_y = acc_y + cw * dy
+            acc_u = acc_u + cw * du
+            acc_v = acc_v + cw * dv
+            if nxt:
+                pu, pv = u + nxt * du, v + nxt * dv
+        d6 = dt / 6.0
+        out = np.empty((x.shape[0], 6))
+        out[:, 0] = x + d6 * acc_x
+        out[:, 1] = y + d6 * acc_y
+        out[:, 2] = psi + d6 * (r + 4.0 * r2 + r4)
+        out[:, 3] = u + d6 * acc_u
+        out[:, 4] = v + d6 * acc_v
+        out[:, 5] = r4
+        return out
+
     def simulate(self, state0: np.ndarray, thrust_fn, t_end: float,
                  dt: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
         """Integrate from ``state0`` with thrust ``thrust_fn(t, state)`` held over each step.
@@ -129,6 +215,16 @@ class Plant:
             s = self.step(s, thrust_fn(k * dt, s), dt)
             out[k + 1] = s
         return np.arange(n + 1) * dt, out
+
+
+def _cos_sin_small(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """cos d and sin d by their Taylor series to degree 10 / 11 (for |d| < 0.1 rad the
+    first omitted terms are below 3e-21 and 1e-22: exact in float64)."""
+    q = d * d
+    c = 1.0 - q / 2.0 * (1.0 - q / 12.0 * (1.0 - q / 30.0 * (1.0 - q / 56.0 * (1.0 - q / 90.0))))
+    sn = d * (1.0 - q / 6.0 * (1.0 - q / 20.0 * (1.0 - q / 42.0 * (1.0 - q / 72.0
+                                                                    * (1.0 - q / 110.0)))))
+    return c, sn
 
 
 def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
