@@ -45,13 +45,14 @@ def build_vision(sc: Scenario, module_cfg_path: str | None):
     from rendering.renderer import RenderConfig, Renderer
     from rendering.scene import ModuleState, SceneConfig
     from tpods_vision.closedloop.vision import VisionSensor
-    from tpods_vision.module_config import load_section
+    from tpods_vision.module_config import load_module_config, load_section
     from tpods_vision.pose import PoseConfig, PoseEstimator, build_tag_map
 
+    mcfg = load_module_config(module_cfg_path)
     rcfg = load_section(RenderConfig, "render", module_cfg_path)
     rcfg = dataclasses.replace(rcfg, camera=dataclasses.replace(
-        rcfg.camera, resolution=sc.sensing.resolution))
-    renderer = Renderer(rcfg)
+        rcfg.camera or mcfg.camera, resolution=sc.sensing.resolution))
+    renderer = Renderer(rcfg, mcfg)
     mods = tuple(ModuleState(m.state[0], m.state[1], m.state[2]) for m in sc.modules)
     scene = SceneConfig(seed=sc.seed, modules=mods)
     holder = _StateHolder(np.zeros((len(mods), 6)))
