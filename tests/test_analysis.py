@@ -140,3 +140,12 @@ def test_modulation_plot_writes_png(tmp_path):
     data = out.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
     assert list(tmp_path.iterdir()) == [out]       # no temporary file left behind
+
+
+def test_t1_failed_cannot_spin_counter_clockwise():
+    """The concrete reason behind 'not positively controllable' with T1 lost: a pure
+    +Mz needs T1 (T3's +Mz comes with a force only T1 can cancel); -Mz is still fine."""
+    W = Plant().B[:, 1:]
+    _, res_ccw = nnls(W, np.array([0.0, 0.0, 1.0]))
+    _, res_cw = nnls(W, np.array([0.0, 0.0, -1.0]))
+    assert res_ccw > 0.5 and res_cw < 1e-12
