@@ -124,7 +124,7 @@ def double_integrator_guess(problem: TrajectoryProblem, tau: np.ndarray) -> np.n
 
 
 def _solve(problem: TrajectoryProblem, tau: np.ndarray, y_scaled: np.ndarray, bounded: bool,
-           eps: float, cfg: TrajectoryConfig) -> _Stage:
+           eps: float, cfg: TrajectoryConfig, tol: float | None = None) -> _Stage:
     S = scales(problem)
     tf, pl, tmax = problem.tf, problem.plant, problem.thrust_max
     b0, bf = problem.state0 / S[:6], problem.statef / S[:6]
@@ -138,8 +138,8 @@ def _solve(problem: TrajectoryProblem, tau: np.ndarray, y_scaled: np.ndarray, bo
         return np.concatenate([ya[:6] - b0, yb[:6] - bf])
 
     with np.errstate(over="ignore", invalid="ignore"):
-        sol = solve_bvp(fun, bc, tau, y_scaled, tol=cfg.bvp_tol, max_nodes=cfg.max_nodes,
-                        bc_tol=cfg.bvp_tol)
+        tol = cfg.bvp_tol if tol is None else tol
+        sol = solve_bvp(fun, bc, tau, y_scaled, tol=tol, max_nodes=cfg.max_nodes, bc_tol=tol)
     return _Stage(sol, eps, bounded, bool(sol.success), str(sol.message))
 
 
@@ -179,10 +179,19 @@ def solve_tpbvp(problem: TrajectoryProblem, cfg: TrajectoryConfig | None = None,
     last_ok = st if st.success else None
     failure = None if st.success else f"unbounded TPBVP failed: {st.message}"
     n_cont = 0
-    if problem.bounded and last_ok is not None:
+    tmin = problem.min_time_bound()
+    if problem.bounded and cfg.precheck and problem.tf < tmin:
+        failure = (f"infeasible: tf = {problem.tf:.4g} s is below the minimum time "
+                   f"{tmin:.4g} s that Tmax = {problem.thrust_max:.4g} N allows for this "
+                   f"move (|F| <= Tmax max_n sum_i max(0, e_i.n)); bounded TPBVP not "
+                   f"attempted; the arrays are the unbounded solution")
+        stages.append("precheck: infeasible")
+    elif problem.bounded and last_ok is not None:
         lam = last_ok.sol.y[6:] * S[6:, None]
         peak = float(np.max(np.abs(pmp.unconstrained_thrust(problem.plant, lam.T))))
-        peak = max(peak, 1e-12)
+        # the smoothing width is relative to the thrusts actually used, never wider than
+        # Tmax: a wide softplus compresses the authority (sat -> Tmax/2 as eps -> inf)
+        peak = max(min(peak, problem.thrust_max), 1e-12)
         eps_seq = list(np.geomspace(cfg.eps_start * peak, cfg.eps_end * peak,
                                     cfg.continuation_steps))
         eps_prev = np.inf
@@ -190,21 +199,24 @@ def solve_tpbvp(problem: TrajectoryProblem, cfg: TrajectoryConfig | None = None,
         bisections = 0
         while i < len(eps_seq):
             eps = float(eps_seq[i])
-            st = _solve(problem, last_ok.sol.x, last_ok.sol.y, True, eps, cfg)
+            tol_i = cfg.bvp_tol if i == len(eps_seq) - 1 else max(cfg.bvp_tol, 1e-6)
+            st = _solve(problem, last_ok.sol.x, last_ok.sol.y, True, eps, cfg, tol_i)
             n_cont += 1
             if st.success:
                 last_ok, eps_prev, i, bisections = st, eps, i + 1, 0
                 continue
             if bisections >= 4:
+                last = "none" if not np.isfinite(eps_prev) else f"{eps_prev:.3g} N"
                 failure = (f"smoothed-clip continuation stalled at eps = {eps:.3g} N "
-                           f"(last solved eps = {eps_prev:.3g} N): {st.message}")
+                           f"(last solved eps: {last}): {st.message}")
                 break
             bisections += 1
-            mid = eps * 4.0 if not np.isfinite(eps_prev) else np.sqrt(eps * eps_prev)
+            # first step failed: sharpen (more authority); later: halve the log-step
+            mid = eps / 4.0 if not np.isfinite(eps_prev) else np.sqrt(eps * eps_prev)
             eps_seq.insert(i, float(mid))
         stages.append(f"continuation: {n_cont} solves, smallest eps "
                       f"{last_ok.eps if last_ok.bounded else float('nan'):.3g} N")
-        if failure is None:
+        if failure is None and cfg.polish:
             pol = _solve(problem, last_ok.sol.x, last_ok.sol.y, True, 0.0, cfg)
             stages.append(f"exact-clip polish: {'ok' if pol.success else pol.message}")
             if pol.success:
@@ -233,8 +245,8 @@ def _finish(problem: TrajectoryProblem, cfg: TrajectoryConfig, st: _Stage,
     resid = prop.final_state - problem.statef
     err = float(np.max(np.abs(resid)))
     ynodes = (sol.y * S[:, None]).T
-    tn = pmp.optimal_thrust(pl, ynodes[:, 6:], problem.thrust_max, st.bounded, st.eps)
-    H = pmp.hamiltonian(pl, ynodes[:, :6], ynodes[:, 6:], tn)
+    H = pmp.optimal_hamiltonian(pl, ynodes[:, :6], ynodes[:, 6:], problem.thrust_max,
+                                st.bounded, st.eps)
     spread = hamiltonian_spread(H)
     msgs = []
     converged = failure is None and st.success
@@ -246,7 +258,7 @@ def _finish(problem: TrajectoryProblem, cfg: TrajectoryConfig, st: _Stage,
         converged = False
         msgs.append(f"forward propagation misses the end state by {err:.3g} "
                     f"(> final_tol {cfg.final_tol:.3g})")
-    if not converged and problem.bounded:
+    if not converged and problem.bounded and "precheck" not in " ".join(stages):
         tmin = problem.min_time_bound()
         if problem.tf < tmin:
             msgs.append(f"infeasible: tf = {problem.tf:.4g} s is below the minimum time "

@@ -49,6 +49,7 @@ Paper kinematics: the same with c = 1, sn = 0 and lam3' = 0.
 from __future__ import annotations
 
 import numpy as np
+from scipy.special import spence
 
 from tpods_vision.dynamics import Plant
 
@@ -151,6 +152,39 @@ def smooth_clip(z: np.ndarray, tmax: float | None, eps: float) -> np.ndarray:
     return out
 
 
+def softplus_integral(x: np.ndarray) -> np.ndarray:
+    """``g(x) = int_{-inf}^x log(1 + e^t) dt = -Li2(-e^x)`` (dilogarithm), overflow-free.
+
+    Uses ``Li2(w) = spence(1 - w)`` (scipy's convention) and, for x > 0, the inversion
+    ``-Li2(-e^x) = pi^2/6 + x^2/2 + Li2(-e^-x)``.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    neg = -spence(1.0 + np.exp(np.minimum(x, 0.0)))
+    pos = np.pi**2 / 6.0 + 0.5 * x**2 + spence(1.0 + np.exp(-np.maximum(x, 0.0)))
+    return np.where(x <= 0.0, neg, pos)
+
+
+def smooth_running_cost(z: np.ndarray, tmax: float | None, eps: float) -> np.ndarray:
+    """Running cost phi(T) [N^2] whose H-minimiser is the smoothed clip, at T = sat(z).
+
+    For the control law ``T = sat_eps(z)`` with ``z = -G^T lam`` to minimise
+    ``phi(T) + c T`` (``c = -z``) we need ``phi'(T) = sat_eps^-1(T) = z``. Then
+    ``d phi(T(z)) / dz = z T'(z)``, so ``phi(T(z)) = z T(z) - Psi(z)`` with
+    ``Psi(z) = int_{-inf}^z sat_eps = eps^2 [g(z/eps) - g((z - tmax)/eps)]``
+    (:func:`softplus_integral`). It tends to 1/2 T^2 on [0, tmax] as eps -> 0, and the
+    smoothed problem's Hamiltonian ``sum phi(T_i) + lam . f`` is exactly conserved.
+    Summed over the last axis.
+    """
+    z = np.asarray(z, dtype=np.float64)
+    T = smooth_clip(z, tmax, eps)
+    if eps <= 0.0:
+        return np.sum(0.5 * T**2, axis=-1)
+    psi = eps**2 * softplus_integral(z / eps)
+    if tmax is not None:
+        psi = psi - eps**2 * softplus_integral((z - tmax) / eps)
+    return np.sum(z * T - psi, axis=-1)
+
+
 def optimal_thrust(plant: Plant, lam: np.ndarray, tmax: float | None = None,
                    bounded: bool = False, eps: float = 0.0) -> np.ndarray:
     """Minimiser of H over the admissible thrusts (..., n) [N].
@@ -169,6 +203,23 @@ def hamiltonian(plant: Plant, s: np.ndarray, lam: np.ndarray, thrust: np.ndarray
     thrust = np.asarray(thrust, dtype=np.float64)
     return 0.5 * np.sum(thrust**2, axis=-1) + np.sum(np.asarray(lam) * plant.f(s, thrust),
                                                       axis=-1)
+
+
+def optimal_hamiltonian(plant: Plant, s: np.ndarray, lam: np.ndarray,
+                        tmax: float | None = None, bounded: bool = False,
+                        eps: float = 0.0) -> np.ndarray:
+    """``min_T H`` (...) [N^2] of the (possibly smoothed) problem at (s, lam).
+
+    Unbounded or exact clip: ``1/2 |T*|^2 + lam . f(s, T*)``; smoothed clip (eps > 0):
+    the running cost is :func:`smooth_running_cost`, so the value is the conserved
+    Hamiltonian of the problem actually solved.
+    """
+    T = optimal_thrust(plant, lam, tmax, bounded, eps)
+    if bounded and eps > 0.0:
+        run = smooth_running_cost(unconstrained_thrust(plant, lam), tmax, eps)
+    else:
+        run = 0.5 * np.sum(T**2, axis=-1)
+    return run + np.sum(np.asarray(lam) * plant.f(s, T), axis=-1)
 
 
 def augmented_rhs(plant: Plant, y: np.ndarray, tmax: float | None = None,

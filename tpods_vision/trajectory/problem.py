@@ -121,6 +121,12 @@ class TrajectoryConfig:
         Output samples on [0, tf].
     final_tol : float
         Forward-propagation end-state error (max-abs, SI) accepted as converged.
+    polish : bool
+        After the smoothed-clip continuation, re-solve with the exact clip (slower;
+        the smoothed solution differs by about ``eps_end * log 2`` relative).
+    precheck : bool
+        Refuse a bounded request whose tf is below the proven force-limited minimum
+        time (:meth:`TrajectoryProblem.min_time_bound`) without running the solver.
     """
 
     from_state: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -132,7 +138,7 @@ class TrajectoryConfig:
     objective: Literal["energy", "fuel"] = field(default="energy",
                                                  metadata=choices("energy", "fuel"))
     nodes: int = field(default=41, metadata=bounds(5, 100000))
-    max_nodes: int = field(default=20000, metadata=bounds(10, 10**6))
+    max_nodes: int = field(default=5000, metadata=bounds(10, 10**6))
     bvp_tol: float = field(default=1e-8, metadata=bounds(1e-14, 1e-2))
     eps_start: float = field(default=0.5, metadata=bounds(0.0, None, lo_open=True))
     eps_end: float = field(default=1e-5, metadata=bounds(0.0, None, lo_open=True))
@@ -141,6 +147,8 @@ class TrajectoryConfig:
     direct_substeps: int = field(default=2, metadata=bounds(1, 100))
     samples: int = field(default=301, metadata=bounds(2, 10**6))
     final_tol: float = field(default=1e-6, metadata=bounds(0.0, None, lo_open=True))
+    polish: bool = True
+    precheck: bool = True
 
     def __post_init__(self) -> None:
         if self.eps_end > self.eps_start:
