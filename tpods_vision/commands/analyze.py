@@ -27,6 +27,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pwm-hz", type=float, nargs="+", default=[10.0, 20.0],
                         metavar="HZ", help="PWM frequencies of the thrust-vs-duty table "
                         "(default: 10 20, the paper's experiment)")
+    parser.add_argument("--operating-point", type=float, nargs=6, default=None,
+                        metavar=("X", "Y", "PSI", "U", "V", "R"),
+                        help="linearise here [m, m, rad, m/s, m/s, rad/s] (default: the "
+                        "paper's u0 = v0 = r0 = 0; a moving point gives the frozen-time model)")
     parser.add_argument("--plot", metavar="PNG", help="also write the thrust-modulation "
                         "figure (thrust vs duty, valve response) to this PNG")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -39,7 +43,10 @@ def run(args: argparse.Namespace) -> int:
     plant = cfg.plant()
     tc = plant.thrusters
     names = [f"T{i + 1}" for i in range(tc.n)]
-    op = np.zeros(6)  # the paper's operating point: u0 = v0 = r0 = 0 (psi0, x0, y0 free)
+    # the paper's operating point: u0 = v0 = r0 = 0 (x0, y0, psi0 do not matter there)
+    op = np.zeros(6) if args.operating_point is None else np.array(args.operating_point)
+    if not np.all(np.isfinite(op)):
+        raise ValueError("--operating-point: six finite numbers expected")
     lam = eigenvalues(plant, op)
     cases = failure_cases(plant, max_failures=2, state0=op)
     duties = np.round(np.arange(0, 21) * 0.05, 10)
@@ -51,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         plot_thrust_modulation(args.plot, cfg.actuators, freqs, cfg.module.thrust_max_N)
     claims = []
-    if tc.name == "X":
+    if tc.name == "X" and not np.any(op[3:]):   # the claims are made at u0 = v0 = r0 = 0
         by_failed = {c.failed: c for c in cases}
         claims = [{"failed": list(k), "paper_rank": v, "rank": by_failed[k].rank,
                    "agrees": by_failed[k].rank == v} for k, v in PAPER_RANK_CLAIMS.items()]
@@ -87,7 +94,8 @@ def run(args: argparse.Namespace) -> int:
     print()
     print(table(["", "re [1/s]", "im [1/s]"],
                 [[f"lambda{i + 1}", float(z.real), float(z.imag)] for i, z in enumerate(lam)],
-                title="Eigenvalues of A at u0 = v0 = r0 = 0"))
+                title="Eigenvalues of A at (x, y, psi, u, v, r) = "
+                      f"({', '.join(f'{v:g}' for v in op)})"))
     print()
     print(table(["failed", "Kalman rank", "wrench rank", "positive span",
                  "positively controllable"],
