@@ -149,3 +149,14 @@ def test_t1_failed_cannot_spin_counter_clockwise():
     _, res_ccw = nnls(W, np.array([0.0, 0.0, 1.0]))
     _, res_cw = nnls(W, np.array([0.0, 0.0, -1.0]))
     assert res_ccw > 0.5 and res_cw < 1e-12
+
+
+def test_analyze_operating_point_json(capsys):
+    assert cli.main(["analyze", "--json", "--operating-point", "0", "0", "0.5", "0.1", "0",
+                     "0.2"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    lam = np.array([e["re"] + 1j * e["im"] for e in out["eigenvalues"]])
+    ref = eigenvalues(Plant(), [0, 0, 0.5, 0.1, 0, 0.2])
+    np.testing.assert_allclose(np.sort_complex(lam), np.sort_complex(ref), atol=1e-12)
+    assert np.sum(np.isclose(lam, 0.2j)) == 1
+    assert out["paper_claims"] == []          # the paper's claims are made at rest
