@@ -33,7 +33,7 @@ from tpods_vision.closedloop.relative import (
     relative_state,
 )
 from tpods_vision.closedloop.scenario import Scenario
-from tpods_vision.closedloop.target import TargetTrajectory
+from tpods_vision.closedloop.target import ControlledTarget, TargetTrajectory
 from tpods_vision.control.reference import Reference
 from tpods_vision.dynamics import Plant, wrap_angle
 from tpods_vision.measurement import PoseCandidate, PoseMeasurement
@@ -181,9 +181,15 @@ class ClosedLoopRunner:
         states = np.array([np.concatenate([m.state[:2], [np.radians(m.state[2])],
                                            m.state[3:5], [np.radians(m.state[5])]])
                            for m in sc.modules], dtype=np.float64)
-        target = TargetTrajectory(sc.target, states[ti], plant)
-        states[ti] = target.state(0.0)
         tmax = sc.thrusters.thrust_max_N or plant.params.thrust_max_N
+        if sc.target.motion == "controlled":
+            target = ControlledTarget(sc.target, states[ti], plant, self.actuators,
+                                      self.controller_factory(sc.target.controller, plant,
+                                                              sc.target.controller_period_s,
+                                                              ()), tmax)
+        else:
+            target = TargetTrajectory(sc.target, states[ti], plant)
+        states[ti] = target.state(0.0)
         bank = ThrusterBank(self.actuators, plant.B.shape[1], tmax, failed=sc.thrusters.failed)
         ctrl = self.controller_factory(sc.control.controller, plant, sc.control.period_s,
                                        sc.thrusters.failed)
@@ -284,7 +290,7 @@ class ClosedLoopRunner:
                 t0 = time.perf_counter()
                 thrust = bank.step(dt)
                 states[ci] = plant.step(states[ci], thrust, dt)
-                states[ti] = target.state(t + dt)
+                states[ti] = target.advance(t + dt, dt)
                 timings["dynamics"] += time.perf_counter() - t0
                 if bar is not None and k % 100 == 0:
                     bar.update(100)

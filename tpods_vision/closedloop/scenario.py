@@ -43,15 +43,20 @@ class TargetMotion:
     30 s case). ``circle``: a circle of ``radius_m`` about the initial position,
     one turn per ``period_s``. ``trajectory``: the energy-optimal transfer by
     ``trajectory_to`` (dx, dy [m], dpsi [deg]) in ``trajectory_tf_s``.
+    ``controlled``: the target flies the ``sine`` path itself, with its own
+    thrusters, PWM valves and controller (``controller``), on truth feedback.
     """
 
     motion: str = field(default="static",
-                        metadata=choices("static", "sine", "circle", "trajectory"))
+                        metadata=choices("static", "sine", "circle", "trajectory",
+                                         "controlled"))
     amplitude_m: tuple[float, float] = (0.0, 0.2)
     period_s: float = field(default=30.0, metadata=bounds(0.1, None))
     radius_m: float = field(default=0.1, metadata=bounds(0.0, 2.0))
     trajectory_to: tuple[float, float, float] = (0.1, -0.1, 0.0)
     trajectory_tf_s: float = field(default=30.0, metadata=bounds(1.0, 600.0))
+    controller: str = "tracker"
+    controller_period_s: float = field(default=0.1, metadata=bounds(0.001, 2.0))
 
 
 @dataclass(frozen=True)

@@ -59,3 +59,46 @@ class TargetTrajectory:
         p, v, psi = self._world(t)
         uv = rot2(psi).T @ v
         return np.array([p[0], p[1], psi, uv[0], uv[1], 0.0])
+
+    def advance(self, t_next: float, dt: float) -> np.ndarray:
+        """State at ``t_next`` (the runner's sequential interface)."""
+        return self.state(t_next)
+
+
+class ControlledTarget:
+    """A target that flies its own reference with its own thrusters (``controlled``).
+
+    The target runs the same plant, PWM/valve actuators and controller family as the
+    chaser, with exact (truth) feedback of its own state, tracking the sinusoid
+    ``initial pose + amplitude_m sin(2 pi t / period_s)`` in the world frame. Its
+    motion therefore carries real thruster pulses, valve transients and tracking
+    error, unlike the carried (kinematic) motions.
+    """
+
+    def __init__(self, motion: TargetMotion, state0: np.ndarray, plant, actuators,
+                 controller, thrust_max: float):
+        from tpods_vision.actuators import ThrusterBank
+        from tpods_vision.control.reference import Reference
+
+        self.plant, self.ctrl = plant, controller
+        self.x = np.asarray(state0, dtype=np.float64).copy()
+        a = np.asarray(motion.amplitude_m, dtype=np.float64)
+        self.ref = Reference.sine((a[0], a[1], 0.0), motion.period_s,
+                                  offset=(self.x[0], self.x[1], self.x[2]))
+        self.bank = ThrusterBank(actuators, plant.B.shape[1], thrust_max)
+        self.every = max(1, int(round(controller.period_s / 1e-3)))
+        self.k = 0
+        self.bank.command(self.ctrl.update(0.0, self.x, self.ref), 0.0)
+
+    def state(self, t: float) -> np.ndarray:
+        """Current state (6,) (the target integrates forward only)."""
+        return self.x.copy()
+
+    def advance(self, t_next: float, dt: float) -> np.ndarray:
+        """Integrate one fine step of ``dt`` to ``t_next`` and return the state."""
+        thrust = self.bank.step(dt)
+        self.x = self.plant.step(self.x, thrust, dt)
+        self.k += 1
+        if abs(t_next - round(t_next / self.ctrl.period_s) * self.ctrl.period_s) < 0.5 * dt:
+            self.bank.command(self.ctrl.update(t_next, self.x, self.ref), t_next)
+        return self.x.copy()
