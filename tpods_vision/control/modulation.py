@@ -25,6 +25,8 @@ replaced by the one issued at the boundary); elsewhere the previous command is h
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from tpods_vision.actuators import ActuatorConfig, thrust_vs_duty
@@ -52,7 +54,10 @@ class PwmCompensator:
         self.thrust_max = float(thrust_max)
         self.period = actuators.period_s
         d = np.linspace(0.0, 1.0, 401)
-        f = thrust_vs_duty(actuators.pwm_hz, d, actuators)
+        # a first-order lag after the valve does not change the steady mean; without it
+        # the curve is exact after a few periods (with it, thrust_vs_duty's settling
+        # window would leave a bias of e^{-settle/tau})
+        f = thrust_vs_duty(actuators.pwm_hz, d, replace(actuators, pwm_lag=False))
         # increasing branch: keep strictly increasing points (first duty of each level)
         keep = np.r_[True, np.diff(f) > 1e-9]
         self.duty_grid, self.frac_grid = d[keep], f[keep]
