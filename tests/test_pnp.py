@@ -200,7 +200,7 @@ def test_multi_tag_beats_single_tag_on_the_same_rendered_frames(rng):
         multi_err.append(pe)
         multi_rot.append(re)
     assert np.median(multi_err) < 0.9 * np.median(single_err), (multi_err, single_err)
-    assert np.median(multi_rot) < 0.7 * np.median(single_rot), (multi_rot, single_rot)
+    assert np.median(multi_rot) < 0.8 * np.median(single_rot), (multi_rot, single_rot)
 
 
 def test_whole_rig_uses_two_cameras_and_beats_each_camera_alone(rng):

@@ -80,6 +80,9 @@ class DetectorConfig:
         cv2.aruco corner refinement: "subpix", "contour", "apriltag" or "none".
     min_side_px : float
         Detections whose shortest side is shorter than this are dropped [px].
+    edge_refine : bool
+        Re-fit each corner as the intersection of straight lines fitted to sub-pixel
+        edge points of the black square's outer edges (:func:`refine_corners`).
     """
 
     backend: str = field(default="apriltag", metadata=choices("apriltag", "aruco"))
@@ -94,6 +97,7 @@ class DetectorConfig:
     aruco_refine: str = field(default="subpix",
                               metadata=choices("subpix", "contour", "apriltag", "none"))
     min_side_px: float = field(default=6.0, metadata=bounds(0.0, None))
+    edge_refine: bool = True
 
 
 @dataclass(frozen=True)
@@ -166,7 +170,8 @@ class TagDetector(Protocol):
     """Anything that finds tags in an image."""
 
     def detect(self, image: np.ndarray, camera: str = "",
-               rois: Sequence[Box] | None = None) -> list[Detection]:
+               rois: Sequence[Box] | None = None,
+               intrinsics: CameraIntrinsics | None = None) -> list[Detection]:
         """Detections in ``image`` (full frame, or only inside ``rois``)."""
         ...
 
@@ -190,6 +195,97 @@ def as_gray(image: np.ndarray) -> np.ndarray | None:
     if img.shape[0] < 8 or img.shape[1] < 8:
         return None
     return np.ascontiguousarray(img)
+
+
+def _normalised(uv: np.ndarray, intr: CameraIntrinsics | None) -> np.ndarray:
+    """Pixels (N, 2) -> ideal (undistorted) pixel coordinates of the same K."""
+    if intr is None or not np.any(intr.D):
+        return uv
+    return cv2.undistortPoints(uv.reshape(-1, 1, 2).astype(np.float64), intr.K, intr.D,
+                               R=None, P=intr.K, criteria=UNDISTORT_CRITERIA).reshape(-1, 2)
+
+
+def _distort(uv: np.ndarray, intr: CameraIntrinsics | None) -> np.ndarray:
+    """Ideal pixel coordinates (N, 2) -> distorted pixels (inverse of _normalised)."""
+    if intr is None or not np.any(intr.D):
+        return uv
+    x = np.column_stack([(uv[:, 0] - intr.cx) / intr.fx, (uv[:, 1] - intr.cy) / intr.fy,
+                         np.ones(len(uv))])
+    return intr.project(x)
+
+
+def refine_corners(gray: np.ndarray, corners_px: np.ndarray,
+                   intrinsics: CameraIntrinsics | None = None,
+                   min_side_px: float = 12.0) -> np.ndarray:
+    """Corners (4, 2) re-fitted from the four outer edges of the tag's black square.
+
+    For each side, intensity profiles are sampled (bilinear) along the outward normal
+    at about one sample per pixel along the central 76 % of the side, over
+    +-min(0.8 cell, 2.5 px); the edge point is the centroid of the positive intensity
+    gradient (dark inside -> bright outside), which is unbiased for a symmetric blur.
+    Only outward dark-to-bright transitions count, so the data-bit edges inside and the
+    white margin's outer border (both bright-to-dark outwards) do not pull the fit. Edge points are undistorted (if ``intrinsics``),
+    a straight line is fitted to each side by total least squares (two passes, points
+    beyond 3 robust sigmas dropped) and adjacent lines are intersected; the corners are
+    distorted back. Tags with a side shorter than ``min_side_px`` (cells under 1.5 px),
+    degenerate fits and moves over 1.5 px keep their input corners. On rendered QVGA
+    frames this takes the corner RMS from 0.16-0.22 px (AprilTag 3) to 0.04-0.12 px
+    up to 0.75 m (bench/pose.py).
+    """
+    c = np.asarray(corners_px, dtype=np.float64)
+    sides = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)
+    if sides.min() < min_side_px:
+        return c
+    g = gray.astype(np.float32)
+    centre = c.mean(axis=0)
+    lines = []
+    for i in range(4):
+        a, b = c[i], c[(i + 1) % 4]
+        L = float(np.linalg.norm(b - a))
+        d = (b - a) / L
+        n = np.array([d[1], -d[0]])
+        if n @ (0.5 * (a + b) - centre) < 0:
+            n = -n
+        cell = L / 8.0
+        w = min(0.8 * cell, 2.5)
+        ts = np.linspace(0.12, 0.88, max(int(0.76 * L), 6))
+        offs = np.linspace(-w, w, 2 * int(np.ceil(w / 0.2)) + 1)
+        base = a[None, :] + ts[:, None] * (b - a)[None, :]
+        pts = base[:, None, :] + offs[None, :, None] * n[None, None, :]
+        prof = cv2.remap(g, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32),
+                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+        grad = np.diff(prof, axis=1)
+        mid = 0.5 * (offs[1:] + offs[:-1])
+        gp = np.clip(grad, 0.0, None)
+        wsum = gp.sum(axis=1)
+        ok = wsum > 1e-6 * max(float(wsum.max()), 1e-12)
+        if ok.sum() < 4:
+            return c
+        t_edge = (gp[ok] @ mid) / wsum[ok]
+        edge = base[ok] + t_edge[:, None] * n[None, :]
+        e = _normalised(edge, intrinsics)
+        keep = np.ones(len(e), dtype=bool)
+        for _ in range(2):
+            m = e[keep].mean(axis=0)
+            _, _, vt = np.linalg.svd(e[keep] - m, full_matrices=False)
+            nn = vt[1]
+            r = (e - m) @ nn
+            sig = 1.4826 * np.median(np.abs(r[keep])) + 1e-9
+            keep = np.abs(r) < 3.0 * sig + 0.02
+            if keep.sum() < 4:
+                return c
+        lines.append((nn, float(m @ nn)))
+    out = np.zeros((4, 2))
+    for i in range(4):
+        (n1, d1), (n2, d2) = lines[i - 1], lines[i]   # corner i: sides i-1 and i
+        A = np.array([n1, n2])
+        if abs(np.linalg.det(A)) < 1e-6:
+            return c
+        out[i] = np.linalg.solve(A, [d1, d2])
+    out = _distort(out, intrinsics)
+    if np.max(np.linalg.norm(out - c, axis=1)) > 1.5:
+        return c
+    return out
 
 
 def _is_flat(gray: np.ndarray) -> bool:
@@ -239,7 +335,8 @@ class _RoiDetector:
         raise NotImplementedError
 
     def detect(self, image: np.ndarray, camera: str = "",
-               rois: Sequence[Box] | None = None) -> list[Detection]:
+               rois: Sequence[Box] | None = None,
+               intrinsics: CameraIntrinsics | None = None) -> list[Detection]:
         """Detect tags in ``image`` (full frame, or inside each region of interest).
 
         Parameters
@@ -251,6 +348,9 @@ class _RoiDetector:
             Name stored in each detection.
         rois : sequence of (x0, y0, x1, y1), optional
             Search windows [px]; overlapping windows are merged. None = full frame.
+        intrinsics : CameraIntrinsics, optional
+            Lens model for ``edge_refine`` (edges are straight only after undistortion);
+            without it the edges are fitted as straight lines in the distorted image.
 
         Returns
         -------
@@ -277,6 +377,9 @@ class _RoiDetector:
                         continue
                     dets.append(Detection(d.tag_id, c, d.decision_margin, camera, d.hamming))
         dets = [d for d in dets if d.min_side_px >= self.cfg.min_side_px]
+        if self.cfg.edge_refine:
+            dets = [replace(d, corners_px=refine_corners(gray, d.corners_px, intrinsics))
+                    for d in dets]
         return _dedupe(dets)
 
 
@@ -376,7 +479,8 @@ def make_tracker(detector_cfg: DetectorConfig | None = None,
     det = make_detector(detector_cfg)
     disc = None
     if detector_cfg.backend == "apriltag" and roi_cfg.discovery_decimate > 1.0:
-        disc = AprilTagDetector(replace(detector_cfg, quad_decimate=roi_cfg.discovery_decimate))
+        disc = AprilTagDetector(replace(detector_cfg, quad_decimate=roi_cfg.discovery_decimate,
+                                        edge_refine=False))
     return RoiTracker(det, roi_cfg, disc)
 
 
@@ -445,13 +549,14 @@ class RoiTracker:
         self._since_full: dict[str, int] = {}
         self.stats = RoiStats()
 
-    def _full(self, gray: np.ndarray, camera: str) -> list[Detection]:
+    def _full(self, gray: np.ndarray, camera: str,
+              intrinsics: CameraIntrinsics | None) -> list[Detection]:
         if self.discovery is None:
-            return self.detector.detect(gray, camera)
+            return self.detector.detect(gray, camera, intrinsics=intrinsics)
         coarse = self.discovery.detect(gray, camera)
         if not coarse:
             return []
-        return self.detector.detect(gray, camera,
+        return self.detector.detect(gray, camera, intrinsics=intrinsics,
                                     rois=[corners_box(d.corners_px, self.cfg) for d in coarse])
 
     def reset(self) -> None:
@@ -499,7 +604,7 @@ class RoiTracker:
                 or since + 1 >= self.cfg.full_frame_every)
         t0 = time.perf_counter()
         if full:
-            dets = self._full(gray, camera)
+            dets = self._full(gray, camera, intrinsics)
             self.stats.full_searches += 1
             self._since_full[camera] = 0
         elif not boxes:
@@ -508,7 +613,8 @@ class RoiTracker:
             self.stats.skipped += 1
             self._since_full[camera] = since + 1
         else:
-            dets = self.detector.detect(gray, camera, rois=list(boxes.values()))
+            dets = self.detector.detect(gray, camera, rois=list(boxes.values()),
+                                        intrinsics=intrinsics)
             self.stats.roi_searches += 1
             self._since_full[camera] = since + 1
             found = {d.tag_id for d in dets}
@@ -516,7 +622,7 @@ class RoiTracker:
             # again is missing. (Predicted tags never detected yet, e.g. at grazing
             # view, are searched in their windows but do not force a full search.)
             if (set(last) & set(boxes)) - found:
-                dets = self._full(gray, camera)
+                dets = self._full(gray, camera, intrinsics)
                 self.stats.loss_searches += 1
                 self._since_full[camera] = 0
         dt = time.perf_counter() - t0
