@@ -87,8 +87,9 @@ def execute(sc: Scenario, out: Path | None, progress: bool = True,
 
     def controller_factory(name, plant_, period, failed):
         c = make_controller(name, plant_, period, ccfg)
-        if failed:   # the allocator must know which thrusters are gone
-            c.allocator = Allocator(plant_.B, plant_.params.thrust_max_N, tuple(failed))
+        if failed:   # the allocator must know which thrusters are gone (0-based indices)
+            c.allocator = Allocator(plant_.B, plant_.params.thrust_max_N,
+                                    tuple(f - 1 for f in failed))
         return c
 
     vision = build_vision(sc, sc.module_config) if sc.sensing.mode == "vision" else None
