@@ -38,6 +38,7 @@ def machine() -> dict:
     import cv2
 
     return {"platform": platform.platform(), "cpus": os.cpu_count(),
+            "load_avg_1min": os.getloadavg()[0],
             "python": platform.python_version(), "numpy": np.__version__,
             "opencv": cv2.__version__}
 
@@ -47,6 +48,8 @@ def main() -> int:
     ap.add_argument("--recipe", default=str(ROOT / "configs" / "datasets" / "default.toml"))
     ap.add_argument("--sequences", type=int, default=8)
     ap.add_argument("--frames", type=int, default=4)
+    ap.add_argument("--repeat", type=int, default=2,
+                    help="repetitions; the fastest of each measurement is reported")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
 
@@ -67,12 +70,14 @@ def main() -> int:
     rend = _renderer(recipe.to_json())       # the same cached renderer generate() uses
     init_s = time.perf_counter() - t0
     rend.render_instant(plans[0], 0)         # warm-up (table texture, atlases)
-    t0 = time.perf_counter()
+    render_s = float("inf")
     last = None
-    for p in plans:
-        for i in range(len(p.times)):
-            last = rend.render_instant(p, i)
-    render_s = time.perf_counter() - t0
+    for _ in range(args.repeat):
+        t0 = time.perf_counter()
+        for p in plans:
+            for i in range(len(p.times)):
+                last = rend.render_instant(p, i)
+        render_s = min(render_s, time.perf_counter() - t0)
     imgs = last[0]
     t0 = time.perf_counter()
     reps = 20
@@ -83,14 +88,16 @@ def main() -> int:
 
     tmp = Path(tempfile.mkdtemp(prefix="tpods-bench-ds-"))
     try:
-        t0 = time.perf_counter()
-        generate(recipe, tmp / "w1", workers=1, progress=False)
-        gen1_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        generate(recipe, tmp / "w2", workers=2, progress=False)
-        gen2_s = time.perf_counter() - t0
-        same = all((tmp / "w1" / p.relative_to(tmp / "w2")).read_bytes() == p.read_bytes()
-                   for p in (tmp / "w2").rglob("*") if p.is_file())
+        gen1_s = gen2_s = float("inf")
+        for r in range(args.repeat):
+            t0 = time.perf_counter()
+            generate(recipe, tmp / f"w1-{r}", workers=1, progress=False)
+            gen1_s = min(gen1_s, time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            generate(recipe, tmp / f"w2-{r}", workers=2, progress=False)
+            gen2_s = min(gen2_s, time.perf_counter() - t0)
+        same = all((tmp / "w1-0" / p.relative_to(tmp / "w2-0")).read_bytes() == p.read_bytes()
+                   for p in (tmp / "w2-0").rglob("*") if p.is_file())
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     # start-up of a spawned worker: imports + EGL context + renderer resources; each of

@@ -5,10 +5,11 @@ Determinism: a shard's content is a function of (recipe, sequence index) only
 and the manifest is assembled from the shards' completion markers in sequence order.
 So the directory is bit-identical for any number of workers and either backend.
 
-Crash safety: every file is written to a temporary name in its folder and renamed
-(``tpods_vision.io``). A shard is done when its marker ``shards/seq_K.done`` exists
-(written after all its files); on resume, shards without a marker are redone from
-scratch (their leftover files removed first) and finished shards are not touched.
+Crash safety: every file is written to a temporary name in its folder and renamed.
+A shard is done when its marker ``shards/seq_K.done`` exists (written, with fsync,
+after all its files) and the files it lists have their recorded sizes; on resume,
+other shards are redone from scratch (their leftover files removed first) and
+finished shards are not touched.
 ``manifest.json`` is written last, so its presence means the dataset is complete.
 
 Workers use the ``spawn`` start method: EGL contexts do not survive ``fork``. Each
@@ -102,7 +103,8 @@ def shard_files(recipe: Recipe, sequence: int) -> list[str]:
 
 def _clean_partial(out: Path, recipe: Recipe, sequence: int) -> None:
     """Remove whatever an interrupted attempt at ``sequence`` left behind."""
-    for rel in shard_files(recipe, sequence):
+    files = shard_files(recipe, sequence)
+    for rel in [files[-1], *files[:-1]]:  # the marker first: a shard is never half-done
         p = out / rel
         if p.exists():
             p.unlink()
@@ -133,6 +135,39 @@ def build_rows(recipe: Recipe, sequence: int, index: int, t: float,
     return rows
 
 
+def _write_shard_file(path: Path, data: bytes) -> None:
+    """Write one shard file whole or not at all: temporary name, then ``os.replace``.
+
+    No fsync per file (it tripled the cost of a QQVGA image here): a killed process
+    loses nothing the kernel has accepted, and a power cut can at worst tear files of
+    shards whose marker is on disk; resume checks those files' sizes and ``verify``
+    their hashes. Markers and the manifest are written with fsync
+    (``tpods_vision.io.write_bytes``).
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _shard_intact(out: Path, sequence: int) -> bool:
+    """Whether shard ``sequence`` has its marker and every file it lists, at full size."""
+    mp_ = out / marker_path(sequence)
+    if not mp_.exists():
+        return False
+    try:
+        marker = json.loads(mp_.read_bytes())
+        return all((out / rel).stat().st_size == e["bytes"]
+                   for rel, e in marker["files"].items())
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
 def generate_shard(out: str, recipe_json: str, sequence: int,
                    on_frame: Callable[[int], None] | None = None) -> str:
     """Render and write shard ``sequence``; return its marker as JSON text.
@@ -158,7 +193,7 @@ def generate_shard(out: str, recipe_json: str, sequence: int,
         for cam in recipe.cameras:
             data = encode_png(images[cam], level)
             rel = image_path(cam, frame)
-            write_bytes(root / rel, data)
+            _write_shard_file(root / rel, data)
             files[rel] = {"sha256": sha256_bytes(data), "bytes": len(data)}
         if i == 0:
             cameras = {cam: {"intrinsics": truth["cameras"][cam]["intrinsics"],
@@ -166,7 +201,7 @@ def generate_shard(out: str, recipe_json: str, sequence: int,
         if on_frame is not None:
             on_frame(1)
     data = truth_bytes(rows)
-    write_bytes(root / truth_path(sequence), data)
+    _write_shard_file(root / truth_path(sequence), data)
     files[truth_path(sequence)] = {"sha256": sha256_bytes(data), "bytes": len(data)}
     marker = {"sequence": sequence, "frames": len(plan.times), "cameras": cameras,
               "files": dict(sorted(files.items()))}
@@ -333,7 +368,7 @@ def generate(recipe: Recipe, out: str | Path, workers: int = 1, scheduler: str |
     _remove_temporaries(out)
     t0 = time.perf_counter()
     S, F = recipe.dataset.sequences, recipe.dataset.frames_per_sequence
-    pending = [s for s in range(S) if not (out / marker_path(s)).exists()]
+    pending = [s for s in range(S) if not _shard_intact(out, s)]
     rj = recipe.to_json()
     from tqdm import tqdm
 
