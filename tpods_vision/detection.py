@@ -224,11 +224,12 @@ def refine_corners(gray: np.ndarray, corners_px: np.ndarray,
     +-min(0.8 cell, 2.5 px); the edge point is the centroid of the positive intensity
     gradient (dark inside -> bright outside), which is unbiased for a symmetric blur.
     Only outward dark-to-bright transitions count, so the data-bit edges inside and the
-    white margin's outer border (both bright-to-dark outwards) do not pull the fit. Edge points are undistorted (if ``intrinsics``),
-    a straight line is fitted to each side by total least squares (two passes, points
-    beyond 3 robust sigmas dropped) and adjacent lines are intersected; the corners are
-    distorted back. Tags with a side shorter than ``min_side_px`` (cells under 1.5 px),
-    degenerate fits and moves over 1.5 px keep their input corners. On rendered QVGA
+    white margin's outer border (both bright-to-dark outwards) do not pull the fit.
+    Edge points are undistorted (if ``intrinsics``), a straight line is fitted to
+    each side by total least squares (two passes, points beyond 3 robust sigmas
+    dropped) and adjacent lines are intersected; the corners are distorted back.
+    Tags with a side shorter than ``min_side_px`` (cells under 1.5 px), degenerate
+    fits and moves over 1.5 px keep their input corners. On rendered QVGA
     frames this takes the corner RMS from 0.16-0.22 px (AprilTag 3) to 0.04-0.12 px
     up to 0.75 m (bench/pose.py).
     """
