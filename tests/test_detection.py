@@ -51,7 +51,7 @@ def test_apriltag_reports_pixel_centres_at_half_and_detector_shifts_them(rng):
     """Raw AprilTag corners sit +0.5 px from the OpenCV-convention truth; ours do not."""
     cam = openmv_h7("QVGA", distorted=False)
     raw_det = pupil_apriltags.Detector(families="tag36h11", quad_decimate=1.0, refine_edges=1)
-    ours = AprilTagDetector()
+    ours = AprilTagDetector(DetectorConfig(edge_refine=False))  # the shift alone
     raw_err, our_err = [], []
     for _ in range(12):
         T = tag_pose(rng, rng.uniform(0.3, 0.5))
@@ -95,6 +95,28 @@ def test_apriltag_corner_accuracy_with_distortion(rng):
         errs.append(d.corners_px - truth_corners(cam, T))
     rms = float(np.sqrt(np.mean(np.sum(np.square(errs), axis=-1))))
     assert rms <= 0.15, rms
+
+
+def test_edge_refinement_improves_corners_and_uses_the_lens_model(rng):
+    """Edge-line refinement beats AprilTag's corners; with distortion it needs the
+    intrinsics (edges are straight only after undistortion)."""
+    cam = openmv_h7("QVGA", distorted=True)
+    plain = AprilTagDetector(DetectorConfig(edge_refine=False))
+    refined = AprilTagDetector()
+    e_plain, e_ref, e_noK = [], [], []
+    for i in range(4):
+        T = tag_pose(rng, 0.3 + 0.05 * i)
+        T[0, 3] = 0.25 * T[2, 3] * (1 if i % 2 else -1)   # towards the image edge
+        img = render_planar_tags(cam, [(i, EDGE, T)], supersample=3, noise_std=1.0, rng=rng)
+        truth = truth_corners(cam, T)
+        e_plain.append(plain.detect(img)[0].corners_px - truth)
+        e_ref.append(refined.detect(img, intrinsics=cam)[0].corners_px - truth)
+        e_noK.append(refined.detect(img)[0].corners_px - truth)
+    rms = [float(np.sqrt(np.mean(np.sum(np.square(e), axis=-1))))
+           for e in (e_plain, e_ref, e_noK)]
+    assert rms[1] < 0.7 * rms[0], rms
+    assert rms[1] < rms[2], rms
+    assert rms[1] < 0.1, rms
 
 
 def test_aruco_backend_is_less_exact_but_unbiased(rng):
