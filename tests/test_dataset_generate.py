@@ -41,12 +41,13 @@ def test_two_workers_bit_identical(one_worker, tmp_path):
 
 
 def test_dask_backend_bit_identical(one_worker, tmp_path):
-    from distributed import Client, LocalCluster
+    from distributed import LocalCluster
 
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
-                      dashboard_address=None, silence_logs=40) as cluster, \
-            Client(cluster) as client:
-        res = generate(recipe_from_dict(TINY), tmp_path, client=client, progress=False)
+    # the --scheduler path: a running cluster reached by its address
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=None, silence_logs=40) as cluster:
+        res = generate(recipe_from_dict(TINY), tmp_path, scheduler=cluster.scheduler_address,
+                       progress=False)
     assert res.shards_generated == 2
     a, b = tree_bytes(one_worker), tree_bytes(tmp_path)
     assert sorted(a) == sorted(b)

@@ -177,3 +177,20 @@ def test_bop_export_consistent(ds, tmp_path):
                     np.testing.assert_allclose(uv_bop, und, atol=1e-4)
                     n_checked += 1
     assert n_checked > 10
+
+
+def test_info_command_and_contact_sheet(ds_dir, ds, tmp_path, capsys):
+    from tpods_vision.cli import main as tpods
+
+    sheet = tmp_path / "sheet.png"
+    assert tpods(["dataset", "info", str(ds_dir), "--sheet", str(sheet), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert (info["frames"], info["cameras"], info["images"]) == (4, 12, 48)
+    assert info["resolution"] == "160x120"
+    n_vis = sum(len(s.visible_tags) for s in ds)
+    assert info["visible_tags_total"] == n_vis > 0
+    d = [np.linalg.norm(s.T_c_b[k][:3, 3]) for s in ds for k in s.T_c_b if k != s.module]
+    assert info["target_distance_min_m"] == pytest.approx(min(d))
+    img = cv2.imread(str(sheet))
+    assert img is not None and img.shape[0] > 200 and img.shape[1] > 400
+    assert img.std() > 10  # not blank

@@ -98,7 +98,7 @@ def test_sigkill_and_resume_is_identical(recipe_file, reference, tmp_path):
 
 
 def test_partial_shard_is_redone(recipe_file, reference, tmp_path):
-    # simulate a crash inside shard 2: a torn image, a stale temporary, no marker
+    # simulate a crash inside shard 2: a torn image, a stale temporary, no marker;
     out = tmp_path / "partial"
     for rel, data in tree_bytes(reference).items():
         if rel.startswith("images/") or rel.startswith("truth/") or rel.endswith(".done") \
@@ -108,8 +108,10 @@ def test_partial_shard_is_redone(recipe_file, reference, tmp_path):
     (out / marker_path(2)).unlink()
     (out / "images/m0_px/000004.png").write_bytes(b"torn")
     (out / "images/m0_px/.000005.png.abc.tmp").write_bytes(b"junk")
+    # and a torn file in shard 1, whose marker survived (a power cut without fsync)
+    (out / "images/m1_py/000002.png").write_bytes(b"\x89PNG")
     res = generate(load_recipe(recipe_file), out, progress=False)
-    assert res.shards_generated == 1
+    assert res.shards_generated == 2 and res.shards_done_before == 2
     assert tree_bytes(out) == tree_bytes(reference)
 
 
