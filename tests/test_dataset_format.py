@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import datasets
 from datasets.format import (
@@ -206,3 +208,39 @@ def test_symlink_escape_refused(tmp_path):
 def test_missing_manifest_message(tmp_path):
     with pytest.raises(ValueError, match="no manifest"):
         datasets.open(tmp_path)
+
+
+@settings(max_examples=40, deadline=None)
+@given(r=st.floats(0.25, 3.0), b=st.floats(-170.0, 170.0), h=st.floats(-180.0, 180.0),
+       psi=st.floats(-180.0, 180.0), seed=st.integers(0, 2**32))
+def test_plan_places_target_at_range_bearing_heading(r, b, h, psi, seed):
+    """With fixed ranges, T_o_t of the target is planar(r cos b, r sin b, h) exactly."""
+    from tpods_vision.geometry import invert, planar_from_transform, planar_transform
+
+    rec = recipe_from_dict({"dataset": {"seed": seed, "sequences": 1,
+                                        "frames_per_sequence": 1},
+                            "scene": {"range_m": [r, r], "bearing_deg": [b, b],
+                                      "heading_deg": [h, h],
+                                      "observer_heading_deg": [psi, psi]}})
+    st_ = plan_sequence(rec, 0).states[0]
+    T_o_t = invert(planar_transform(*st_[0, :3])) @ planar_transform(*st_[1, :3])
+    x, y, yaw = planar_from_transform(T_o_t)
+    np.testing.assert_allclose([x, y], [r * np.cos(np.deg2rad(b)), r * np.sin(np.deg2rad(b))],
+                               atol=1e-12)
+    assert abs(np.angle(np.exp(1j * (yaw - np.deg2rad(h))))) < 1e-12
+
+
+@settings(max_examples=60, deadline=None)
+@given(parts=st.lists(st.sampled_from(["a", "b", "..", ".", "images", "x.png"]), min_size=1,
+                      max_size=6))
+def test_safe_path_never_escapes(tmp_path_factory, parts):
+    root = tmp_path_factory.getbasetemp() / "safe"
+    root.mkdir(exist_ok=True)
+    rel = "/".join(parts)
+    try:
+        p = safe_path(root, rel)
+    except ValueError:
+        assert ".." in parts
+    else:
+        assert ".." not in parts
+        assert p.resolve().is_relative_to(root.resolve())
