@@ -111,7 +111,8 @@ def plan_sequence(recipe: Recipe, sequence: int) -> SequencePlan:
                 u, v = _body_velocity(psi, vel[k])
                 states[i, k] = (x, y, psi, u, v, rate[k])
     else:  # trajectory: target 1 follows T_o_t rows of the TUM file, others static
-        rows = load_tum(sc.trajectory_file)[sequence * F:(sequence + 1) * F + 1]
+        rows = load_tum(sc.trajectory_file)[:: sc.trajectory_stride]
+        rows = rows[sequence * F:(sequence + 1) * F + 1]
         T_w_o = planar_transform(*poses[0])
         world = []
         for row in rows:

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from tpods_vision.camera import RESOLUTIONS
+from tpods_vision.camera import RESOLUTIONS, CameraIntrinsics
 from tpods_vision.config import ConfigError, bounds, choices, from_dict, read_toml
 from tpods_vision.rig import RigConfig
 
@@ -78,8 +78,11 @@ class SceneSection:
     ``constant_velocity`` (each module gets a world velocity drawn from
     N(0, speed_mps_std^2) per axis and a yaw rate from N(0, yaw_rate_dps_std^2)),
     ``trajectory`` (target 1 follows ``trajectory_file``, a TUM text file
-    ``t x y z qx qy qz qw`` of T_o_t, e.g. written by the closed-loop runner; sequence k
-    starts at row ``k * frames_per_sequence`` of the file, rows are taken in order).
+    ``t x y z qx qy qz qw`` of T_o_t, e.g. ``relative_truth.tum`` of a closed-loop run;
+    every ``trajectory_stride``-th row is used, sequence k starting at used row
+    ``k * frames_per_sequence``; frame times come from the file). The observer stays
+    put: images depend on the relative pose (only the table seen behind the target
+    would differ if the observer moved too).
     """
 
     modules: int = field(default=2, metadata=bounds(2, 16))
@@ -92,6 +95,7 @@ class SceneSection:
     speed_mps_std: float = field(default=0.0, metadata=bounds(0.0, 1.0))
     yaw_rate_dps_std: float = field(default=0.0, metadata=bounds(0.0, 180.0))
     trajectory_file: str | None = None
+    trajectory_stride: int = field(default=1, metadata=bounds(1, 10000))
 
 
 @dataclass(frozen=True)
@@ -102,6 +106,10 @@ class CameraSection:
     ----------
     resolution : str
         OpenMV resolution mode (VGA, QVGA, QQVGA).
+    calibration_file : str, optional
+        OpenCV FileStorage YAML (``tpods calibrate`` output) giving the true camera
+        instead of the OpenMV defaults (then ``resolution`` and ``distortion`` are
+        ignored); relative to the recipe file.
     color : str
         ``gray`` (uint8 H x W) or ``rgb565`` (uint8 H x W x 3, RGB565-quantised).
     distortion : bool
@@ -128,6 +136,7 @@ class CameraSection:
     """
 
     resolution: str = field(default="QQVGA", metadata=choices(*RESOLUTIONS))
+    calibration_file: str | None = None
     color: str = field(default="gray", metadata=choices("gray", "rgb565"))
     distortion: bool = True
     exposure_ms: Pair = field(default=(2.0, 10.0), metadata=bounds(0.0, 200.0))
@@ -210,13 +219,29 @@ def _validate(recipe: Recipe, source: str) -> Recipe:
         if not path.is_file():
             raise ConfigError(source, "scene.trajectory_file", "an existing file", str(path))
         need = recipe.n_frames
-        rows = load_tum(path)
+        rows = load_tum(path)[:: sc.trajectory_stride]
         if len(rows) < need:
             raise ConfigError(source, "scene.trajectory_file",
-                              f"at least sequences * frames_per_sequence = {need} rows",
+                              f"at least sequences * frames_per_sequence = {need} rows "
+                              f"(after trajectory_stride = {sc.trajectory_stride})",
                               f"{len(rows)} rows")
         recipe = dataclasses.replace(recipe, scene=dataclasses.replace(
             sc, trajectory_file=str(path.resolve())))
+    cal = recipe.camera.calibration_file
+    if cal:
+        path = Path(cal)
+        if not path.is_absolute() and source not in ("<config>", "<recipe>"):
+            path = Path(source).parent / path
+        if not path.is_file():
+            raise ConfigError(source, "camera.calibration_file", "an existing OpenCV YAML file",
+                              str(path))
+        try:
+            CameraIntrinsics.from_yaml(path)
+        except ValueError as e:
+            raise ConfigError(source, "camera.calibration_file", f"a readable calibration ({e})",
+                              str(path)) from None
+        recipe = dataclasses.replace(recipe, camera=dataclasses.replace(
+            recipe.camera, calibration_file=str(path.resolve())))
     return recipe
 
 

@@ -52,7 +52,8 @@ class DatasetRenderer:
             sensor = replace(sensor, read_noise_e=0.0)
         self._sensor0 = sensor
         cfg = RenderConfig(camera=CameraConfig(resolution=cam.resolution,
-                                               distortion=cam.distortion),
+                                               distortion=cam.distortion,
+                                               calibration_file=cam.calibration_file),
                            sensor=sensor, supersample=cam.supersample)
         self.geometry = ModuleGeometry(params=ModuleParams(), rig=recipe.rig)
         self.renderer = Renderer(cfg, self.geometry)

@@ -244,3 +244,19 @@ def test_safe_path_never_escapes(tmp_path_factory, parts):
     else:
         assert ".." not in parts
         assert p.resolve().is_relative_to(root.resolve())
+
+
+def test_trajectory_stride_and_calibration_key(tmp_path):
+    rows = [f"{0.02 * i:.2f} {0.5 + 0.001 * i:.4f} 0 0 0 0 1 0" for i in range(30)]
+    (tmp_path / "rel.tum").write_text("\n".join(rows) + "\n")
+    (tmp_path / "r.toml").write_text('[dataset]\nsequences = 2\nframes_per_sequence = 3\n'
+                                     '[scene]\nmotion = "trajectory"\n'
+                                     'trajectory_file = "rel.tum"\ntrajectory_stride = 5\n')
+    p = plan_sequence(load_recipe(tmp_path / "r.toml"), 1)
+    np.testing.assert_allclose(p.times, [0.0, 0.1, 0.2], atol=1e-12)  # rows 15, 20, 25
+    d = np.hypot(*(p.states[:, 1, :2] - p.states[:, 0, :2]).T)
+    np.testing.assert_allclose(d, [0.515, 0.520, 0.525], atol=1e-12)
+    (tmp_path / "c.toml").write_text('[camera]\ncalibration_file = "nope.yaml"\n')
+    with pytest.raises(ConfigError) as e:
+        load_recipe(tmp_path / "c.toml")
+    assert e.value.key == "camera.calibration_file"

@@ -68,3 +68,31 @@ def test_other_seed_differs_and_rerun_is_noop(one_worker, tmp_path):
     generate(recipe_from_dict(other), tmp_path, progress=False)
     img = "images/m0_px/000000.png"
     assert tree_bytes(tmp_path)[img] != before[img]
+
+
+def test_calibration_file_is_the_true_camera(tmp_path):
+    import numpy as np
+
+    import datasets
+    from tpods_vision.camera import openmv_h7
+
+    cal = openmv_h7("QQVGA")
+    cal = type(cal)(width=160, height=120, fx=cal.fx * 1.05, fy=cal.fy * 1.04, cx=81.0,
+                    cy=58.5, dist=(-0.2, 0.05, 0.001, -0.001, 0.0))
+    cal.to_yaml(tmp_path / "cam.yaml")
+    rec = {"dataset": {"sequences": 1, "frames_per_sequence": 1},
+           "camera": dict(TINY["camera"], calibration_file=str(tmp_path / "cam.yaml"))}
+    generate(recipe_from_dict(rec), tmp_path / "ds", progress=False)
+    ds = datasets.open(tmp_path / "ds")
+    got = ds.intrinsics("m1/-y")
+    np.testing.assert_allclose([got.fx, got.fy, got.cx, got.cy, *got.dist],
+                               [cal.fx, cal.fy, cal.cx, cal.cy, *cal.dist], rtol=1e-12)
+    # the stored corners follow that camera
+    s = next(x for x in ds if x.visible_tags)
+    lay = {t["id"]: t for m in ds.manifest["tags"].values() for t in m}
+    from tpods_vision.rig import tag_corners_t
+
+    t = s.visible_tags[0]
+    T = s.T_c_b[t.module] @ np.asarray(lay[t.id]["T_b_t"])
+    uv = cal.project(tag_corners_t(lay[t.id]["edge_m"]) @ T[:3, :3].T + T[:3, 3])
+    np.testing.assert_allclose(uv, t.corners_px, atol=1e-9)
