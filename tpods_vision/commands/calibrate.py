@@ -1,0 +1,239 @@
+"""``tpods calibrate``: camera intrinsics, rig extrinsics, and what calibration buys.
+
+``tpods calibrate intrinsics --images DIR | --simulate [--views N] --out FILE.yaml``
+    ChArUco (or checkerboard) calibration with ``cv2.calibrateCameraExtended``; the
+    result is OpenCV FileStorage YAML (camera_matrix, distortion_coefficients,
+    image_width, image_height, rms_px, n_views, n_corners, std_*), the format
+    ``[camera].calibration_file`` loads.
+``tpods calibrate extrinsics --simulate [--intrinsics FILE.yaml] [--out FILE.json]``
+    Each camera's T_b_c from a fixed board seen while the module turns on the table,
+    compared with the (mis-mounted) truth, the nominal rig and cv2.calibrateHandEye.
+``tpods calibrate report``
+    Pose error of the pose stage on the same rendered frames with the true, the
+    estimated and the nominal (datasheet) calibration.
+
+Randomness: one ``numpy.random.SeedSequence(seed)`` per run, spawned into the
+intrinsics, extrinsics and report parts, so each part's images do not depend on
+which other parts run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from tpods_vision.report import emit_json, table
+
+_PARTS = {"intrinsics": 0, "extrinsics": 1, "report": 2}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--config", metavar="FILE", help="calibration TOML overriding "
+                        "configs/calibration.toml ([board], [views], [intrinsics], ...)")
+    common.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    common.add_argument("--json", action="store_true", help="print one JSON object")
+
+    p = sub.add_parser("intrinsics", parents=[common], help="camera matrix and distortion "
+                       "from board images (real folder or simulated)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--images", metavar="DIR", help="folder of PNG/JPEG board images")
+    src.add_argument("--simulate", action="store_true",
+                     help="render a calibration sequence from the [true_camera] model")
+    p.add_argument("--views", type=int, default=24, metavar="N",
+                   help="simulated views (default 24)")
+    p.add_argument("--out", metavar="FILE.yaml", required=True,
+                   help="OpenCV FileStorage YAML to write")
+    p.add_argument("--save-images", metavar="DIR",
+                   help="also write the simulated images as PNG (a folder --images reads)")
+
+    p = sub.add_parser("extrinsics", parents=[common], help="each camera's T_b_c from a "
+                       "fixed board seen while the module turns (simulated)")
+    p.add_argument("--simulate", action="store_true", required=True,
+                   help="render the turning module (the only data source so far)")
+    p.add_argument("--intrinsics", metavar="FILE.yaml",
+                   help="intrinsics to use (default: the true simulated camera)")
+    p.add_argument("--mount-error-deg", type=float, default=None,
+                   help="override [extrinsics].mount_error_deg")
+    p.add_argument("--mount-error-mm", type=float, default=None,
+                   help="override [extrinsics].mount_error_mm")
+    p.add_argument("--out", metavar="FILE.json", help="write T_b_c per camera as JSON")
+
+    p = sub.add_parser("report", parents=[common], help="pose error with true / estimated "
+                       "/ nominal calibration on the same rendered frames")
+    p.add_argument("--views", type=int, default=24, metavar="N",
+                   help="intrinsic calibration views (default 24)")
+    p.add_argument("--frames", type=int, default=40, metavar="N",
+                   help="rendered test frames (default 40)")
+    p.add_argument("--plot", metavar="FILE.png", help="error distribution plot")
+
+
+def _rng(cfg, args, part: str) -> np.random.Generator:
+    seed = cfg.seed if args.seed is None else args.seed
+    return np.random.default_rng(np.random.SeedSequence(seed).spawn(3)[_PARTS[part]])
+
+
+def _intrinsics_summary(res, truth=None) -> dict:
+    k = res.intrinsics
+    out = {"rms_px": res.rms_px, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy,
+           "dist": list(k.dist), "image_width": k.width, "image_height": k.height,
+           "n_views": len(res.used), "n_corners": res.n_corners, "std": res.std,
+           "per_view_rms_px": res.per_view_rms,
+           "dropped": [{"view": n, "reason": r} for n, r in res.dropped]}
+    if truth is not None:
+        for name in ("fx", "fy", "cx", "cy"):
+            t = getattr(truth, name)
+            out[f"{name}_true"] = t
+            out[f"{name}_err"] = getattr(k, name) - t
+            out[f"{name}_rel_err"] = (getattr(k, name) - t) / t
+        out["dist_true"] = list(truth.dist)
+    return out
+
+
+def _run_intrinsics(args, cfg) -> int:
+    from calibration.boards import Board
+    from calibration.config import sensor_config
+    from calibration.intrinsics import calibrate_folder, calibrate_images
+    from calibration.simulate import simulate_sequence
+
+    board = Board(cfg.board)
+    truth = None
+    if args.simulate:
+        if args.views < 1:
+            raise ValueError(f"--views must be >= 1, got {args.views}")
+        truth = cfg.true_camera.intrinsics()
+        seq = simulate_sequence(board, truth, args.views, _rng(cfg, args, "intrinsics"),
+                                cfg.views, cfg.print, sensor_config(), progress=True)
+        if args.save_images:
+            import cv2
+
+            from tpods_vision.io import write_bytes
+
+            for n, img in zip(seq.names, seq.images, strict=True):
+                ok, buf = cv2.imencode(".png", img)
+                write_bytes(Path(args.save_images) / f"{n}.png", buf.tobytes())
+        res = calibrate_images(dict(zip(seq.names, seq.images, strict=True)), board,
+                               cfg.intrinsics, progress=True)
+    else:
+        res = calibrate_folder(args.images, board, cfg.intrinsics, progress=True)
+    res.write_yaml(args.out)
+    summary = _intrinsics_summary(res, truth)
+    summary["out"] = str(args.out)
+    if args.json:
+        emit_json(summary)
+        return 0
+    k = res.intrinsics
+    rows = []
+    for name in ("fx", "fy", "cx", "cy"):
+        t = getattr(truth, name) if truth else None
+        rows.append([name + " [px]", getattr(k, name), res.std[name], t,
+                     None if t is None else getattr(k, name) - t,
+                     None if t is None else 100 * (getattr(k, name) - t) / t])
+    for i, name in enumerate(("k1", "k2", "p1", "p2", "k3")):
+        t = truth.dist[i] if truth else None
+        rows.append([name, k.dist[i], res.std[name], t, None if t is None else k.dist[i] - t,
+                     None])
+    print(table(["param", "estimate", "std", "truth", "error", "error %"], rows,
+                title=f"intrinsics: {len(res.used)} views, {res.n_corners} corners, "
+                      f"RMS {res.rms_px:.3f} px -> {args.out}"))
+    if res.dropped:
+        print()
+        print(table(["dropped view", "reason"], [list(d) for d in res.dropped]))
+    return 0
+
+
+def _run_extrinsics(args, cfg) -> int:
+    from dataclasses import replace
+
+    from calibration.boards import Board
+    from calibration.config import sensor_config
+    from calibration.extrinsics import estimate_extrinsics, pose_error, simulate_extrinsics
+    from calibration.simulate import BoardImager
+    from tpods_vision.camera import CameraIntrinsics
+    from tpods_vision.io import write_json
+    from tpods_vision.rig import camera_extrinsics
+
+    ecfg = cfg.extrinsics
+    if args.mount_error_deg is not None:
+        ecfg = replace(ecfg, mount_error_deg=args.mount_error_deg)
+    if args.mount_error_mm is not None:
+        ecfg = replace(ecfg, mount_error_mm=args.mount_error_mm)
+    board = Board(cfg.board)
+    truth_intr = cfg.true_camera.intrinsics()
+    intr = CameraIntrinsics.from_yaml(args.intrinsics) if args.intrinsics else truth_intr
+    imager = BoardImager(board, truth_intr, cfg.print, sensor_config())
+    data = simulate_extrinsics(board, truth_intr, ecfg, _rng(cfg, args, "extrinsics"),
+                               imager=imager, progress=True)
+    res = estimate_extrinsics(data, intr, board, ecfg)
+    cams = {}
+    for c, e in res.cameras.items():
+        T_true = data.truth_T_b_c[c]
+        he = res.handeye.get(c)
+        cams[c] = {"T_b_c": e.T_b_c, "views": e.views, "rms_px": e.rms_px,
+                   "std_rot_deg": e.std_rot_deg, "std_trans_mm": e.std_trans_mm,
+                   "T_b_c_true": T_true,
+                   "rot_err_deg": pose_error(e.T_b_c, T_true)[0],
+                   "trans_err_mm": pose_error(e.T_b_c, T_true)[1],
+                   "nominal_rot_err_deg": pose_error(camera_extrinsics(c), T_true)[0],
+                   "nominal_trans_err_mm": pose_error(camera_extrinsics(c), T_true)[1],
+                   "handeye_rot_err_deg": None if he is None else pose_error(he, T_true)[0],
+                   "handeye_trans_err_mm": None if he is None else pose_error(he, T_true)[1]}
+    summary = {"rms_px": res.rms_px, "n_corners": res.n_corners, "images": data.images,
+               "views": len(data.observations), "intrinsics": args.intrinsics or "true",
+               "mount_error_deg": ecfg.mount_error_deg, "mount_error_mm": ecfg.mount_error_mm,
+               "board_T_w_p": res.T_w_p, "board_T_w_p_true": data.truth_T_w_p,
+               "cameras": cams}
+    if args.out:
+        write_json(args.out, {"convention": "T_b_c: camera pose in the module body frame, "
+                              "p_b = T_b_c @ p_c [m]",
+                              "cameras": {c: {"T_b_c": v["T_b_c"].tolist(),
+                                              "std_rot_deg": v["std_rot_deg"].tolist(),
+                                              "std_trans_mm": v["std_trans_mm"].tolist()}
+                                          for c, v in cams.items()},
+                              "rms_px": res.rms_px})
+        summary["out"] = str(args.out)
+    if args.json:
+        emit_json(summary)
+        return 0
+    rows = [[c, v["views"], v["rms_px"], v["rot_err_deg"], v["trans_err_mm"],
+             float(np.max(v["std_rot_deg"])), float(np.max(v["std_trans_mm"])),
+             v["nominal_rot_err_deg"], v["nominal_trans_err_mm"], v["handeye_rot_err_deg"]]
+            for c, v in cams.items()]
+    print(table(["camera", "views", "rms px", "rot err deg", "trans err mm", "max std deg",
+                 "max std mm", "nominal deg", "nominal mm", "hand-eye deg"], rows,
+                title=f"extrinsics: {len(data.observations)} board views of {data.images} "
+                      f"images, {res.n_corners} corners, RMS {res.rms_px:.3f} px "
+                      f"(mis-mount std {ecfg.mount_error_deg} deg / {ecfg.mount_error_mm} mm)"))
+    return 0
+
+
+def _run_report(args, cfg) -> int:
+    from calibration.report import calibration_report, plot_report
+
+    rep = calibration_report(cfg, views=args.views, frames=args.frames,
+                             rng_intrinsics=_rng(cfg, args, "intrinsics"),
+                             rng_extrinsics=_rng(cfg, args, "extrinsics"),
+                             rng_frames=_rng(cfg, args, "report"), progress=True)
+    if args.plot:
+        plot_report(rep, args.plot)
+    if args.json:
+        emit_json(rep.summary())
+        return 0
+    print(rep.table())
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    from calibration.config import load_calibration_config
+
+    cfg = load_calibration_config(args.config)
+    try:
+        return {"intrinsics": _run_intrinsics, "extrinsics": _run_extrinsics,
+                "report": _run_report}[args.action](args, cfg)
+    except ValueError as e:
+        print(f"tpods calibrate {args.action}: {e}", file=sys.stderr)
+        return 2
