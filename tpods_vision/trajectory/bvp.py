@@ -26,6 +26,7 @@ import numpy as np
 from scipy.integrate import solve_bvp
 
 from tpods_vision.trajectory import pmp
+from tpods_vision.trajectory._threads import single_blas
 from tpods_vision.trajectory.check import hamiltonian_spread, propagate
 from tpods_vision.trajectory.problem import TrajectoryConfig, TrajectoryProblem
 from tpods_vision.trajectory.result import TrajectoryResult
@@ -137,7 +138,7 @@ def _solve(problem: TrajectoryProblem, tau: np.ndarray, y_scaled: np.ndarray, bo
     def bc(ya: np.ndarray, yb: np.ndarray) -> np.ndarray:
         return np.concatenate([ya[:6] - b0, yb[:6] - bf])
 
-    with np.errstate(over="ignore", invalid="ignore"):
+    with np.errstate(over="ignore", invalid="ignore"), single_blas():
         tol = cfg.bvp_tol if tol is None else tol
         sol = solve_bvp(fun, bc, tau, y_scaled, tol=tol, max_nodes=cfg.max_nodes, bc_tol=tol)
     return _Stage(sol, eps, bounded, bool(sol.success), str(sol.message))

@@ -19,7 +19,6 @@ SLSQP's tolerances are relative.
 from __future__ import annotations
 
 import time
-from contextlib import nullcontext
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -27,12 +26,8 @@ import numpy as np
 from scipy.optimize import minimize
 
 from tpods_vision.dynamics import Plant
-
-try:  # SLSQP's dense LAPACK calls thrash when OpenBLAS threads compete on a busy machine
-    from threadpoolctl import threadpool_limits
-except ImportError:  # pragma: no cover - declared dependency; degrade to default threads
-    threadpool_limits = None
 from tpods_vision.trajectory import pmp
+from tpods_vision.trajectory._threads import single_blas
 from tpods_vision.trajectory.bvp import scales
 from tpods_vision.trajectory.check import propagate
 from tpods_vision.trajectory.problem import TrajectoryProblem
@@ -209,8 +204,7 @@ def solve_direct(problem: TrajectoryProblem, objective: Objective = "energy",
         if problem.bounded:
             z0 = np.clip(z0, 0.0, problem.thrust_max / tc)
     t0 = time.perf_counter()
-    limiter = threadpool_limits(1, user_api="blas") if threadpool_limits else nullcontext()
-    with limiter:
+    with single_blas():
         res = minimize(obj, z0, jac=True, method="SLSQP", bounds=bnds,
                        constraints=[{"type": "eq", "fun": con, "jac": con_jac}],
                        options={"maxiter": maxiter, "ftol": ftol})

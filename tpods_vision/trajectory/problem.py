@@ -143,7 +143,7 @@ class TrajectoryConfig:
     eps_start: float = field(default=0.5, metadata=bounds(0.0, None, lo_open=True))
     eps_end: float = field(default=1e-5, metadata=bounds(0.0, None, lo_open=True))
     continuation_steps: int = field(default=10, metadata=bounds(1, 1000))
-    direct_intervals: int = field(default=100, metadata=bounds(2, 5000))
+    direct_intervals: int = field(default=60, metadata=bounds(2, 5000))
     direct_substeps: int = field(default=2, metadata=bounds(1, 100))
     samples: int = field(default=301, metadata=bounds(2, 10**6))
     final_tol: float = field(default=1e-6, metadata=bounds(0.0, None, lo_open=True))
