@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as sla
 
+from tpods_vision.analysis import linearize
 from tpods_vision.dynamics import Plant
 
 
@@ -76,15 +77,10 @@ def rigid_body_model(plant: Plant) -> tuple[np.ndarray, np.ndarray]:
 
     A = [[0, I3], [0, 0]]; B = [[0], [diag(1/m, 1/m, 1/Izz) @ B_thr]]. At this point
     the rotated and the paper's kinematics coincide (R(0) = I, Coriolis terms vanish).
-    Tests check these against central finite differences of ``plant.f``.
+    Computed by :func:`tpods_vision.analysis.linearize`; tests check it against
+    central finite differences of ``plant.f``.
     """
-    p = plant.params
-    n_thr = plant.B.shape[1]
-    A = np.zeros((6, 6))
-    A[0:3, 3:6] = np.eye(3)
-    B = np.zeros((6, n_thr))
-    B[3:6, :] = np.diag([1.0 / p.mass_kg, 1.0 / p.mass_kg, 1.0 / p.izz]) @ plant.B
-    return A, B
+    return linearize(plant, np.zeros(6))
 
 
 def design_model(plant: Plant, lag_tau_s: float | None = None,

@@ -2,13 +2,14 @@
 
 * ``step-x``: 0.1 m step in x from rest at the origin;
 * ``step-psi``: 30 deg step in heading;
-* ``sine``: x = 0.2 sin(2 pi t / 30), y = 0.2 sin(2 pi t / 30 + 90 deg): a 0.2 m
-  circle in 30 s. The paper's Figures 7-8 say only "in x and y". In phase (a line
-  along the diagonal, ``sine-diag``) the peak acceleration 0.2 (2 pi / 30)^2 sqrt 2
-  = 0.0124 m/s^2 exceeds what the X configuration can give along its diagonals at
-  psi = 0 (Tmax / m = 0.0110 m/s^2: one thruster pushes along the diagonal, the two
-  perpendicular ones balance its moment), so every controller saturates near the
-  peaks; the circle needs 0.0088 m/s^2 in every direction and is feasible.
+* ``sine``: x = 0.2 sin(2 pi t / 30), y = 0.2 sin(2 pi t / 30 + 90 deg) - 0.2: a
+  0.2 m circle in 30 s through the start point. The paper's Figures 7-8 say only
+  "in x and y". In phase (a line along the diagonal, ``sine-diag``) the peak
+  acceleration 0.2 (2 pi / 30)^2 sqrt 2 = 0.0124 m/s^2 exceeds what the X
+  configuration can give along its diagonals at psi = 0 (Tmax / m = 0.0110 m/s^2:
+  one thruster pushes along the diagonal, the two perpendicular ones balance its
+  moment), so every controller saturates near the peaks; the circle needs
+  0.0088 m/s^2 in every direction and is feasible.
 * ``sine-diag``: the in-phase variant, kept to show that saturation.
 
 Every run uses the PWM actuators (10 Hz, FESTO valve delays) followed by the 0.1 s
@@ -95,8 +96,9 @@ def scenario_reference(name: str, sc: ScenarioConfig) -> tuple[Reference, np.nda
     if name in ("sine", "sine-diag"):
         ph = np.radians(90.0) if name == "sine" else 0.0
         a = sc.sine_amplitude_m
+        # the circle is offset so that it starts at the module (y(0) = 0)
         ref = Reference.sine((a, a, 0.0), sc.sine_period_s, phase=(0.0, ph, 0.0),
-                             offset=(0.0, 0.0, psi0))
+                             offset=(0.0, -a if name == "sine" else 0.0, psi0))
         return ref, x0, sc.sine_period_s * sc.sine_periods
     raise ValueError(f"unknown scenario {name!r}; expected one of {list(SCENARIOS)}")
 
