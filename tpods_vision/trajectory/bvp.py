@@ -291,4 +291,4 @@ def _finish(problem: TrajectoryProblem, cfg: TrajectoryConfig, st: _Stage,
         min_thrust=float(np.min(thrusts)), max_thrust=float(np.max(thrusts)),
         direct_cost=direct_cost, t=t, states=y[:, :6], thrusts=thrusts,
         objective="energy", method="indirect", fuel=prop.fuel, energy=prop.energy,
-        final_state_residual=resid, extras=extras)
+        final_state_residual=resid, extras=extras, propagated_states=prop.states)

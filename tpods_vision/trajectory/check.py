@@ -26,7 +26,8 @@ class Propagation:
     energy : float
         int_0^tf 1/2 |T|^2 dt [N^2 s] (integrated with the states).
     fuel : float
-        int_0^tf sum_i T_i dt [N s].
+        int_0^tf sum_i |T_i| dt [N s] (= int sum T for admissible T >= 0; the absolute
+        value keeps the unbounded solution's figure meaningful).
     nfev : int
         Right-hand-side evaluations.
     """
@@ -44,8 +45,8 @@ def propagate(plant: Plant, state0: np.ndarray, thrust_fn: Callable[[float], np.
               atol: float = 1e-13, breakpoints: np.ndarray | None = None) -> Propagation:
     """Integrate ``s' = f(s, T(t))`` with solve_ivp (DOP853) plus the running costs.
 
-    The augmented state is (s, e, q) with ``e' = 1/2 |T|^2`` and ``q' = sum T``, so the
-    energy and fuel of the history come with the same accuracy as the state.
+    The augmented state is (s, e, q) with ``e' = 1/2 |T|^2`` and ``q' = sum |T|``, so the
+    energy and fuel (``q' = sum |T|``) of the history come with the same accuracy as the state.
 
     Parameters
     ----------
@@ -65,7 +66,7 @@ def propagate(plant: Plant, state0: np.ndarray, thrust_fn: Callable[[float], np.
     """
     def rhs(t: float, z: np.ndarray) -> np.ndarray:
         T = np.asarray(thrust_fn(t), dtype=np.float64)
-        return np.concatenate([plant.f(z[:6], T), [0.5 * T @ T, T.sum()]])
+        return np.concatenate([plant.f(z[:6], T), [0.5 * T @ T, np.abs(T).sum()]])
 
     edges = [0.0, float(tf)]
     if breakpoints is not None:

@@ -256,8 +256,9 @@ def direct_result(problem: TrajectoryProblem, sol: DirectSolution, objective: Ob
     return TrajectoryResult(
         cost=cost, converged=converged, message=msg, final_state_error=err,
         hamiltonian_spread=None, min_thrust=float(sol.thrusts.min()),
-        max_thrust=float(sol.thrusts.max()), direct_cost=sol.cost, t=t, states=prop.states,
+        max_thrust=float(sol.thrusts.max()), direct_cost=sol.cost, t=t, states=sol.states,
         thrusts=thr, objective=objective, method="direct", fuel=prop.fuel,
         energy=prop.energy, final_state_residual=resid,
         extras={"intervals": N, "nit": sol.nit, **sol.extras,
-                "kinematics": pl.kinematics, "tf_s": tf, "thrust_max_N": problem.thrust_max})
+                "kinematics": pl.kinematics, "tf_s": tf, "thrust_max_N": problem.thrust_max},
+        propagated_states=prop.states)

@@ -101,13 +101,16 @@ class TrajectoryResult:
     method : str
         "indirect" (TPBVP) or "direct".
     fuel : float
-        int sum T dt [N s] of this thrust history (the cold-gas budget).
+        int sum |T| dt [N s] of this thrust history (the cold-gas budget; |T| only
+        matters for the unbounded solution, whose negative thrusts are not physical).
     energy : float
         int 1/2 |T|^2 dt [N^2 s] of this thrust history.
     final_state_residual : ndarray (6,)
         s(tf) - sf after forward propagation [SI].
     extras : dict
         Solver details (mesh size, continuation steps, timings, ...).
+    propagated_states : ndarray (N, 6) or None
+        States at ``t`` from forward propagation of the thrust history (the check).
     """
 
     cost: float
@@ -127,8 +130,12 @@ class TrajectoryResult:
     energy: float = float("nan")
     final_state_residual: np.ndarray = field(default_factory=lambda: np.full(6, np.nan))
     extras: dict = field(default_factory=dict)
+    propagated_states: np.ndarray | None = None
 
     def __post_init__(self) -> None:
+        if self.propagated_states is not None:
+            object.__setattr__(self, "propagated_states",
+                               _frozen(self.propagated_states, (6,), "propagated_states"))
         object.__setattr__(self, "t", _frozen(self.t))
         object.__setattr__(self, "states", _frozen(self.states, (6,), "states"))
         thr = np.asarray(self.thrusts, dtype=np.float64)
@@ -181,4 +188,5 @@ class TrajectoryResult:
             "t": self.t,
             "states": self.states,
             "thrusts": self.thrusts,
+            "propagated_states": self.propagated_states,
         }

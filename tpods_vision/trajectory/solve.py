@@ -6,7 +6,7 @@ import dataclasses
 
 from tpods_vision.dynamics import Plant
 from tpods_vision.params import ModuleParams
-from tpods_vision.thrusters import x_config
+from tpods_vision.thrusters import ThrusterConfig, x_config
 from tpods_vision.trajectory.bvp import solve_tpbvp
 from tpods_vision.trajectory.direct import direct_result, solve_direct
 from tpods_vision.trajectory.problem import TrajectoryConfig, TrajectoryProblem, pose_at_rest
@@ -14,14 +14,18 @@ from tpods_vision.trajectory.result import TrajectoryResult
 
 
 def problem_from_config(cfg: TrajectoryConfig, params: ModuleParams | None = None,
-                        bounded: bool = True) -> TrajectoryProblem:
-    """The rest-to-rest transfer a config describes (X thrusters, the module's params).
+                        bounded: bool = True,
+                        thrusters: ThrusterConfig | None = None) -> TrajectoryProblem:
+    """The rest-to-rest transfer a config describes.
 
+    ``params`` (default: the paper's module) and ``thrusters`` (default: the X layout
+    for ``params.arm_m``) give the plant, ``cfg.model`` its kinematics.
     ``cfg.thrust_max_N=None`` takes the module's ``thrust_max_N``; ``bounded=False``
     drops the bound.
     """
     params = params or ModuleParams()
-    plant = Plant(params=params, thrusters=x_config(params.arm_m), kinematics=cfg.model)
+    thrusters = thrusters or x_config(params.arm_m)
+    plant = Plant(params=params, thrusters=thrusters, kinematics=cfg.model)
     tmax = cfg.thrust_max_N if cfg.thrust_max_N is not None else params.thrust_max_N
     return TrajectoryProblem(plant, pose_at_rest(cfg.from_state), pose_at_rest(cfg.to_state),
                              cfg.tf_s, tmax if bounded else None)
