@@ -12,8 +12,9 @@ Large angles. The gains are designed on the model linearised at psi = 0. The
 rigid-body dynamics are invariant to translation and rotation of the world frame,
 so at any heading the same gains apply to the error expressed in the *current
 body frame*: ``e_p = R(psi)' (p - p_ref)``, ``e_psi = wrap(psi - psi_ref)``,
-``e_v = v_b - R(psi)' v_ref_w``. (Feeding world-frame errors to the psi = 0 gains
-pushes in the wrong direction at psi = 90 deg and destabilises at 180 deg.)
+``e_v = v_b - R(psi)' v_ref_w``. (Feeding world-frame position errors to the
+psi = 0 gains would push sideways at psi = 90 deg and, since R(180 deg) = -I, turn
+the position feedback positive at 180 deg.)
 
 Thrust lag. With ``lag_in_design`` the design model carries the actual thrusts as
 states; the controller predicts them from its own (allocated) commands with the
