@@ -11,7 +11,8 @@ Measured:
   atomic writes + Parquet + markers + manifest; per-frame cost vs rendering alone;
 - generation, 2 workers (``spawn`` processes, each creating its own EGL renderer):
   wall-clock speed-up over 1 worker, with and without the workers' start-up
-  (measured as the time to the first finished shard minus one shard's steady time).
+  (start-up measured separately: a spawn pool of 2 importing everything and building
+  its renderers).
 The machine is shared: timings are pessimistic.
 """
 
@@ -41,6 +42,25 @@ def machine() -> dict:
             "load_avg_1min": os.getloadavg()[0],
             "python": platform.python_version(), "numpy": np.__version__,
             "opencv": cv2.__version__}
+
+
+def _warm_worker(recipe_json: str) -> int:
+    """In a fresh spawned process: import everything and build the renderer."""
+    from datasets.generate import _renderer
+
+    _renderer(recipe_json)
+    return os.getpid()
+
+
+def worker_startup_s(recipe_json: str, workers: int = 2) -> float:
+    """Wall time for a ``spawn`` pool of ``workers`` to be ready to render."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        list(pool.map(_warm_worker, [recipe_json] * workers))
+    return time.perf_counter() - t0
 
 
 def main() -> int:
@@ -100,14 +120,16 @@ def main() -> int:
                    for p in (tmp / "w2-0").rglob("*") if p.is_file())
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    # start-up of a spawned worker: imports + EGL context + renderer resources; each of
+    # start-up of the spawned workers: imports + EGL context + renderer resources; each of
     # the 2 workers pays it once, in parallel
-    gen2_steady = max(gen2_s - init_s, 1e-9)
+    startup_s = min(worker_startup_s(recipe.to_json()) for _ in range(args.repeat))
+    gen2_steady = max(gen2_s - startup_s, 1e-9)
     out = {
         "machine": machine(),
         "recipe": {"resolution": recipe.camera.resolution, "cameras": n_cam, "frames": n,
                    "sequences": recipe.dataset.sequences},
         "renderer_init_s": init_s,
+        "spawn_2_workers_startup_s": startup_s,
         "render_only_frames_per_s": n / render_s,
         "png_encode_ms_per_image": png_ms,
         "gen_1_worker_frames_per_s": n / gen1_s,
