@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from tpods_vision.dynamics import wrap_angle
 from tpods_vision.ekf import EstimatorConfig, RelativeEKF
+from tpods_vision.geometry import planar_transform
 from tpods_vision.measmodel import MeasModelConfig, planar_cov
 from tpods_vision.report import emit_json, machine_info, table
 
@@ -49,18 +50,30 @@ def run_range(renderer, estimator, rng_m: float, frames: int, seed: int) -> dict
                                             ModuleState(rng_m, 0.0, 150.0)))
     truth = np.array([rng_m, 0.0, float(wrap_angle(yaw))])
     meas, t_render, t_pose = [], 0.0, 0.0
+    # EKF over the rendered sequence (static truth, on-time, default tuning); its
+    # prediction places the pose stage's detection windows, as in the closed loop
+    f = RelativeEKF(EstimatorConfig())
+    est_e, nees = [], []
     for k in tqdm(range(frames), desc=f"render {rng_m:.2f} m", leave=False, file=sys.stderr):
         t = 0.1 * k
         t0 = time.perf_counter()
         fs = renderer.render(scene, t).frameset
         t1 = time.perf_counter()
-        ms = [m for m in estimator.estimate(fs, 0) if m.target == 1]
+        pred = {1: planar_transform(*f.relative_pose())} if f.initialised else None
+        ms = [m for m in estimator.estimate(fs, 0, pred) if m.target == 1]
         t_pose += time.perf_counter() - t1
         t_render += t1 - t0
-        if ms:
-            meas.append(ms[0])
-    if not meas:
-        raise RuntimeError(f"no detections of the target at {rng_m} m")
+        f.predict_to(t, np.zeros(3))
+        for m in ms[:1]:
+            meas.append(m)
+            f.update(m)
+        if f.initialised:
+            ee = f.relative_pose() - truth
+            ee[2] = wrap_angle(ee[2])
+            est_e.append(ee)
+            nees.append(float(ee @ np.linalg.solve(f.relative_pose_cov(), ee)))
+    if not meas or not est_e:
+        raise RuntimeError(f"too few detections of the target at {rng_m} m")
     z = np.array([m.best.planar for m in meas])
     C = np.array([m.best.cov3 for m in meas])
     e = z - truth
@@ -69,22 +82,12 @@ def run_range(renderer, estimator, rng_m: float, frames: int, seed: int) -> dict
     rep = _los_errors(np.sqrt(np.array([np.diag(c) for c in C])), truth)
     law = planar_cov(truth, MeasModelConfig())
     d2 = np.einsum("ni,nij,nj->n", e, np.linalg.inv(C), e)
-    # EKF over the rendered sequence (static truth, on-time, default tuning)
-    f = RelativeEKF(EstimatorConfig())
-    est_e, nees = [], []
-    for m in meas:
-        f.predict_to(m.t, np.zeros(3))
-        f.update(m)
-        if f.initialised:
-            ee = f.relative_pose() - truth
-            ee[2] = wrap_angle(ee[2])
-            est_e.append(ee)
-            nees.append(float(ee @ np.linalg.solve(f.relative_pose_cov(), ee)))
     est_e = np.array(est_e)
     half = len(est_e) // 4          # leave out the first quarter (convergence)
     return {
         "range_m": rng_m, "frames": frames, "measured": len(meas),
-        "kinds": sorted({m.kind for m in meas}),
+        "kinds": {k: sum(m.kind == k for m in meas) for k in ("rig", "multi", "single")},
+        "ekf_counters": dict(f.counters),
         "std_depth_mm": 1e3 * float(np.std(comp[:, 0])),
         "std_lateral_mm": 1e3 * float(np.std(comp[:, 1])),
         "std_yaw_deg": float(np.rad2deg(np.std(comp[:, 2]))),
@@ -124,10 +127,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print("machine:", ", ".join(f"{k}={v}" for k, v in info.items()))
     print("(timings on a shared, loaded 2-core machine: pessimistic)")
-    print(table(["range m", "n", "depth std/bias/rep/law mm", "lat std/bias/rep/law mm",
+    print(table(["range m", "n", "kinds r/m/s", "depth std/bias/rep/law mm",
+                 "lat std/bias/rep/law mm",
                  "yaw std/bias/rep/law deg", "raw d2", "raw mm", "EKF mm", "EKF NEES",
                  "render ms", "pose ms"],
-                [[r["range_m"], r["measured"],
+                [[r["range_m"], r["measured"], "/".join(str(v) for v in r["kinds"].values()),
                   "/".join(f"{r[k]:.3f}" for k in ("std_depth_mm", "bias_depth_mm",
                                                    "reported_depth_mm", "law_depth_mm")),
                   "/".join(f"{r[k]:.3f}" for k in ("std_lateral_mm", "bias_lateral_mm",

@@ -319,3 +319,31 @@ def test_bad_inputs_raise():
         f.predict_to(0.5)
     with pytest.raises(ValueError, match="observer_accel"):
         f.predict_to(2.0, np.zeros(2))
+
+
+def test_recovers_from_initialising_on_a_mirrored_ippe_pose(rng):
+    """Two single-tag measurements whose wrong IPPE solution ranks first initialise the
+    filter on the mirrored pose; later single-tag measurements keep confirming it (their
+    wrong candidate is the Mahalanobis-nearest), but the unambiguous rig measurements are
+    gated, and ``max_gated_run`` of them in a row end the track: it re-initialises on
+    the truth."""
+    cfg = EstimatorConfig(max_gated_run=4)
+    f = RelativeEKF(cfg)
+    truth = np.array([0.7, 0.0, np.deg2rad(150)])
+    flipped = flip_pose(truth)
+    for k in range(2):
+        f.predict_to(0.1 * k)
+        f.update(_meas(0.1 * k, flipped, R_MEAS, kind="single", z2=truth))
+    assert f.initialised
+    np.testing.assert_allclose(f.relative_pose(), flipped, atol=1e-9)   # locked on wrong
+    for k in range(2, 30):
+        t = 0.1 * k
+        f.predict_to(t)
+        z = truth + rng.standard_normal(3) @ np.sqrt(R_MEAS)
+        if k % 3 == 0:
+            f.update(_meas(t, flipped, R_MEAS, kind="single", z2=z))
+        else:
+            f.update(_meas(t, z, R_MEAS))
+    assert f.stats["lost"] == 1 and f.counters["reinit"] == 1
+    np.testing.assert_allclose(f.relative_pose()[:2], truth[:2], atol=3e-3)
+    assert abs(wrap_angle(f.relative_pose()[2] - truth[2])) < 0.02

@@ -120,6 +120,10 @@ class EstimatorConfig:
         Length of the state/covariance history for delayed measurements [s].
     init_confirm : int
         Number of mutually consistent measurements needed to (re)initialise.
+    max_gated_run : int
+        This many consecutive gated unambiguous ("rig"/"multi") measurements also end
+        the track (the filter has locked onto a wrong hypothesis, e.g. a mirrored IPPE
+        pose that single-tag measurements keep confirming).
     init_max_speed_mps, init_max_rate_radps : float
         Largest relative speed [m/s] / yaw rate [rad/s] allowed between two
         initialisation measurements (the consistency test's allowance).
@@ -149,6 +153,7 @@ class EstimatorConfig:
     loss_timeout_s: float = field(default=1.0, metadata=bounds(0.0, None, lo_open=True))
     history_s: float = field(default=1.0, metadata=bounds(0.0, 10.0))
     init_confirm: int = field(default=2, metadata=bounds(1, 10))
+    max_gated_run: int = field(default=5, metadata=bounds(1, 1000))
     init_max_speed_mps: float = field(default=0.2, metadata=bounds(0.0, None))
     init_max_rate_radps: float = field(default=0.5, metadata=bounds(0.0, None))
     init_vel_std_mps: float = field(default=0.05, metadata=bounds(0.0, None, lo_open=True))
@@ -341,6 +346,7 @@ class _Snapshot:
     last_u: np.ndarray
     last_ut: np.ndarray
     ever_init: bool
+    gated_run: int
 
 
 class RelativeEKF:
@@ -377,6 +383,7 @@ class RelativeEKF:
         self.t: float | None = None
         self.initialised = False
         self._ever_init = False
+        self._gated_run = 0
         self._last_accept_t = -math.inf
         self._pending: list = []
         self.counters: dict[str, int] = {"accepted": 0, "gated": 0, "reinit": 0}
@@ -505,7 +512,7 @@ class RelativeEKF:
         return _Snapshot(self.t, self._kf.x.copy(), self._kf.P.copy(), self.initialised,
                          self._last_accept_t, list(self._pending), dict(self.counters),
                          dict(self.stats), len(self.rejections), self._last_u.copy(),
-                         self._last_ut.copy(), self._ever_init)
+                         self._last_ut.copy(), self._ever_init, self._gated_run)
 
     def _restore(self, s: _Snapshot) -> None:
         replays = self.stats["replays"]
@@ -522,6 +529,7 @@ class RelativeEKF:
         self._last_u = s.last_u.copy()
         self._last_ut = s.last_ut.copy()
         self._ever_init = s.ever_init
+        self._gated_run = s.gated_run
 
     def _apply(self, ev: tuple) -> UpdateResult | None:
         kind, t = ev[0], ev[1]
@@ -562,9 +570,13 @@ class RelativeEKF:
 
     def _check_loss(self) -> None:
         if self.initialised and self.t - self._last_accept_t > self.cfg.loss_timeout_s:
-            self.initialised = False
-            self._pending = []
-            self.stats["lost"] += 1
+            self._lose()
+
+    def _lose(self) -> None:
+        self.initialised = False
+        self._pending = []
+        self._gated_run = 0
+        self.stats["lost"] += 1
 
     # ------------------------------------------------------------------ updates
     def _update_pose(self, meas: PoseMeasurement) -> UpdateResult:
@@ -591,7 +603,13 @@ class RelativeEKF:
         if d2 > self._gate3:
             self.counters["gated"] += 1
             self.rejections.append(Rejection(meas.t, meas.kind, d2, "gated"))
+            if meas.kind != "single":
+                self._gated_run += 1
+                if self._gated_run >= self.cfg.max_gated_run:
+                    self._lose()
             return UpdateResult(False, d2, "gated", i)
+        if meas.kind != "single":
+            self._gated_run = 0
         z, R = cands[i]
         kf.update(z.reshape(3, 1), lambda _x: H, lambda x: x[:3], R=R,
                   residual=_residual_col)
@@ -620,12 +638,16 @@ class RelativeEKF:
                 dt = abs(meas.t - t_p)
                 allow = np.diag([(cfg.init_max_speed_mps * dt) ** 2] * 2
                                 + [(cfg.init_max_rate_radps * dt) ** 2])
+                # pairs are ranked by (sum of candidate ranks, d^2): the pose stage's
+                # best-reprojection candidates are preferred when they are consistent
+                best_key = (math.inf, math.inf)
                 for i, (z, R) in enumerate(cands):
-                    for zp, Rp in prev:
+                    for jp, (zp, Rp) in enumerate(prev):
                         y = _residual(z, zp)
                         d2 = float(y @ np.linalg.solve(R + Rp + allow, y))
-                        if d2 <= self._gate3 and (chosen is None or d2 < chosen[0]):
-                            chosen = (d2, i)
+                        key = (i + jp, d2)
+                        if d2 <= self._gate3 and key < best_key:
+                            chosen, best_key = (d2, i), key
             if chosen is None:
                 self._pending = [entry]
                 return UpdateResult(False, math.nan, "init_pending")
