@@ -61,6 +61,15 @@ Jacobian A at the start of the sub-step.
 Measurements: the pose stage's planar (x, y, psi) with its covariance; the model is
 h(x) = x[0:3] (H = [I 0]) with the yaw residual wrapped. Gyro: z = r_o + b_g.
 
+Robustness: for a "single" measurement (the IPPE pair) the candidate nearest to the
+prediction in Mahalanobis distance d^2 = y^T S^-1 y is taken; the update is gated by
+d^2 <= chi2.ppf(gate_prob, 3). Rejections are counted (``counters["gated"]``) and logged
+(``rejections``). The track is lost after ``loss_timeout_s`` without an accepted update or
+after ``max_gated_run`` gated unambiguous ("rig"/"multi") measurements in a row (a lock on
+a mirrored pose that single-tag measurements keep confirming); (re)initialisation needs
+``init_confirm`` mutually consistent measurements (their poses within the chi-square gate
+of R1 + R2 + a motion allowance), preferring the pose stage's best-ranked candidates.
+
 Timing: measurements are applied at their capture time. A short log of events (predicts
 with their inputs, camera and gyro updates) and a snapshot after each is kept for
 ``history_s``; a measurement older than the filter time restores the last snapshot at or
@@ -446,7 +455,24 @@ class RelativeEKF:
         self.predict_to(t, observer_accel_from_thrust(self.plant, thrust))
 
     def update(self, meas: PoseMeasurement) -> UpdateResult:
-        """Apply a pose measurement at its capture time ``meas.t`` (replaying if delayed)."""
+        """Apply a pose measurement at its capture time ``meas.t`` [s].
+
+        A measurement older than the filter time is inserted into the event history and
+        the later events are replayed (the result equals on-time arrival); one newer
+        than the filter time first predicts to ``meas.t`` with the last input held.
+
+        Parameters
+        ----------
+        meas : PoseMeasurement
+            Candidates' ``planar`` (x, y, psi) of the target in O [m, m, rad] and
+            ``cov3`` (3, 3); all candidates are considered (Mahalanobis choice).
+
+        Returns
+        -------
+        UpdateResult
+            ``accepted``, the chosen candidate's ``nis``, ``reason`` ("ok", "gated",
+            "init", "init_pending", "too_old", "no_candidates") and ``candidate``.
+        """
         return self._run(("meas", float(meas.t), meas))
 
     def update_gyro(self, t: float, rate: float) -> UpdateResult:
