@@ -9,10 +9,9 @@ Measured:
   in this process, renderer warmed up (the floor);
 - generation, 1 worker (in-process, renderer warmed up): render + PNG encode + hash +
   atomic writes + Parquet + markers + manifest; per-frame cost vs rendering alone;
-- generation, 2 workers (``spawn`` processes, each creating its own EGL renderer):
+- generation, 2 workers (forkserver processes, each creating its own EGL renderer):
   wall-clock speed-up over 1 worker, with and without the workers' start-up
-  (start-up measured separately: a spawn pool of 2 importing everything and building
-  its renderers).
+  (start-up measured separately: a fresh pool of 2 ready to render).
 The machine is shared: timings are pessimistic.
 """
 
@@ -44,29 +43,22 @@ def machine() -> dict:
             "opencv": cv2.__version__}
 
 
-def _warm_worker(recipe_json: str) -> int:
-    """In a fresh spawned process: import everything and build the renderer."""
-    from datasets.generate import _renderer
-
-    _renderer(recipe_json)
-    return os.getpid()
-
-
 def worker_startup_s(recipe_json: str, workers: int = 2) -> float:
-    """Wall time for a ``spawn`` pool of ``workers`` to be ready to render."""
-    import multiprocessing as mp
+    """Wall time for a worker pool (as generate() starts it) to be ready to render."""
     from concurrent.futures import ProcessPoolExecutor
 
+    from datasets.generate import _mp_context, warm_worker
+
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-        list(pool.map(_warm_worker, [recipe_json] * workers))
+    with ProcessPoolExecutor(workers, mp_context=_mp_context()) as pool:
+        list(pool.map(warm_worker, [recipe_json] * workers))
     return time.perf_counter() - t0
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--recipe", default=str(ROOT / "configs" / "datasets" / "default.toml"))
-    ap.add_argument("--sequences", type=int, default=8)
+    ap.add_argument("--sequences", type=int, default=16)
     ap.add_argument("--frames", type=int, default=4)
     ap.add_argument("--repeat", type=int, default=2,
                     help="repetitions; the fastest of each measurement is reported")
@@ -120,7 +112,7 @@ def main() -> int:
                    for p in (tmp / "w2-0").rglob("*") if p.is_file())
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    # start-up of the spawned workers: imports + EGL context + renderer resources; each of
+    # start-up of the worker processes: imports + EGL context + renderer resources; each of
     # the 2 workers pays it once, in parallel
     startup_s = min(worker_startup_s(recipe.to_json()) for _ in range(args.repeat))
     gen2_steady = max(gen2_s - startup_s, 1e-9)
@@ -129,7 +121,7 @@ def main() -> int:
         "recipe": {"resolution": recipe.camera.resolution, "cameras": n_cam, "frames": n,
                    "sequences": recipe.dataset.sequences},
         "renderer_init_s": init_s,
-        "spawn_2_workers_startup_s": startup_s,
+        "pool_2_workers_startup_s": startup_s,
         "render_only_frames_per_s": n / render_s,
         "png_encode_ms_per_image": png_ms,
         "gen_1_worker_frames_per_s": n / gen1_s,
