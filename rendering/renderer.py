@@ -20,13 +20,16 @@ once and reused; only uniforms change between calls.
 
 from __future__ import annotations
 
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from tpods_vision.camera import CameraConfig, CameraIntrinsics
-from tpods_vision.config import bounds
+from tpods_vision.config import bounds, choices
 from tpods_vision.frames import CameraFrame, FrameSet
 from tpods_vision.geometry import invert
 from tpods_vision.rig import (
@@ -49,7 +52,7 @@ from .imaging import (
     undistort_normalised,
 )
 from .scene import ModuleGeometry, SceneConfig, module_pose, propagate_planar
-from .visibility import tag_visibility
+from .visibility import tags_visibility
 
 # seed-sequence spawn keys (first element) of the parts of a render
 _KEY_MOUNT, _KEY_NOISE, _KEY_TABLE = 1, 2, 3
@@ -70,6 +73,11 @@ class RenderConfig:
         Image formation after rasterisation.
     supersample : int
         Sub-samples per output pixel along each axis (anti-aliasing box filter).
+    msaa : int
+        Multisample anti-aliasing samples of the raster (0: off). With
+        ``supersample = 1`` it is the fast mode: geometry edges by MSAA, tag and table
+        edges by trilinear texture filtering, distortion by bilinear remap (about 3x
+        faster on llvmpipe; corners still within 0.1 px, images slightly softer).
     near_m, far_m : float
         Clip planes [m].
     tag_px_per_cell : int
@@ -81,6 +89,7 @@ class RenderConfig:
     camera: CameraConfig | None = None
     sensor: SensorConfig = SensorConfig()
     supersample: int = field(default=2, metadata=bounds(1, 8))
+    msaa: int = field(default=0, metadata=choices(0, 2, 4))
     near_m: float = field(default=0.01, metadata=bounds(1e-4, 10.0))
     far_m: float = field(default=20.0, metadata=bounds(0.1, 1e4))
     tag_px_per_cell: int = field(default=16, metadata=bounds(1, 128))
@@ -189,6 +198,11 @@ class Renderer:
         self._table = None
         self._board_vao = None
         self.tile, self._rmap, self.cover_xy = self._optics_for(self.intrinsics)
+        self._pool = ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)),
+                                        thread_name_prefix="tpods-render")
+        #: wall time of the last render's stages [s]: gl_s (rasterise + read back),
+        #: form_s (distortion, blur, vignetting, noise), truth_s; and blur_instants
+        self.last_timing: dict[str, float] = {}
 
     # ----------------------------------------------------------------- resources
     def _optics_for(self, intr: CameraIntrinsics) -> tuple[PinholeTile, ResampleMap, tuple]:
@@ -204,17 +218,24 @@ class Renderer:
         return self._optics[key]
 
     def _atlas(self, n_tiles: int, tile: PinholeTile) -> tuple:
-        """(framebuffer, tile origins, size) of an atlas of ``n_tiles`` pinhole tiles."""
-        key = (n_tiles, tile.width, tile.height)
+        """(draw framebuffer, read framebuffer, tile origins, size) of an atlas of
+        ``n_tiles`` pinhole tiles; with MSAA the draw framebuffer is multisampled and
+        resolved into the read framebuffer."""
+        key = (n_tiles, tile.width, tile.height, self.cfg.msaa)
         if key not in self._atlases:
+            ctx = self.ctx
             gx, gy = _grid(n_tiles, tile.width, tile.height, self.max_tex)
             size = (gx * tile.width, gy * tile.height)
-            color = self.ctx.renderbuffer(size, 4)
-            depth = self.ctx.depth_renderbuffer(size)
-            fbo = self.ctx.framebuffer(color_attachments=[color], depth_attachment=depth)
+            samples = self.cfg.msaa if self.cfg.msaa > 1 else 0
+            color = ctx.renderbuffer(size, 4, samples=samples)
+            depth = ctx.depth_renderbuffer(size, samples=samples)
+            draw = ctx.framebuffer(color_attachments=[color], depth_attachment=depth)
+            read = draw
+            if samples:
+                read = ctx.framebuffer(color_attachments=[ctx.renderbuffer(size, 4)])
             origins = [((i % gx) * tile.width, (i // gx) * tile.height)
                        for i in range(n_tiles)]
-            self._atlases[key] = (fbo, origins, size)
+            self._atlases[key] = (draw, read, origins, size)
         return self._atlases[key]
 
     def _ensure_modules(self, n: int, body_albedo: float) -> None:
@@ -298,7 +319,15 @@ class Renderer:
 
     def _blur_instants(self, scene: SceneConfig, cams: list[_Camera],
                        poses0: np.ndarray) -> np.ndarray:
-        """Exposure sub-instant offsets [s] from the frame time (midpoint rule)."""
+        """Exposure sub-instant offsets [s] from the frame time (midpoint rule).
+
+        Their number follows the largest image motion over the exposure of any cube
+        vertex of another module inside a camera's field of view (pinhole estimate, f
+        times the change of normalised coordinates): ``n = ceil(motion /
+        blur_step_px)``, clipped to [1, blur_samples_max]. The table is not counted:
+        its texture is low-contrast, and a moving observer's blur of it is small at
+        the modules' speeds (a few cm/s, a few deg/s).
+        """
         s = self.cfg.sensor
         if not s.motion_blur or s.exposure_s <= 0 or s.blur_samples_max == 1:
             return np.zeros(1)
@@ -311,6 +340,7 @@ class Renderer:
         T0 = np.array([module_pose(propagate_planar(st, -half)[0], 2 * h) for st in states])
         T1 = np.array([module_pose(propagate_planar(st, half)[0], 2 * h) for st in states])
         f = max(self.intrinsics.fx, self.intrinsics.fy)
+        x0, x1, y0, y1 = self.cover_xy
         worst = 0.0
         for cam in cams:
             Tc0 = invert(T0[cam.module] @ cam.T_b_c_true)
@@ -323,8 +353,21 @@ class Renderer:
                 ok = (p0[:, 2] > self.cfg.near_m) & (p1[:, 2] > self.cfg.near_m)
                 if not np.any(ok):
                     continue
-                d = p0[ok, :2] / p0[ok, 2:] - p1[ok, :2] / p1[ok, 2:]
+                q0, q1 = p0[ok, :2] / p0[ok, 2:], p1[ok, :2] / p1[ok, 2:]
+                # only vertices inside the rendered field of view (either instant) count
+                inside = np.zeros(len(q0), dtype=bool)
+                for q in (q0, q1):
+                    inside |= ((q[:, 0] >= x0) & (q[:, 0] <= x1) & (q[:, 1] >= y0)
+                               & (q[:, 1] <= y1))
+                if not np.any(inside):
+                    continue
+                d = q0[inside] - q1[inside]
                 worst = max(worst, f * float(np.max(np.linalg.norm(d, axis=1))))
+        # the observer's own yaw sweeps the whole view (table included): a static point
+        # at normalised x moves by r T f (1 + x^2) px
+        x_edge = max(abs(x0), abs(x1))
+        worst = max(worst, float(np.max(np.abs(states[:, 5]))) * s.exposure_s * f
+                    * (1.0 + x_edge**2))
         n = int(np.clip(np.ceil(worst / s.blur_step_px), 1, s.blur_samples_max))
         return ((np.arange(n) + 0.5) / n - 0.5) * s.exposure_s
 
@@ -366,10 +409,11 @@ class Renderer:
         back once and form the images. ``draw(c, k, P)`` draws camera c, sub-instant k
         with projection P into the current viewport; ``light`` is (unit direction
         towards the light, ambient, directional)."""
+        t0 = time.perf_counter()
         ctx, mgl = self.ctx, self._mgl
         tile, rmap, _ = self._optics_for(intr)
         color = sensor.color != "gray"
-        scene_fbo, origins, size = self._atlas(n_cams * blur_n, tile)
+        scene_fbo, read_fbo, origins, size = self._atlas(n_cams * blur_n, tile)
         P = gl.projection_from_intrinsics(tile.fx, tile.fy, tile.cx, tile.cy, tile.width,
                                           tile.height, self.cfg.near_m, self.cfg.far_m)
         scene_fbo.use()
@@ -385,15 +429,24 @@ class Renderer:
                 scene_fbo.viewport = (x0, y0, tile.width, tile.height)
                 draw(c, k, P)
         nc = 3 if color else 1
-        raw = scene_fbo.read(components=nc, viewport=(0, 0, size[0], size[1]))
+        if read_fbo is not scene_fbo:
+            ctx.copy_framebuffer(read_fbo, scene_fbo)      # MSAA resolve (box filter)
+        raw = read_fbo.read(components=nc, viewport=(0, 0, size[0], size[1]))
+        t_read = time.perf_counter()
         atlas = np.frombuffer(raw, dtype=np.uint8).reshape(size[1], size[0], nc)
         if not color:
             atlas = atlas[..., 0]
-        images = []
-        for c in range(n_cams):
+
+        def one(c: int) -> np.ndarray:
             tiles = [atlas[y0: y0 + tile.height, x0: x0 + tile.width]
                      for x0, y0 in origins[c * blur_n: (c + 1) * blur_n]]
-            images.append(expose(form_image(tiles, rmap), sensor, rngs[c]))
+            return expose(form_image(tiles, rmap), sensor, rngs[c])
+
+        # cv2 and numpy's generators release the GIL: cameras in parallel threads (each
+        # with its own generator, so the bits do not depend on the scheduling)
+        images = list(self._pool.map(one, range(n_cams))) if n_cams > 1 else [one(0)]
+        self.last_timing.update(gl_s=t_read - t0, form_s=time.perf_counter() - t_read,
+                                blur_instants=blur_n)
         return images
 
     # ----------------------------------------------------------------- public API
@@ -450,7 +503,9 @@ class Renderer:
         imgs = self._form(len(cams), n_blur, draw, self.intrinsics, self.cfg.sensor, rngs,
                           scene.background, light)
         images = {cam.name: im for cam, im in zip(cams, imgs, strict=True)}
+        t1 = time.perf_counter()
         truth = self._truth(scene, t, cams, T_w_b)
+        self.last_timing["truth_s"] = time.perf_counter() - t1
         frames = tuple(CameraFrame(module=cam.module, camera=cam.name, image=images[cam.name],
                                    t=float(t), intrinsics=self.intrinsics,
                                    T_b_c=cam.T_b_c_nominal.copy()) for cam in cams)
@@ -465,15 +520,15 @@ class Renderer:
         for cam in cams:
             T_w_c = T_w_b[cam.module] @ cam.T_b_c_true
             occluders = np.array([T_w_b[m] for m in range(len(states)) if m != cam.module])
-            tags = []
-            for m in range(len(states)):
-                if m == cam.module:
-                    continue
-                for tag in tags_by_module[m]:
-                    v = tag_visibility(tag, T_w_b[m], T_w_c, self.intrinsics, self.cover_xy,
-                                       occluders.reshape(-1, 4, 4), self.module.edge_m,
-                                       self.cfg.near_m)
-                    tags.append({"id": tag.tag_id, "module": m, "face": tag.face, **v})
+            specs = [(m, tag) for m in range(len(states)) if m != cam.module
+                     for tag in tags_by_module[m]]
+            vis = tags_visibility([tg for _, tg in specs],
+                                  np.array([T_w_b[m] for m, _ in specs]).reshape(-1, 4, 4),
+                                  T_w_c, self.intrinsics, self.cover_xy,
+                                  occluders.reshape(-1, 4, 4), self.module.edge_m,
+                                  self.cfg.near_m)
+            tags = [{"id": tg.tag_id, "module": m, "face": tg.face, **v}
+                    for (m, tg), v in zip(specs, vis, strict=True)]
             out_cams.append({"name": cam.name, "module": cam.module, "face": cam.face,
                              "T_w_c": T_w_c.tolist(), "T_b_c": cam.T_b_c_true.tolist(),
                              "T_b_c_nominal": cam.T_b_c_nominal.tolist(),

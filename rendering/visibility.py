@@ -76,6 +76,73 @@ def segments_blocked(origin_w: np.ndarray, points_w: np.ndarray, T_w_boxes: np.n
     return blocked
 
 
+def tags_visibility(tags: list[TagSpec], T_w_bs_tags: np.ndarray, T_w_c: np.ndarray,
+                    intr: CameraIntrinsics, cover_xy: tuple[float, float, float, float],
+                    T_w_occluders: np.ndarray, edge_m: float, near: float = 0.01
+                    ) -> list[dict]:
+    """Ground truth of many tags in one camera (vectorised).
+
+    Parameters
+    ----------
+    tags : list of TagSpec (N)
+        The tags (pose T_b_t in their module's body frame).
+    T_w_bs_tags : (N, 4, 4) pose of each tag's module.
+    T_w_c : (4, 4) camera pose.
+    intr : CameraIntrinsics
+        True intrinsics (with distortion).
+    cover_xy : (x_min, x_max, y_min, y_max)
+        Normalised-coordinate extent of the rendered pinhole cover.
+    T_w_occluders : (M, 4, 4) module cubes that may occlude (the observer excluded).
+    edge_m : float
+        Cube edge [m].
+    near : float
+        Near-plane distance [m].
+
+    Returns
+    -------
+    list of dict
+        Per tag: corners_px (4, 2) distorted pixels in ArUco order (projected even
+        when not in the image; points behind the camera are clamped to z = near),
+        in_image, facing, occluded, visible, distance_m (camera centre to tag centre),
+        view_angle_deg (between the tag normal and the line of sight).
+    """
+    n = len(tags)
+    if n == 0:
+        return []
+    T_c_w = invert(T_w_c)
+    T_w_t = np.asarray(T_w_bs_tags, dtype=np.float64) @ np.array([t.T_b_t for t in tags])
+    corners_t = np.array([tag_corners_t(t.edge_m) for t in tags])             # (N, 4, 3)
+    corners_w = np.einsum("nij,nkj->nki", T_w_t[:, :3, :3], corners_t) + T_w_t[:, None, :3, 3]
+    corners_c = corners_w @ T_c_w[:3, :3].T + T_c_w[:3, 3]
+    z = corners_c[..., 2]
+    zs = np.where(z > near, z, near)
+    xy = corners_c[..., :2] / zs[..., None]
+    uv = intr.project(np.column_stack([xy.reshape(-1, 2), np.ones(4 * n)])).reshape(n, 4, 2)
+    x0, x1, y0, y1 = cover_xy
+    in_front = np.all(z > near, axis=1)
+    in_cover = np.all((xy[..., 0] >= x0) & (xy[..., 0] <= x1) & (xy[..., 1] >= y0)
+                      & (xy[..., 1] <= y1), axis=1)
+    in_px = np.all((uv[..., 0] >= -0.5) & (uv[..., 0] <= intr.width - 0.5)
+                   & (uv[..., 1] >= -0.5) & (uv[..., 1] <= intr.height - 0.5), axis=1)
+    in_image = in_front & in_cover & in_px
+    cam_w = T_w_c[:3, 3]
+    los = cam_w - T_w_t[:, :3, 3]
+    dist = np.linalg.norm(los, axis=1)
+    cosang = np.einsum("ni,ni->n", T_w_t[:, :3, 2], los) / np.maximum(dist, 1e-300)
+    facing = cosang > 0.0
+    samples_t = np.array([tag_sample_points_t(t.edge_m) for t in tags])      # (N, 9, 3)
+    samples_w = np.einsum("nij,nkj->nki", T_w_t[:, :3, :3], samples_t) + T_w_t[:, None, :3, 3]
+    blocked = segments_blocked(cam_w, samples_w.reshape(-1, 3),
+                               np.asarray(T_w_occluders).reshape(-1, 4, 4), edge_m / 2)
+    occluded = blocked.reshape(n, 9).any(axis=1)
+    visible = in_image & facing & ~occluded
+    angle = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+    return [{"corners_px": uv[i].tolist(), "in_image": bool(in_image[i]),
+             "facing": bool(facing[i]), "occluded": bool(occluded[i]),
+             "visible": bool(visible[i]), "distance_m": float(dist[i]),
+             "view_angle_deg": float(angle[i])} for i in range(n)]
+
+
 def tag_visibility(tag: TagSpec, T_w_b_tag: np.ndarray, T_w_c: np.ndarray,
                    intr: CameraIntrinsics, cover_xy: tuple[float, float, float, float],
                    T_w_occluders: np.ndarray, edge_m: float, near: float = 0.01) -> dict:

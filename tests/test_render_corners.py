@@ -124,6 +124,15 @@ def test_corners_match_projectpoints(distortion: bool) -> None:
     assert max(errs) < 0.1
 
 
+def test_corners_fast_mode_msaa() -> None:
+    """supersample 1 + 4x MSAA (the fast mode) keeps corners within 0.1 px."""
+    cfg = RenderConfig(camera=CameraConfig(distortion=True), sensor=PLAIN, supersample=1,
+                       msaa=4)
+    r = Renderer(cfg)
+    errs = [_check(r, _scene(*p)) for p in POSES[:2]]
+    assert max(errs) < 0.1
+
+
 def test_corners_vga_distorted() -> None:
     r = _renderer(True, "VGA")
     assert _check(r, _scene(0.45, 0.08, 170.0)) < 0.1

@@ -79,6 +79,31 @@ def test_partly_occluded_and_back_facing(plain: Renderer) -> None:
     assert not t12["facing"] and not t12["visible"]
 
 
+def test_vectorised_visibility_matches_per_tag(plain: Renderer) -> None:
+    """tags_visibility (batched, used by the renderer) equals tag_visibility per tag."""
+    from rendering.scene import module_pose
+    from rendering.visibility import tag_visibility, tags_visibility
+    from tpods_vision.rig import camera_extrinsics, module_tags
+
+    rng = np.random.default_rng(8)
+    for _ in range(5):
+        st = np.array([[0, 0, 0, 0, 0, 0], [rng.uniform(0.2, 0.8), rng.uniform(-0.3, 0.3),
+                                            rng.uniform(-np.pi, np.pi), 0, 0, 0],
+                       [rng.uniform(0.2, 0.8), rng.uniform(-0.3, 0.3),
+                        rng.uniform(-np.pi, np.pi), 0, 0, 0]])
+        T = np.array([module_pose(s, 0.1) for s in st])
+        T_w_c = T[0] @ camera_extrinsics("+x")
+        tags = module_tags(1) + module_tags(2)
+        T_tags = np.array([T[1]] * 5 + [T[2]] * 5)
+        batch = tags_visibility(tags, T_tags, T_w_c, plain.intrinsics, plain.cover_xy,
+                                T[1:], 0.1)
+        for tag, Tt, b in zip(tags, T_tags, batch, strict=True):
+            one = tag_visibility(tag, Tt, T_w_c, plain.intrinsics, plain.cover_xy, T[1:], 0.1)
+            assert {k: v for k, v in b.items() if k != "corners_px"} == pytest.approx(
+                {k: v for k, v in one.items() if k != "corners_px"})
+            np.testing.assert_allclose(b["corners_px"], one["corners_px"], atol=1e-9)
+
+
 def test_default_scene_bit_identical_with_same_seed() -> None:
     scene = load_scene()
     r1 = Renderer()
