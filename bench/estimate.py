@@ -11,7 +11,9 @@ with the fast model of :mod:`tpods_vision.measmodel`:
 * the mean normalised error d^2 = e^T cov3^-1 e of the raw measurements (3 if the
   reported covariance is honest);
 * the EKF over the rendered sequence (one run: the "honest figure"): filtered position
-  RMSE against the raw single-frame RMSE, and the mean NEES.
+  RMSE against the raw single-frame RMSE, and the mean NEES;
+* the EKF's cost per camera measurement (on time and 50 ms late, i.e. with replay) and
+  per 100 Hz gyro step.
 
 Usage::
 
@@ -108,6 +110,36 @@ def run_range(renderer, estimator, rng_m: float, frames: int, seed: int) -> dict
     }
 
 
+def ekf_timing(n: int = 300) -> dict:
+    """Microseconds per camera measurement of the EKF (predict to arrival + update),
+    on time and 50 ms late (replay), and per 100 Hz gyro step, with the fast model."""
+    from tpods_vision.measmodel import generate
+
+    truth = np.tile([0.7, 0.0, np.deg2rad(150)], (1, n, 1))
+    t = np.arange(n) * 0.1
+    b = generate(truth, t, MeasModelConfig(latency_s=0.0, latency_jitter_s=0.0),
+                 [np.random.default_rng(0)])
+    ms = [b.measurement(0, k) for k in range(n)]
+    out = {}
+    for label, late in (("on_time_us", 0.0), ("late_50ms_us", 0.05)):
+        f = RelativeEKF(EstimatorConfig())
+        t0 = time.perf_counter()
+        for k in range(n):
+            f.predict_to(t[k] + late, np.zeros(3))
+            f.update(ms[k])
+        out[label] = 1e6 * (time.perf_counter() - t0) / n
+    f = RelativeEKF(EstimatorConfig(gyro_enabled=True))
+    f.predict_to(0.0)
+    f.update(ms[0])
+    f.update(ms[1])
+    t0 = time.perf_counter()
+    for j in range(1000):
+        f.predict_to(0.1 + 0.01 * j, np.zeros(3))
+        f.update_gyro(0.1 + 0.01 * j, 0.0)
+    out["gyro_step_us"] = 1e6 * (time.perf_counter() - t0) / 1000
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=40)
@@ -122,8 +154,9 @@ def main(argv: list[str] | None = None) -> int:
     estimator = PoseEstimator(load_pose_config(), build_tag_map(2))
     rows = [run_range(renderer, estimator, r, args.frames, args.seed) for r in args.ranges]
     info = machine_info()
+    timing = ekf_timing()
     if args.json:
-        emit_json({"machine": info, "rows": rows})
+        emit_json({"machine": info, "rows": rows, "ekf_timing": timing})
         return 0
     print("machine:", ", ".join(f"{k}={v}" for k, v in info.items()))
     print("(timings on a shared, loaded 2-core machine: pessimistic)")
@@ -141,6 +174,9 @@ def main(argv: list[str] | None = None) -> int:
                   r["raw_d2_mean"], r["raw_rmse_pos_mm"], r["ekf_rmse_pos_mm"],
                   r["ekf_nees_mean"], r["render_ms"], r["pose_ms"]] for r in rows],
                 title="Rendered pipeline vs fast measurement model; EKF on rendered frames"))
+    print(table(["EKF per camera measurement, on time [us]", "50 ms late (replay) [us]",
+                 "per gyro step (predict + update) [us]"],
+                [[timing["on_time_us"], timing["late_50ms_us"], timing["gyro_step_us"]]]))
     return 0
 
 

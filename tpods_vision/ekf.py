@@ -303,8 +303,8 @@ def van_loan(A: np.ndarray, Qc: np.ndarray, h: float) -> np.ndarray:
     """Discrete process noise Q_d = int_0^h e^{A s} Qc e^{A^T s} ds (Van Loan, 1978).
 
     The block matrix M = [[-A, Qc], [0, A^T]] h is exponentiated by its Taylor series
-    (to 12 terms, or until a term falls below 1e-18 of the sum) when ||M||_1 <= 0.5, which
-    is the case for the sub-steps used here (error < 0.5^13/13! ~ 2e-14 relative); in the
+    when ||M||_1 <= 0.5 (the sub-steps used here), with as many terms m <= 12 as make the
+    remainder bound ||M||^(m+1)/(m+1)! < 1e-17 (at most 0.5^13/13! ~ 2e-14); in the
     linear constant-velocity case M is nilpotent and the series is exact. Larger steps use
     :func:`scipy.linalg.expm`. Then Q_d = Phi^T E_12 with Phi^T = E_22.
     """
@@ -313,14 +313,18 @@ def van_loan(A: np.ndarray, Qc: np.ndarray, h: float) -> np.ndarray:
     M[:n, :n] = -A * h
     M[:n, n:] = Qc * h
     M[n:, n:] = A.T * h
-    if np.abs(M).sum(axis=0).max() <= 0.5:
+    nrm = float(np.abs(M).sum(axis=0).max())
+    if nrm <= 0.5:
+        # terms needed: the remainder after m terms is below nrm^(m+1)/(m+1)! < 1e-17
+        m, bound = 1, nrm
+        while m < 12 and bound * nrm / (m + 1) > 1e-17:
+            m += 1
+            bound *= nrm / m
         E = np.eye(2 * n)
-        term = np.eye(2 * n)
-        for k in range(1, 13):
-            term = term @ M / k
+        term = E
+        for k in range(1, m + 1):
+            term = term @ M * (1.0 / k)
             E = E + term
-            if not term.any() or np.abs(term).max() <= 1e-18 * np.abs(E).max():
-                break
     else:
         E = scipy.linalg.expm(M)
     Qd = E[n:, n:].T @ E[:n, n:]
