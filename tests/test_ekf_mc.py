@@ -174,3 +174,17 @@ def test_gyro_improves_the_observer_rate():
     assert on.rmse_rate_o_dps < 0.4 * off.rmse_rate_o_dps
     assert on.rmse_pos_mm < off.rmse_pos_mm
     assert on.nees_bounds[0] <= on.nees_mean <= on.nees_bounds[1]
+
+
+def test_per_run_bias_option():
+    cfg = MeasModelConfig(bias_depth_mm_at_1m=5.0, latency_jitter_s=0.0)
+    R, K = 400, 50
+    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(21).spawn(R)]
+    truth = np.tile([1.0, 0.0, 3.0], (R, K, 1))
+    b = generate(truth, np.arange(K) * 0.1, cfg, rngs)
+    run_mean = (b.z - truth).mean(axis=1)                 # (R, 3): bias + noise / sqrt(K)
+    expected = np.sqrt(5.0**2 + 5.8**2 / K) * 1e-3       # depth = x here
+    assert np.std(run_mean[:, 0]) == pytest.approx(expected, rel=0.1)
+    assert np.std(run_mean[:, 1]) == pytest.approx(1.5e-3 / np.sqrt(K), rel=0.15)
+    # the reported covariance does not include the bias
+    np.testing.assert_allclose(b.cov[0, 0], planar_cov(truth[0, 0], MeasModelConfig()))

@@ -40,7 +40,7 @@ initial draw of std ``gyro_bias_std_radps``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -81,6 +81,11 @@ class MeasModelConfig:
         Half-width of the outlier position box around the truth [m].
     cov_scale_reported : float
         Reported covariance = true covariance times this.
+    bias_depth_mm_at_1m, bias_lateral_mm_at_1m, bias_yaw_deg_at_1m : float
+        Std of a per-run constant (systematic) error, in units of the noise law's
+        shape (same range exponents, line-of-sight frame), not in the reported
+        covariance: the rendered pipeline's errors are dominated by such biases
+        (``bench/estimate.py``). Default 0.
     body_edge_m : float
         Target cube edge L [m] (for the flip geometry).
     gyro_rate_hz, gyro_noise_std_radps, gyro_bias_std_radps, gyro_bias_rw : float
@@ -104,6 +109,9 @@ class MeasModelConfig:
     p_outlier: float = field(default=0.0, metadata=bounds(0.0, 1.0))
     outlier_box_m: float = field(default=0.3, metadata=bounds(0.0, None, lo_open=True))
     cov_scale_reported: float = field(default=1.0, metadata=bounds(0.0, None, lo_open=True))
+    bias_depth_mm_at_1m: float = field(default=0.0, metadata=bounds(0.0, None))
+    bias_lateral_mm_at_1m: float = field(default=0.0, metadata=bounds(0.0, None))
+    bias_yaw_deg_at_1m: float = field(default=0.0, metadata=bounds(0.0, None))
     body_edge_m: float = field(default=0.10, metadata=bounds(0.0, None, lo_open=True))
     gyro_rate_hz: float = field(default=100.0, metadata=bounds(0.0, 1000.0, lo_open=True))
     gyro_noise_std_radps: float = field(default=2.3e-3, metadata=bounds(0.0, None))
@@ -230,12 +238,14 @@ def generate(truth: np.ndarray, t: np.ndarray, cfg: MeasModelConfig,
     u_order = np.empty((R, K))
     u_out = np.empty((R, K, 3))
     u_lat = np.empty((R, K))
+    u_bias = np.empty((R, 3))
     for r, g in enumerate(rngs):
         std_n[r] = g.standard_normal((K, 3))
         u_kind[r] = g.random(K)
         u_order[r] = g.random(K)
         u_out[r] = g.random((K, 3))
         u_lat[r] = g.random(K)
+        u_bias[r] = g.standard_normal(3)
     kind = np.full((R, K), KIND_RIG, dtype=np.int64)
     kind[u_kind < cfg.p_flip + cfg.p_outlier] = KIND_OUTLIER
     kind[u_kind < cfg.p_flip] = KIND_FLIP
@@ -246,6 +256,12 @@ def generate(truth: np.ndarray, t: np.ndarray, cfg: MeasModelConfig,
     C = planar_cov(truth, cfg) * (scale**2)[..., None, None]
     L = np.linalg.cholesky(C + np.eye(3) * 1e-30)
     z_clean = truth + np.einsum("rkij,rkj->rki", L, std_n)
+    if cfg.bias_depth_mm_at_1m or cfg.bias_lateral_mm_at_1m or cfg.bias_yaw_deg_at_1m:
+        bias_cfg = replace(cfg, depth_std_mm_at_1m=max(cfg.bias_depth_mm_at_1m, 1e-12),
+                           lateral_std_mm_at_1m=max(cfg.bias_lateral_mm_at_1m, 1e-12),
+                           yaw_std_deg_at_1m=max(cfg.bias_yaw_deg_at_1m, 1e-12))
+        Lb = np.linalg.cholesky(planar_cov(truth, bias_cfg) + np.eye(3) * 1e-30)
+        z_clean += np.einsum("rkij,rj->rki", Lb, u_bias)
     z_clean[..., 2] = wrap_angle(z_clean[..., 2])
     z = z_clean.copy()
     z2 = np.full_like(z, np.nan)
