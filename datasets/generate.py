@@ -169,12 +169,36 @@ def _shard_intact(out: Path, sequence: int) -> bool:
         return False
 
 
+_WRITER: Any = None
+
+
+def _writer() -> Any:
+    """This process's single writer thread (PNG encoding, hashing, file writes)."""
+    global _WRITER
+    if _WRITER is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _WRITER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tpods-dataset-writer")
+    return _WRITER
+
+
+def _encode_write(root: Path, rel: str, image: np.ndarray, level: int) -> tuple[str, str, int]:
+    """Encode one image as PNG, write it atomically; return (path, SHA-256, size)."""
+    from datasets.format import sha256_bytes
+
+    data = encode_png(image, level)
+    _write_shard_file(root / rel, data)
+    return rel, sha256_bytes(data), len(data)
+
+
 def generate_shard(out: str, recipe_json: str, sequence: int,
                    on_frame: Callable[[int], None] | None = None) -> str:
     """Render and write shard ``sequence``; return its marker as JSON text.
 
     Runs in a worker. Leftovers of an earlier attempt are removed first; the marker
     (file list with SHA-256 and sizes, camera calibration of the shard) is written last.
+    PNG encoding and writing of frame i run on a writer thread while frame i + 1
+    renders (each file's bytes depend only on its image, so order does not matter).
     """
     recipe = recipe_from_dict(json.loads(recipe_json))
     root = Path(out)
@@ -187,20 +211,27 @@ def generate_shard(out: str, recipe_json: str, sequence: int,
     level = recipe.dataset.png_compression
     from datasets.format import sha256_bytes
 
+    writer = _writer()
+    inflight: list = []
+
+    def finish(futs: list) -> None:
+        for f in futs:
+            rel, digest, size = f.result()
+            files[rel] = {"sha256": digest, "bytes": size}
+        if futs and on_frame is not None:
+            on_frame(1)
+
     for i in range(len(plan.times)):
         images, truth = renderer.render_instant(plan, i)
+        finish(inflight)  # frame i-1's files are written while frame i renders
         rows += build_rows(recipe, sequence, i, float(plan.times[i]), truth)
         frame = sequence * recipe.dataset.frames_per_sequence + i
-        for cam in recipe.cameras:
-            data = encode_png(images[cam], level)
-            rel = image_path(cam, frame)
-            _write_shard_file(root / rel, data)
-            files[rel] = {"sha256": sha256_bytes(data), "bytes": len(data)}
+        inflight = [writer.submit(_encode_write, root, image_path(cam, frame), images[cam],
+                                  level) for cam in recipe.cameras]
         if i == 0:
             cameras = {cam: {"intrinsics": truth["cameras"][cam]["intrinsics"],
                              "T_b_c": truth["cameras"][cam]["T_b_c"]} for cam in recipe.cameras}
-        if on_frame is not None:
-            on_frame(1)
+    finish(inflight)
     data = truth_bytes(rows)
     _write_shard_file(root / truth_path(sequence), data)
     files[truth_path(sequence)] = {"sha256": sha256_bytes(data), "bytes": len(data)}
@@ -214,10 +245,17 @@ def generate_shard(out: str, recipe_json: str, sequence: int,
 _PROGRESS: Any = None  # per-worker queue of finished-frame counts (local pool only)
 
 
-def _init_worker(queue: Any) -> None:
-    """Process-pool initializer: remember the progress queue."""
+def _init_worker(queue: Any, single_thread: bool) -> None:
+    """Process-pool initializer: remember the progress queue; with several workers, keep
+    OpenCV and Mesa's llvmpipe rasteriser to one thread each (they default to one
+    thread per CPU, so N workers would oversubscribe the machine N times)."""
     global _PROGRESS
     _PROGRESS = queue
+    if single_thread:
+        import cv2
+
+        os.environ["LP_NUM_THREADS"] = "1"  # read when the EGL context is created
+        cv2.setNumThreads(1)
 
 
 def _shard_entry(out: str, recipe_json: str, sequence: int) -> int:
@@ -272,7 +310,8 @@ def _run_local(out: str, recipe_json: str, pending: list[int], workers: int,
             shown += k
 
     with ProcessPoolExecutor(max_workers=min(workers, len(pending)), mp_context=ctx,
-                             initializer=_init_worker, initargs=(q,)) as pool:
+                             initializer=_init_worker,
+                             initargs=(q, min(workers, len(pending)) > 1)) as pool:
         remaining = {pool.submit(_shard_entry, out, recipe_json, s) for s in pending}
         total = 0
         while remaining:
