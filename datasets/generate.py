@@ -465,7 +465,7 @@ def _run_dask(out: str, recipe_json: str, pending: list[int], scheduler: str | N
     if own:
         client = Client(scheduler, timeout="30s")
     try:
-        tag = _sha(recipe_json.encode())[:12]
+        tag = _sha((recipe_json + "\0" + out).encode())[:12]  # unique per recipe and --out
         futs = [client.submit(_shard_entry, out, recipe_json, s, key=f"tpods-shard-{tag}-{s}",
                               pure=False, retries=1) for s in pending]
         for f in dask_completed(futs):
