@@ -278,29 +278,38 @@ def expose(radiance: np.ndarray, sensor: SensorConfig, rng: np.random.Generator 
     rng : numpy.random.Generator or None
         Required when noise is on.
     """
-    sig = np.clip(radiance.astype(np.float32, copy=False) * np.float32(sensor.gain), 0.0, 1.0)
+    # in-place float32 arithmetic: few full-size temporaries (this runs per camera frame)
+    dn = radiance.astype(np.float32, copy=True)
+    if sensor.gain != 1.0:
+        dn *= np.float32(sensor.gain)
+    np.clip(dn, 0.0, 1.0, out=dn)
     fw = np.float32(sensor.full_well_e)
     if sensor.noisy:
         if rng is None:
             raise ValueError("sensor noise is on: pass a numpy.random.Generator")
-        e = sig * fw
+        dn *= fw                                         # mean signal e [e-]
         if sensor.shot_noise and sensor.shot_model == "poisson":
-            e = rng.poisson(e).astype(np.float32)
+            dn = rng.poisson(dn).astype(np.float32)
             if sensor.read_noise_e > 0:
-                e += np.float32(sensor.read_noise_e) * rng.standard_normal(
-                    e.shape, dtype=np.float32)
+                z = rng.standard_normal(dn.shape, dtype=np.float32)
+                z *= np.float32(sensor.read_noise_e)
+                dn += z
         else:
             # one Gaussian draw for shot + read noise: var = e + read^2
-            var = e if sensor.shot_noise else np.zeros_like(e)
-            if sensor.read_noise_e > 0:
-                var = var + np.float32(sensor.read_noise_e**2)
-            e += np.sqrt(var) * rng.standard_normal(e.shape, dtype=np.float32)
-        dn = e * (np.float32(255.0) / fw)
+            sd = dn + np.float32(sensor.read_noise_e**2) if sensor.shot_noise else \
+                np.full_like(dn, np.float32(sensor.read_noise_e**2))
+            np.sqrt(sd, out=sd)
+            z = rng.standard_normal(dn.shape, dtype=np.float32)
+            z *= sd
+            dn += z
+        dn *= np.float32(255.0) / fw
     else:
-        dn = sig * np.float32(255.0)
+        dn *= np.float32(255.0)
+    np.clip(dn, 0.0, 255.0, out=dn)
     if not sensor.quantize:
-        return np.clip(dn, 0.0, 255.0)
-    out = np.clip(np.rint(dn), 0, 255).astype(np.uint8)
+        return dn
+    np.rint(dn, out=dn)
+    out = dn.astype(np.uint8)
     if out.ndim == 3 and sensor.color == "rgb565":
         out = rgb565(out)
     return out

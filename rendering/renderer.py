@@ -289,7 +289,9 @@ class Renderer:
         img = meshes.table_texture(scene.table, rng)
         tex = ctx.texture((img.shape[1], img.shape[0]), 3, img.tobytes())
         tex.build_mipmaps()
-        tex.filter = (mgl.LINEAR_MIPMAP_LINEAR, mgl.LINEAR)
+        # mip-nearest: ~1/3 cheaper than trilinear on llvmpipe, where the table is most
+        # of the rasterised pixels; level pops are invisible in this low-contrast texture
+        tex.filter = (mgl.LINEAR_MIPMAP_NEAREST, mgl.LINEAR)
         tex.anisotropy = ANISOTROPY
         vbo = ctx.buffer(meshes.table_vertices(scene.table.size_m).tobytes())
         vao = ctx.vertex_array(self.prog_plane, [(vbo, "3f 3f 2f", "in_pos", "in_nrm",
@@ -381,13 +383,8 @@ class Renderer:
     def _draw_scene(self, P: np.ndarray, T_c_w: np.ndarray, T_w_bs: np.ndarray,
                     skip_module: int, scene: SceneConfig) -> None:
         """Draw the table and all modules but ``skip_module`` into the current viewport."""
-        tex, _, vao = self._table
-        tex.use(0)
         PV = P @ T_c_w
-        self.prog_plane["mvp"].write(gl.gl_mat4(PV))
-        self.prog_plane["R_w_b"].write(gl.gl_mat3(np.eye(3)))
-        self.prog_plane["two_sided"].value = 0.0
-        vao.render(self._mgl.TRIANGLES)
+        # modules first, the table last: hidden table fragments fail the early depth test
         self._tag_tex.use(0)
         for k, (mvao, n_cube, n_tot, _) in enumerate(self._modules[: len(T_w_bs)]):
             if k == skip_module:
@@ -400,6 +397,13 @@ class Renderer:
             # (geometry unchanged, so their corners stay exactly where projected)
             self.ctx.polygon_offset = (-1.0, -4.0)
             mvao.render(self._mgl.TRIANGLES, vertices=n_tot - n_cube, first=n_cube)
+        self.ctx.polygon_offset = (0.0, 0.0)
+        tex, _, vao = self._table
+        tex.use(0)
+        self.prog_plane["mvp"].write(gl.gl_mat4(PV))
+        self.prog_plane["R_w_b"].write(gl.gl_mat3(np.eye(3)))
+        self.prog_plane["two_sided"].value = 0.0
+        vao.render(self._mgl.TRIANGLES)
         self.ctx.polygon_offset = (0.0, 0.0)
 
     def _form(self, n_cams: int, blur_n: int, draw, intr: CameraIntrinsics,
