@@ -118,3 +118,23 @@ def test_infeasible_request_fails_honestly():
     res2 = solve_tpbvp(prob, cfg)
     assert not res2.converged
     assert "continuation stalled" in res2.message and "infeasible" in res2.message
+
+
+def test_double_integrator_guess_is_the_closed_form():
+    """The fallback guess is exact for the paper's case, and satisfies the ODE there."""
+    from tpods_vision.trajectory import pmp
+    from tpods_vision.trajectory.bvp import double_integrator_guess
+
+    pl = Plant(kinematics="paper")
+    prob = TrajectoryProblem(pl, pose_at_rest((0, 0, 0)), pose_at_rest(GOAL), 30.0, None)
+    tau = np.linspace(0, 1, 301)
+    y = double_integrator_guess(prob, tau)
+    S, T, _ = closed_form(pl, np.array(GOAL[:2]), 30.0, tau * 30.0)
+    np.testing.assert_allclose(y[:6].T, S, atol=1e-15)
+    np.testing.assert_allclose(pmp.unconstrained_thrust(pl, y[6:].T), T, atol=1e-15)
+    # Euler-Lagrange residual by central differences in time (error h^2/6 * y_ttt, tiny)
+    dtau = 1e-5
+    dy = (double_integrator_guess(prob, tau + dtau) - double_integrator_guess(prob, tau - dtau))
+    dy /= 2 * dtau * 30.0
+    rhs = pmp.augmented_rhs(pl, y.T).T
+    assert np.max(np.abs(dy - rhs)) < 1e-7 * np.max(np.abs(rhs))

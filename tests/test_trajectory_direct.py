@@ -140,3 +140,15 @@ def test_cli_infeasible_exit_code(capsys):
     assert "infeasible" in out
     with pytest.raises(SystemExit):
         main(["trajectory", "--from", "1,2"])
+
+
+def test_min_time_bound_closed_form():
+    """X layout: the largest force is sqrt(2) Tmax (two thrusters at 45 deg), so the
+    rest-to-rest bang-bang bound is t = 2 sqrt(|D| m / (sqrt(2) Tmax))."""
+    pl = Plant()
+    prob = TrajectoryProblem(pl, pose_at_rest((0, 0, 0)), pose_at_rest((0.1, -0.1, 0)), 30.0,
+                             0.025)
+    d = np.hypot(0.1, 0.1)
+    expect = 2 * np.sqrt(d * pl.params.mass_kg / (np.sqrt(2) * 0.025))
+    assert prob.min_time_bound() == pytest.approx(expect, rel=1e-6)
+    assert prob.with_bound(None).min_time_bound() == 0.0

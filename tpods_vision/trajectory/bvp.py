@@ -83,10 +83,12 @@ def paper_guess(problem: TrajectoryProblem, tau: np.ndarray) -> np.ndarray:
 def double_integrator_guess(problem: TrajectoryProblem, tau: np.ndarray) -> np.ndarray:
     """Fallback guess (12, K): the closed-form per-axis minimum-energy solution.
 
-    Each of x, y, psi follows the cubic that minimises int a^2 between the end
-    positions/rates (Hermite cubic); the costates are those of the psi = 0 linear
-    problem, ``lam_vel = -(M B B^T M)^-1 ... `` i.e. ``lam_i = -M_ii^2 a_i / (BB^T)_ii``
-    (from ``w = M a = -B B^T M^-1 lam_vel``) and ``lam_pos = -d lam_vel / dt``.
+    Each of x, y, psi follows the Hermite cubic between its end values and rates (the
+    minimiser of int a^2 for a double integrator). Costates are those of the linear
+    psi = 0 problem: the wrench ``w = M a`` equals ``B T = -B B^T M^-1 lam_vel``, so
+    ``lam_vel,i = -M_ii^2 a_i / (B B^T)_ii`` (B B^T is diagonal for the X layout), and
+    ``lam_pos = -d lam_vel / dt = M_ii^2 jerk_i / (B B^T)_ii``. For a rest-to-rest move
+    without a turn under the paper's kinematics this is the exact optimum.
     """
     s0, sf, tf = problem.state0, problem.statef, problem.tf
     pl = problem.plant
