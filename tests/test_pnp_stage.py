@@ -1,0 +1,144 @@
+"""The pose stage on rendered frames (rendering.Renderer, EGL): detection convention and
+accuracy against the renderer's exact corners, IPPE pair, whole-rig solve, covariance
+consistency over seeded noisy renders, the accuracy table, and the [pose] config.
+
+Ground truth: the renderer's ``truth`` (corners projected by cv2.projectPoints of the
+true poses; module poses T_w_b).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pupil_apriltags
+import pytest
+from scipy import stats
+
+from tpods_vision.detection import APRILTAG_TO_ARUCO
+from tpods_vision.geometry import invert
+from tpods_vision.pnp import PnpConfig, normalised_error, pose_errors
+from tpods_vision.pose import (
+    PoseConfig,
+    PoseEstimator,
+    build_tag_map,
+    pose_accuracy_table,
+    record_from_frameset,
+)
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    rr = pytest.importorskip("rendering.renderer")
+    try:
+        return rr.Renderer()
+    except Exception as e:  # no EGL on this machine
+        pytest.skip(f"renderer unavailable: {e}")
+
+
+def scene(x, y, psi_deg, seed=0):
+    from rendering.scene import ModuleState, SceneConfig
+
+    return SceneConfig(seed=seed, modules=(ModuleState(0.0, 0.0, 0.0),
+                                           ModuleState(x, y, psi_deg)))
+
+
+def true_T_o_t(truth, o=0, t=1):
+    T = {m["index"]: np.asarray(m["T_w_b"]) for m in truth["modules"]}
+    return invert(T[o]) @ T[t]
+
+
+def test_rendered_corners_shift_and_accuracy(renderer):
+    """On rendered frames: raw AprilTag corners are +0.5 px off; ours <= 0.15 px RMS."""
+    raw_det = pupil_apriltags.Detector(families="tag36h11", quad_decimate=1.0, refine_edges=1)
+    est = PoseEstimator(PoseConfig(), build_tag_map(2))
+    raw, ours = [], []
+    for k, (x, psi) in enumerate([(0.4, 190.0), (0.5, 215.0), (0.45, 170.0), (0.6, 200.0)]):
+        out = renderer.render(scene(x, 0.02 * k, psi), 0.1 * k)
+        rec = record_from_frameset(out.frameset, 0)
+        f = next(f for f in rec["frames"] if f["camera"] == "m0/+x")
+        assert f["tags"], "target tags visible in m0/+x"
+        dets = {d.tag_id: d for d in est.detector.detect(f["image"], intrinsics=f["intrinsics"])}
+        r = {d.tag_id: np.asarray(d.corners)[list(APRILTAG_TO_ARUCO)]
+             for d in raw_det.detect(f["image"])}
+        for tid, c in f["tags"].items():
+            if tid in dets and tid in r:
+                ours.append(dets[tid].corners_px - c)
+                raw.append(r[tid] - c)
+    assert len(ours) >= 4
+    np.testing.assert_allclose(np.mean(raw, axis=(0, 1)), [0.5, 0.5], atol=0.08)
+    rms = float(np.sqrt(np.mean(np.sum(np.square(ours), axis=-1))))
+    assert rms <= 0.15, rms
+
+
+def test_rendered_ippe_pair_contains_the_truth(renderer):
+    est = PoseEstimator(PoseConfig(solver="single"), build_tag_map(2))
+    out = renderer.render(scene(0.7, 0.03, 195.0), 0.0)
+    T = true_T_o_t(out.truth)
+    ms = est.estimate(out.frameset, 0)
+    assert ms and all(m.kind == "single" and len(m.candidates) == 2 for m in ms)
+    for m in ms:
+        rot = [pose_errors(c.T_o_t, T)[1] for c in m.candidates]
+        assert min(rot) < np.radians(3.0), np.degrees(rot)
+
+
+def test_rendered_rig_solve_two_tags_and_accuracy(renderer):
+    """A cube corner (two tags) at 0.5 m: one rig measurement, millimetre accuracy."""
+    est = PoseEstimator(PoseConfig(), build_tag_map(2))
+    out = renderer.render(scene(0.5, 0.0, 225.0), 0.0)
+    (m,) = est.estimate(out.frameset, 0)
+    assert m.kind == "rig" and m.target == 1 and m.n_tags == 2 and m.cameras == ("m0/+x",)
+    pe, re = pose_errors(m.best.T_o_t, true_T_o_t(out.truth))
+    assert pe < 3e-3 and re < np.radians(1.0), (pe, np.degrees(re))
+    # planar projection agrees with the 6-DoF pose
+    T = m.best.T_o_t
+    np.testing.assert_allclose(m.best.planar, [T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])])
+
+
+def test_covariance_consistent_over_seeded_noisy_renders(renderer):
+    """Normalised errors of the rig solve over renders that differ only in sensor noise
+    follow chi-square(6) once the corner sigma is the measured one; the scatter
+    (bias removed) is what the covariance predicts."""
+    T_static = None
+    sols, covs, corner_err = [], [], []
+    est = PoseEstimator(PoseConfig(pnp=PnpConfig(corner_sigma_px=1.0)), build_tag_map(2))
+    for k in range(12):
+        out = renderer.render(scene(0.45, 0.02, 222.0, seed=100 + k), 0.0)
+        T_static = true_T_o_t(out.truth)
+        rec = record_from_frameset(out.frameset, 0)
+        (m,) = est.estimate(out.frameset, 0)
+        assert m.n_tags == 2
+        sols.append(m.best.T_o_t)
+        covs.append(m.best.cov6)                            # for sigma = 1 px
+        for d in est.last_detections["m0/+x"]:
+            corner_err.append(d.corners_px - rec["frames"][0]["tags"][d.tag_id]
+                              if rec["frames"][0]["camera"] == "m0/+x" else 0)
+    sigma = float(np.sqrt(np.mean(np.square(corner_err))))   # per axis
+    # Scatter about the mean solution (the renderer's fixed-pattern bias removed)
+    T_mean = sols[0].copy()
+    T_mean[:3, 3] = np.mean([T[:3, 3] for T in sols], axis=0)
+    scatter = [normalised_error(T, T_mean, sigma ** 2 * C) for T, C in zip(sols, covs,
+                                                                           strict=True)]
+    truth = [normalised_error(T, T_static, sigma ** 2 * C) for T, C in zip(sols, covs,
+                                                                           strict=True)]
+    # chi-square(6) mean 6; over 12 samples a 99% band of the mean is about [3.2, 9.5]
+    assert 2.5 < np.mean(truth) < 12.0, (np.mean(truth), sigma)
+    assert stats.kstest(truth, stats.chi2(6).cdf).pvalue > 1e-3
+    assert np.mean(scatter) < np.mean(truth) + 1e-9
+
+
+def test_accuracy_table_on_rendered_records(renderer):
+    recs = []
+    for k in range(3):
+        out = renderer.render(scene(0.5 + 0.002 * k, 0.0, 222.0 + 0.3 * k), 0.1 * k)
+        recs.append(record_from_frameset(out.frameset, 0, {"res": "QVGA", "range_m": 0.5}))
+    (row,) = pose_accuracy_table(recs, roi_sequences=True, time_full_frame=True)
+    # 6 visible tags; the decimated discovery search of the first frame may miss the
+    # oblique one, which the windows from the first pose then find.
+    assert row["n_frames"] == 3 and row["det_rate"] >= 5 / 6
+    assert row["corner_rms_px"] < 0.2
+    assert row["rig_n"] + row["rig_one_tag"] == 3 and row["rig_n"] >= 2
+    assert row["single_n"] >= 5
+    # the rig solve is near its bound and not flipped
+    assert row["rig_flip_rate"] == 0.0
+    assert row["rig_pos_med_mm"] < 4 * row["rig_bound_med_mm"] + 0.5
+    for k in ("det_ms", "det_roi_ms", "det_full_ms", "pnp_ms"):
+        assert row[k] > 0
