@@ -179,7 +179,8 @@ class ResampleMap:
         ``cv2.convertMaps`` fixed-point form of the per-sub-sample tile positions
         (``None``: identity, the undistorted case, where sub-samples are tile texels).
     vignette : numpy.ndarray or None
-        (H ss, W ss) float32 factor ``V`` per sub-sample (``None``: no vignetting).
+        (H, W) float32: the block mean of ``V`` over each pixel's sub-samples, divided
+        by 255 (8-bit radiance to [0, 1]); ``None``: no vignetting.
     ss : int
     width, height : int
         Output image size [px].
@@ -213,7 +214,10 @@ def resample_map(intr: CameraIntrinsics, tile: PinholeTile, vignetting: float) -
     vig = None
     if vignetting > 0:
         cos4 = 1.0 / (1.0 + xy[:, 0] ** 2 + xy[:, 1] ** 2) ** 2
-        vig = (1.0 - vignetting * (1.0 - cos4)).reshape(uu.shape).astype(np.float32)
+        vig = (1.0 - vignetting * (1.0 - cos4)).reshape(uu.shape)
+        # block mean over each pixel's sub-samples, with the 1/255 of 8-bit radiance
+        vig = vig.reshape(intr.height, ss, intr.width, ss).mean(axis=(1, 3)) / 255.0
+        vig = vig.astype(np.float32)
     if not distorted:
         return ResampleMap(None, None, vig, ss, intr.width, intr.height)
     mx = (tile.fx * xy[:, 0] + tile.cx).reshape(uu.shape).astype(np.float32)
@@ -237,11 +241,15 @@ def form_image(tiles: list[np.ndarray], rmap: ResampleMap) -> np.ndarray:
     if rmap.map1 is not None:
         src = cv2.remap(src, rmap.map1, rmap.map2, cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_REPLICATE)
-    img = src.astype(np.float32) * np.float32(1.0 / 255.0)
-    if rmap.vignette is not None:
-        img *= rmap.vignette if img.ndim == 2 else rmap.vignette[..., None]
+    img = src.astype(np.float32)
     if rmap.ss > 1:
         img = cv2.resize(img, (rmap.width, rmap.height), interpolation=cv2.INTER_AREA)
+    if rmap.vignette is not None:
+        # V is applied after the box filter (block mean of V): V changes by < 1e-3
+        # across a pixel, so this equals filtering V * L to < 1e-3 DN at full scale
+        img *= rmap.vignette if img.ndim == 2 else rmap.vignette[..., None]
+    else:
+        img *= np.float32(1.0 / 255.0)
     return img
 
 
