@@ -108,9 +108,9 @@ def test_covariance_consistent_over_seeded_noisy_renders(renderer):
         assert m.n_tags == 2
         sols.append(m.best.T_o_t)
         covs.append(m.best.cov6)                            # for sigma = 1 px
+        true_tags = next(f["tags"] for f in rec["frames"] if f["camera"] == "m0/+x")
         for d in est.last_detections["m0/+x"]:
-            corner_err.append(d.corners_px - rec["frames"][0]["tags"][d.tag_id]
-                              if rec["frames"][0]["camera"] == "m0/+x" else 0)
+            corner_err.append(d.corners_px - true_tags[d.tag_id])
     sigma = float(np.sqrt(np.mean(np.square(corner_err))))   # per axis
     # Scatter about the mean solution (the renderer's fixed-pattern bias removed)
     T_mean = sols[0].copy()
@@ -121,6 +121,7 @@ def test_covariance_consistent_over_seeded_noisy_renders(renderer):
                                                                            strict=True)]
     # chi-square(6) mean 6; over 12 samples a 99% band of the mean is about [3.2, 9.5]
     assert 2.5 < np.mean(truth) < 12.0, (np.mean(truth), sigma)
+    assert 0.02 < sigma < 0.2
     assert stats.kstest(truth, stats.chi2(6).cdf).pvalue > 1e-3
     assert np.mean(scatter) < np.mean(truth) + 1e-9
 
