@@ -74,13 +74,13 @@ def plot_runs(path: str, runs) -> None:
             a.plot(t, s.refs[:, i], color=col, ls="--", lw=0.9, label=f"{lab} ref")
         a.set_ylabel("position [m]")
         a.set_title(f"{r.controller}: {r.scenario}, T = {r.period_s:g} s")
-        a.legend(fontsize=7, ncol=2)
+        a.legend(fontsize=7, ncol=2, loc="upper right")
         a.grid(alpha=0.3)
         a = axs[1, j]
         a.plot(t, np.degrees(s.states[:, 2]), color="C2", label="psi")
         a.plot(t, np.degrees(s.refs[:, 2]), color="C2", ls="--", lw=0.9, label="psi ref")
         a.set_ylabel("heading psi [deg]")
-        a.legend(fontsize=7)
+        a.legend(fontsize=7, loc="upper right")
         a.grid(alpha=0.3)
         for row, data, lab in ((2, s.thrust_cmd, "commanded thrust Tc [mN]"),
                                (3, s.thrust, "actual thrust T [mN]")):
@@ -88,7 +88,7 @@ def plot_runs(path: str, runs) -> None:
             for i in range(data.shape[1]):
                 a.plot(t, 1e3 * data[:, i], lw=0.8, label=f"T{i + 1}")
             a.set_ylabel(lab)
-            a.legend(fontsize=7, ncol=4)
+            a.legend(fontsize=7, ncol=4, loc="upper right")
             a.grid(alpha=0.3)
         axs[3, j].set_xlabel("time [s]")
     fig.tight_layout()
