@@ -1,0 +1,191 @@
+"""Renderer throughput: camera frames per second for the default two-module scene.
+
+The default scene (configs/scenes/default.toml) has 2 modules = 8 cameras; one
+``Renderer.render`` call renders all of them for one instant, so camera frames/s =
+8 x calls/s. Rows: QVGA and VGA, each with
+
+* pinhole      - no distortion, no sensor effects
+* distortion   - OpenCV lens model by remapping, no sensor effects
+* all effects  - distortion, vignetting, shot + read noise, 8-bit quantisation and
+                 motion blur (the default scene moves slowly: 1 exposure instant)
+* all, blur x4 - as above with 4 exposure instants forced (blur_step_px tiny)
+
+in the quality mode (supersample 2, the default) and the fast mode (supersample 1 +
+4x MSAA). Columns split the wall time per call into GL (rasterise + read back), image
+formation (remap, blur average, vignetting, noise; threads over cameras) and ground
+truth (projection, visibility ray casts).
+
+Usage::
+
+    .venv/bin/python bench/render.py            # full table
+    .venv/bin/python bench/render.py --quick    # fewer calls
+    .venv/bin/python bench/render.py --profile  # + pyinstrument of QVGA all effects
+    .venv/bin/python bench/render.py --json
+    .venv/bin/python bench/render.py --range    # tag detection range vs tag edge
+
+``--range`` justifies the rig's tag layout: the observer's +x camera (all sensor
+effects on) looks at the target's +x tag at centre-to-centre range d + 0.1 m, the
+target turned by up to +-20 deg and offset by up to +-0.1 m at random (8 frames per
+range, seeded); a detection is pupil-apriltags (tag36h11, full resolution, decision
+margin > 15) returning the right id.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import replace
+
+from tqdm import tqdm
+
+from rendering.renderer import RenderConfig, Renderer
+from rendering.scene import load_scene
+from tpods_vision.camera import CameraConfig
+from tpods_vision.report import emit_json, machine_info, table
+
+GOALS = {"QVGA": 300.0, "VGA": 80.0}   # camera frames/s with all effects (issue 5)
+
+
+def configs(base: RenderConfig) -> list[tuple[str, str, RenderConfig]]:
+    """(resolution, label, config) rows."""
+    rows = []
+    s = base.sensor
+    for res in ("QVGA", "VGA"):
+        for mode, ss, msaa in (("quality", 2, 0), ("fast", 1, 4)):
+            for label, dist, sensor in (
+                    ("pinhole", False, s.effects_off()),
+                    ("distortion", True, s.effects_off()),
+                    ("all effects", True, s),
+                    ("all, blur x4", True, replace(s, blur_step_px=0.01,
+                                                   blur_samples_max=4))):
+                if mode == "fast" and label in ("pinhole", "distortion"):
+                    continue
+                cfg = replace(base, camera=CameraConfig(resolution=res, distortion=dist),
+                              sensor=sensor, supersample=ss, msaa=msaa)
+                rows.append((res, f"{label} [{mode}]", cfg))
+    return rows
+
+
+def measure(cfg: RenderConfig, scene, calls: int) -> dict:
+    """Mean wall time per render call and its split (after one warm-up call)."""
+    r = Renderer(cfg)
+    r.render(scene, 0.0)
+    acc = {"gl_s": 0.0, "form_s": 0.0, "truth_s": 0.0}
+    t0 = time.perf_counter()
+    for i in range(calls):
+        r.render(scene, 0.1 * (i + 1))
+        for k in acc:
+            acc[k] += r.last_timing[k] / calls
+    dt = (time.perf_counter() - t0) / calls
+    n_cams = len(scene.modules) * 4
+    return {"s_per_call": dt, "camera_fps": n_cams / dt, "blur_instants":
+            r.last_timing["blur_instants"], **acc}
+
+
+def detection_range(edges_mm=(56.0, 64.0), resolutions=("QVGA",),
+                    ranges=(0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.5), frames: int = 8) -> list:
+    """Detection rate of the target's +x tag vs range, per tag edge and resolution."""
+    import numpy as np
+    from pupil_apriltags import Detector
+
+    from rendering.scene import ModuleGeometry, ModuleState, SceneConfig, TableConfig
+    from tpods_vision.params import ModuleParams
+    from tpods_vision.rig import RigConfig
+
+    det = Detector(families="tag36h11", quad_decimate=1.0, refine_edges=True)
+    base = RenderConfig.load()
+    out = []
+    for res in resolutions:
+        for edge in edges_mm:
+            # tag + 1-cell quiet zone (half height 1.25 edge / 2) with its bottom 3 mm
+            # above the face's lower edge (the default: 56 mm -> offset -12 mm); the
+            # camera (an M12 lens, ~14 mm across) just above the quiet zone
+            half = 1.25 * edge / 2
+            rig = RigConfig(tag_edge_mm=edge, tag_offset_z_mm=-47.0 + half,
+                            camera_offset_z_mm=max(30.0, -47.0 + 2 * half + 7.0))
+            r = Renderer(replace(base, camera=CameraConfig(resolution=res)),
+                         ModuleGeometry(ModuleParams(), rig))
+            rng = np.random.default_rng(np.random.SeedSequence(5, spawn_key=(int(edge),)))
+            for d in ranges:
+                hits = 0
+                for i in range(frames):
+                    sc = SceneConfig(seed=i, table=TableConfig(texture_px=512), modules=(
+                        ModuleState(0.0, 0.0, 0.0),
+                        ModuleState(d + 0.1, rng.uniform(-0.1, 0.1), 180 + rng.uniform(-20, 20))))
+                    img = r.render(sc, 0.1 * i).images["m0/+x"]
+                    ids = [x.tag_id for x in det.detect(img) if x.decision_margin > 15]
+                    hits += 5 in ids
+                px_cell = r.intrinsics.fx * edge / 1000 / 8 / (d + 0.05)
+                out.append({"resolution": res, "tag_edge_mm": edge, "range_m": d,
+                            "px_per_cell": px_cell, "detection_rate": hits / frames})
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer calls per row")
+    ap.add_argument("--profile", action="store_true", help="pyinstrument profile of the "
+                    "QVGA all-effects quality row")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--range", action="store_true", help="tag detection range vs edge "
+                    "instead of throughput")
+    args = ap.parse_args(argv)
+    if args.range:
+        rows = detection_range()
+        if args.json:
+            emit_json({"machine": machine_info(), "rows": rows})
+        else:
+            print(table(["res", "tag edge mm", "range m", "px/cell", "detected"],
+                        [[o["resolution"], o["tag_edge_mm"], o["range_m"], o["px_per_cell"],
+                          o["detection_rate"]] for o in rows],
+                        title="bench/render.py --range: +x tag of the target, all effects"))
+        return 0
+    scene = load_scene()
+    base = RenderConfig.load()
+    rows = configs(base)
+    out = []
+    for res, label, cfg in tqdm(rows, desc="bench/render", file=sys.stderr):
+        calls = (3 if args.quick else 10) if res == "QVGA" else (2 if args.quick else 5)
+        m = measure(cfg, scene, calls)
+        out.append({"resolution": res, "config": label, **m})
+    from rendering.gl import get_context
+
+    ctx = get_context()
+    info = {**machine_info(), "gl_renderer": ctx.info["GL_RENDERER"],
+            "gl_version": ctx.info["GL_VERSION"]}
+    prof_txt = None
+    if args.profile:
+        from pyinstrument import Profiler
+
+        cfg = next(c for r, lbl, c in rows if r == "QVGA" and lbl == "all effects [quality]")
+        rend = Renderer(cfg)
+        rend.render(scene, 0.0)
+        p = Profiler()
+        p.start()
+        for i in range(5):
+            rend.render(scene, 0.1 * (i + 1))
+        p.stop()
+        prof_txt = p.output_text(unicode=False, color=False)
+    if args.json:
+        emit_json({"machine": info, "goals_camera_fps": GOALS, "rows": out,
+                   "profile": prof_txt})
+        return 0
+    print(table(["res", "config", "cam fps", "ms/call", "GL ms", "form ms", "truth ms",
+                 "instants"],
+                [[o["resolution"], o["config"], o["camera_fps"], 1e3 * o["s_per_call"],
+                  1e3 * o["gl_s"], 1e3 * o["form_s"], 1e3 * o["truth_s"],
+                  o["blur_instants"]] for o in out],
+                title="bench/render.py: default two-module scene, 8 cameras per call",
+                digits=3))
+    print(f"goals (all effects): QVGA {GOALS['QVGA']:.0f}, VGA {GOALS['VGA']:.0f} camera "
+          "frames/s")
+    print("machine: " + ", ".join(f"{k}={v}" for k, v in info.items()))
+    print("note: shared machine; the load average above makes these figures pessimistic")
+    if prof_txt:
+        print(prof_txt)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
