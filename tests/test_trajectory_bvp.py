@@ -138,3 +138,17 @@ def test_double_integrator_guess_is_the_closed_form():
     dy /= 2 * dtau * 30.0
     rhs = pmp.augmented_rhs(pl, y.T).T
     assert np.max(np.abs(dy - rhs)) < 1e-7 * np.max(np.abs(rhs))
+
+
+def test_time_scaling_law_while_tmax_inactive(bounded_rotated):
+    """t -> k t, velocities -> v / k, thrusts -> T / k^2 maps solutions onto solutions
+    (both kinematics are homogeneous), so with only T >= 0 active J(tf) ~ tf^-3 and
+    the path is the same."""
+    _, r30 = bounded_rotated
+    pl = Plant(kinematics="rotated")
+    prob = TrajectoryProblem(pl, pose_at_rest((0, 0, 0)), pose_at_rest(GOAL), 15.0, 0.025)
+    r15 = solve_tpbvp(prob, TrajectoryConfig(polish=False))
+    assert r15.converged and r15.max_thrust < 0.025
+    assert r15.cost == pytest.approx(8.0 * r30.cost, rel=1e-6)
+    np.testing.assert_allclose(r15.states[::10, :3], r30.states[::10, :3], atol=1e-6)
+    np.testing.assert_allclose(r15.thrusts[::10], 4.0 * r30.thrusts[::10], atol=1e-7)
