@@ -191,12 +191,12 @@ class Renderer:
         self.prog_plane["tex"] = 0
         self._optics: dict[tuple, tuple[PinholeTile, object, tuple]] = {}
         self._atlases: dict[tuple, tuple] = {}
-        self._modules: list[tuple] = []       # per module: (vao, n_cube, n_total, tags)
+        self._modules: list[tuple] = []   # per module: (vao, n_cube, n_total, tags, vbo)
+        self._body_albedo = -1.0
         self._tag_tex = None
         self._n_tag_modules = 0
         self._table_key = None
         self._table = None
-        self._board_vao = None
         self.tile, self._rmap, self.cover_xy = self._optics_for(self.intrinsics)
         self._pool = ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)),
                                         thread_name_prefix="tpods-render")
@@ -258,11 +258,9 @@ class Renderer:
             self._tag_tex = tex
             self._n_tag_modules = n
             self._tag_layer = {tid: i + 1 for i, tid in enumerate(ids)}
-            for vao, *_ in self._modules:
-                vao.release()
-            self._modules = []
+            self._release_modules()
         if len(self._modules) < n or self._body_albedo != body_albedo:
-            self._modules = []
+            self._release_modules()
             for k in range(n):
                 tags = module_tags(k, self.module.rig, self.module.edge_m)
                 verts, n_cube = meshes.module_vertices(
@@ -272,20 +270,25 @@ class Renderer:
                 vao = ctx.vertex_array(self.prog_scene, [(vbo, "3f 3f 2f 1f 1f", "in_pos",
                                                           "in_nrm", "in_uv", "in_layer",
                                                           "in_albedo")])
-                self._modules.append((vao, n_cube, len(verts), tags))
+                self._modules.append((vao, n_cube, len(verts), tags, vbo))
             self._body_albedo = body_albedo
 
-    _body_albedo: float = -1.0
+    def _release_modules(self) -> None:
+        for vao, *_, vbo in self._modules:
+            vao.release()
+            vbo.release()
+        self._modules = []
 
     def _ensure_table(self, scene: SceneConfig) -> None:
-        key = (scene.seed, scene.table)
+        key = scene.table          # the texture depends on the table config only
         if self._table_key == key:
             return
         ctx, mgl = self.ctx, self._mgl
         if self._table is not None:
             for r in self._table:
                 r.release()
-        rng = np.random.default_rng(np.random.SeedSequence(scene.seed, spawn_key=(_KEY_TABLE,)))
+        rng = np.random.default_rng(np.random.SeedSequence(scene.table.texture_seed,
+                                                           spawn_key=(_KEY_TABLE,)))
         img = meshes.table_texture(scene.table, rng)
         tex = ctx.texture((img.shape[1], img.shape[0]), 3, img.tobytes())
         tex.build_mipmaps()
@@ -386,7 +389,7 @@ class Renderer:
         PV = P @ T_c_w
         # modules first, the table last: hidden table fragments fail the early depth test
         self._tag_tex.use(0)
-        for k, (mvao, n_cube, n_tot, _) in enumerate(self._modules[: len(T_w_bs)]):
+        for k, (mvao, n_cube, n_tot, *_) in enumerate(self._modules[: len(T_w_bs)]):
             if k == skip_module:
                 continue
             self.prog_scene["mvp"].write(gl.gl_mat4(PV @ T_w_bs[k]))

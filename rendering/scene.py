@@ -110,6 +110,9 @@ class TableConfig:
         Mean reflectance of the table in [0, 1].
     contrast : float
         Texture contrast (standard deviation of reflectance relative to the mean).
+    texture_seed : int
+        Seed of the texture's generator (independent of the scene seed, so scenes
+        that differ only in their noise seed share one texture).
     """
 
     size_m: float = field(default=3.0, metadata=bounds(0.1, 100.0))
@@ -117,6 +120,7 @@ class TableConfig:
     texture_px: int = field(default=2048, metadata=bounds(16, 8192))
     albedo: float = field(default=0.55, metadata=bounds(0.0, 1.0))
     contrast: float = field(default=0.25, metadata=bounds(0.0, 1.0))
+    texture_seed: int = field(default=0, metadata=bounds(0, None))
 
 
 @dataclass(frozen=True)
@@ -146,8 +150,8 @@ class SceneConfig:
     Attributes
     ----------
     seed : int
-        Root of the scene's ``numpy.random.SeedSequence`` (table texture, mounting
-        errors, sensor noise are spawned from it).
+        Root of the scene's ``numpy.random.SeedSequence`` (mounting errors and sensor
+        noise are spawned from it; the table texture has its own seed).
     modules : tuple of ModuleState
         One entry per module; module k carries tag ids 5 k .. 5 k + 4.
     table, light : TableConfig, LightConfig
