@@ -11,7 +11,7 @@ from scipy.integrate import solve_ivp
 from tpods_vision.dynamics import Plant
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Propagation:
     """Forward propagation of a thrust history.
 

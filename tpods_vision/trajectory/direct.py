@@ -36,7 +36,7 @@ from tpods_vision.trajectory.result import TrajectoryResult
 Objective = Literal["energy", "fuel"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class DirectSolution:
     """Raw direct-method solution.
 

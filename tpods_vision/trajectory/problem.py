@@ -11,7 +11,7 @@ from tpods_vision.config import bounds, choices
 from tpods_vision.dynamics import Plant
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class TrajectoryProblem:
     """Fixed-time, fixed-end-state planar transfer of one module.
 
@@ -59,12 +59,16 @@ class TrajectoryProblem:
     def min_time_bound(self) -> float:
         """A lower bound [s] on the feasible transfer time under the thrust bound.
 
-        The force any admissible T can make has magnitude at most
-        ``F_max = Tmax * max_n sum_i max(0, e_i . n)`` (n a unit direction; the
-        maximum is found on a fine grid of directions), so the distance covered from
-        the given speed in time t is at most ``|v0| t + F_max t^2 / (2 m)``; for a
-        rest-to-rest move ``|D| <= F_max t^2 / (4 m)``. Returns 0 when unbounded. The
-        bound ignores rotation costs, so a tf above it may still be infeasible.
+        Any admissible T makes a force of magnitude at most
+        ``F_max = Tmax * max_n sum_i max(0, e_i . n)`` (n a unit direction; the maximum,
+        sqrt(2) Tmax for the X layout, is found on a 0.1 deg grid of directions), so the
+        speed changes at most at ``a_max = F_max / m``. Moving ``|D|`` with speed
+        ``|v0|`` at the start and ``|vf|`` at the end then takes at least
+        ``(v_pk - |v0|)/a_max + (v_pk - |vf|)/a_max`` with
+        ``v_pk^2 = a_max |D| + (|v0|^2 + |vf|^2)/2`` (accelerate, then brake along the
+        line). This is a proven bound for rest-to-rest moves and for end velocities
+        along the line; it ignores rotation, so a tf above it may still be infeasible.
+        Returns 0 when unbounded.
         """
         if self.thrust_max is None:
             return 0.0
@@ -76,9 +80,6 @@ class TrajectoryProblem:
         dist = float(np.hypot(*(self.statef[:2] - self.state0[:2])))
         v0 = float(np.hypot(self.state0[3], self.state0[4]))
         vf = float(np.hypot(self.statef[3], self.statef[4]))
-        # accelerate/brake phases: with bounded acceleration amax the fastest time to
-        # cover ``dist`` starting and ending at speeds v0, vf is at least the
-        # rest-to-rest-like bound below (vmax reached at the switch).
         vpk2 = amax * dist + 0.5 * (v0**2 + vf**2)
         vpk = np.sqrt(max(vpk2, 0.0))
         return float(max(0.0, (vpk - v0) / amax + (vpk - vf) / amax))

@@ -17,7 +17,7 @@ def _frozen(a: Any, shape_tail: tuple[int, ...] | None = None, name: str = "") -
     return arr
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class TrajectoryReference:
     """A state and feed-forward thrust history a controller can follow.
 
@@ -70,7 +70,7 @@ class TrajectoryReference:
         return iter((self.t, self.states, self.thrusts))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class TrajectoryResult:
     """An optimal transfer and its checks.
 
