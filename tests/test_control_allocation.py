@@ -34,7 +34,9 @@ def test_matches_linprog(w):
     # oracle 2: minimum total thrust for that wrench
     res2 = linprog(np.ones(4), A_eq=PLANT.B, b_eq=a.scale * w, bounds=[(0, TMAX)] * 4,
                    method="highs")
-    assert abs(a.thrust.sum() - res2.fun) < 1e-7
+    # HiGHS accepts equality residuals up to 1e-7 N, so its optimum may undercut the
+    # exact one by up to ~sqrt(2) * 1e-7 N (seen for w = (0, 1e-7, 0): it returns 0)
+    assert abs(a.thrust.sum() - res2.fun) < 1e-6
 
 
 def test_feasible_demand_is_delivered_with_one_thruster_off():

@@ -86,7 +86,7 @@ def execute(sc: Scenario, out: Path | None, progress: bool = True,
                          prefix="estimator", base=ecfg)
 
     def controller_factory(name, plant_, period, failed):
-        c = make_controller(name, plant_, period, ccfg)
+        c = make_controller(name, plant_, period, ccfg, actuators=mcfg.actuators)
         if failed:   # the allocator must know which thrusters are gone (0-based indices)
             c.allocator = Allocator(plant_.B, plant_.params.thrust_max_N,
                                     tuple(f - 1 for f in failed))
