@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
                  (f"{s}_bound_med_mm", "bound mm"), (f"{s}_med_ratio", "x bound"),
                  (f"{s}_rot_med_deg", "rot deg"), (f"{s}_flip_rate", "flip")]
     cols += [("det_steady_ms", "det ms"), ("det_roi_ms", "roi ms"), ("det_full_ms", "full ms"),
-             ("pnp_ms", "pnp ms")]
+             ("pnp_ms", "pnp ms"), ("det_steady_cpu_ms", "det cpu"), ("pnp_cpu_ms", "pnp cpu")]
     print(table([c[1] for c in cols], [[r.get(k) for k, _ in cols] for r in all_rows],
                 title=f"pose accuracy ({args.backend}; {frames} frames x {len(headings)} "
                       f"headings per range; medians; bound = CRLB at the measured corner "

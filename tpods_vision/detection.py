@@ -505,6 +505,8 @@ class RoiStats:
     skipped: int = 0
     full_s: float = 0.0      # wall time of periodic/first full-frame searches [s]
     other_s: float = 0.0     # wall time of all other frames (ROI, on-loss, skipped) [s]
+    full_cpu_s: float = 0.0  # the same as process CPU time (robust on a loaded machine)
+    other_cpu_s: float = 0.0
 
     @property
     def full_ms(self) -> float:
@@ -516,11 +518,17 @@ class RoiStats:
         """Mean time of the frames between full searches [ms] (ROI, loss, skipped)."""
         return 1e3 * self.other_s / max(self.frames - self.full_searches, 1)
 
-    def steady_ms(self, full_frame_every: int) -> float:
+    def steady_ms(self, full_frame_every: int, cpu: bool = False) -> float:
         """Steady-state mean time per camera frame [ms]: one scheduled full search per
-        ``full_frame_every`` frames, the rest at the measured between-search cost."""
+        ``full_frame_every`` frames, the rest at the measured between-search cost
+        (wall time, or process CPU time with ``cpu``)."""
         n = full_frame_every
-        return (self.full_ms + (n - 1) * self.other_ms) / n
+        if cpu:
+            full = 1e3 * self.full_cpu_s / max(self.full_searches, 1)
+            other = 1e3 * self.other_cpu_s / max(self.frames - self.full_searches, 1)
+        else:
+            full, other = self.full_ms, self.other_ms
+        return (full + (n - 1) * other) / n
 
 
 class RoiTracker:
@@ -604,6 +612,7 @@ class RoiTracker:
         full = (not self.cfg.enabled or since is None
                 or since + 1 >= self.cfg.full_frame_every)
         t0 = time.perf_counter()
+        c0 = time.process_time()
         if full:
             dets = self._full(gray, camera, intrinsics)
             self.stats.full_searches += 1
@@ -627,10 +636,13 @@ class RoiTracker:
                 self.stats.loss_searches += 1
                 self._since_full[camera] = 0
         dt = time.perf_counter() - t0
+        dc = time.process_time() - c0
         if full:
             self.stats.full_s += dt
+            self.stats.full_cpu_s += dc
         else:
             self.stats.other_s += dt
+            self.stats.other_cpu_s += dc
         self._last[camera] = {d.tag_id: d.corners_px for d in dets}
         return dets
 

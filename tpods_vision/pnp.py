@@ -46,7 +46,6 @@ from scipy.spatial.transform import Rotation
 
 from tpods_vision.camera import CameraIntrinsics
 from tpods_vision.config import bounds, choices
-from tpods_vision.geometry import invert, make_transform, rvec_tvec_to_transform
 from tpods_vision.measurement import PoseCandidate, PoseMeasurement
 from tpods_vision.rig import tag_corners_t
 
@@ -177,17 +176,42 @@ def prepare(obs: Sequence[TagObservation], cfg: PnpConfig) -> list[TagObservatio
     return out
 
 
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix exp([w]_x) (Rodrigues' formula)."""
+    th = float(np.sqrt(w @ w))
+    W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-8:
+        return np.eye(3) + W + 0.5 * (W @ W)
+    return np.eye(3) + (np.sin(th) / th) * W + ((1.0 - np.cos(th)) / th ** 2) * (W @ W)
+
+
 def se3_exp(delta: np.ndarray) -> np.ndarray:
-    """exp of the twist delta = (omega, rho) as a 4x4 transform (SE(3) exponential)."""
-    w, rho = np.asarray(delta[:3], dtype=np.float64), np.asarray(delta[3:], dtype=np.float64)
-    th = float(np.linalg.norm(w))
-    W = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
-    if th < 1e-9:
+    """exp of the twist delta = (omega, rho) as a 4x4 transform (SE(3) exponential).
+
+    R = exp([omega]_x), t = V rho with V = I + (1 - cos th)/th^2 W + (th - sin th)/th^3 W^2.
+    """
+    delta = np.asarray(delta, dtype=np.float64)
+    w, rho = delta[:3], delta[3:]
+    th = float(np.sqrt(w @ w))
+    W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-8:
         V = np.eye(3) + 0.5 * W
     else:
         V = (np.eye(3) + (1 - np.cos(th)) / th ** 2 * W
              + (th - np.sin(th)) / th ** 3 * (W @ W))
-    return make_transform(Rotation.from_rotvec(w).as_matrix(), V @ rho)
+    T = np.eye(4)
+    T[:3, :3] = _rodrigues(w)
+    T[:3, 3] = V @ rho
+    return T
+
+
+def _inv(T: np.ndarray) -> np.ndarray:
+    """Inverse of one rigid 4x4 transform."""
+    out = np.eye(4)
+    Rt = T[:3, :3].T
+    out[:3, :3] = Rt
+    out[:3, 3] = -Rt @ T[:3, 3]
+    return out
 
 
 class _Problem:
@@ -199,7 +223,7 @@ class _Problem:
             groups.setdefault(o.camera, []).append(o)
         self.groups = []
         for g in groups.values():
-            T_c_o = invert(g[0].T_o_c)
+            T_c_o = _inv(g[0].T_o_c)
             P = np.concatenate([o.points_t for o in g])
             Z = np.concatenate([o.corners_px for o in g]).astype(np.float64)
             self.groups.append((T_c_o, P, Z, g[0].intrinsics.K, g[0].intrinsics.D))
@@ -217,8 +241,12 @@ class _Problem:
             if jacobian:
                 uv, jac = cv2.projectPoints(p_c, zero, zero, K, D)
                 A = jac[:, 3:6].reshape(-1, 2, 3) @ R          # (d uv / d p_c) R_c_t
-                # row a of A [-[p]_x, I] = [p x a, a]
-                Jp = np.concatenate([np.cross(P[:, None, :], A), A], axis=2)
+                # row a of A [-[p]_x, I] = [p x a, a]  (cross product written out:
+                # np.cross costs more than the whole projection here)
+                px, py, pz = P[:, None, 0], P[:, None, 1], P[:, None, 2]
+                ax, ay, az = A[..., 0], A[..., 1], A[..., 2]
+                Jp = np.stack([py * az - pz * ay, pz * ax - px * az, px * ay - py * ax,
+                               ax, ay, az], axis=2)
                 Js.append(Jp.reshape(-1, 6))
             else:
                 uv, _ = cv2.projectPoints(p_c, zero, zero, K, D)
@@ -255,13 +283,14 @@ def information_cov(J: np.ndarray, sigma_px: float) -> np.ndarray:
     return 0.5 * (cov + cov.T)
 
 
-def refine(obs: Sequence[TagObservation], T0: np.ndarray, cfg: PnpConfig) -> Solve:
+def refine(obs: Sequence[TagObservation], T0: np.ndarray, cfg: PnpConfig,
+           _prob: _Problem | None = None) -> Solve:
     """Levenberg-Marquardt on SE(3) (right perturbation) from ``T0``.
 
     Minimises sum |pi(T_c_o T_o_t p_t) - z|^2 over all corners of ``obs``.
     """
     T = np.array(T0, dtype=np.float64)
-    prob = _Problem(obs)
+    prob = _prob or _Problem(obs)
     r, J = prob.residuals(T)
     cost = float(r @ r)
     lam = 1e-3
@@ -334,9 +363,11 @@ def ippe_pair(o: TagObservation) -> list[tuple[np.ndarray, float]]:
         obj, o.corners_px.reshape(-1, 1, 2).astype(np.float64), o.intrinsics.K,
         o.intrinsics.D, flags=cv2.SOLVEPNP_IPPE_SQUARE)
     out = []
-    T_g_t = invert(o.T_t_g)
+    T_g_t = _inv(o.T_t_g)
     for i in range(int(n)):
-        T_c_g = rvec_tvec_to_transform(rvecs[i], tvecs[i])
+        T_c_g = np.eye(4)
+        T_c_g[:3, :3] = _rodrigues(np.asarray(rvecs[i], dtype=np.float64).reshape(3))
+        T_c_g[:3, 3] = np.asarray(tvecs[i], dtype=np.float64).reshape(3)
         out.append((o.T_o_c @ T_c_g @ T_g_t, float(np.asarray(errs).reshape(-1)[i])))
     out.sort(key=lambda x: x[1])
     return out
@@ -344,7 +375,7 @@ def ippe_pair(o: TagObservation) -> list[tuple[np.ndarray, float]]:
 
 def tilt_deg(T_o_t: np.ndarray) -> float:
     """Angle between the target's z axis and the observer's z axis [deg]."""
-    return float(np.degrees(np.arccos(np.clip(T_o_t[2, 2], -1.0, 1.0))))
+    return float(np.degrees(np.arccos(min(1.0, max(-1.0, float(T_o_t[2, 2]))))))
 
 
 def solve_single(o: TagObservation, cfg: PnpConfig | None = None, t: float = 0.0,
@@ -395,9 +426,9 @@ def solve_joint(obs: Sequence[TagObservation], cfg: PnpConfig | None = None, t: 
     for o in obs:
         for T, _ in ippe_pair(o):
             r, _ = prob.residuals(T, jacobian=False)
-            scored.append((tilt_deg(T) > cfg.max_tilt_deg, float(np.mean(r ** 2)), T))
+            scored.append((tilt_deg(T) > cfg.max_tilt_deg, float(r @ r), T))
     scored.sort(key=lambda x: (x[0], x[1]))
-    s = refine(obs, scored[0][2], cfg)
+    s = refine(obs, scored[0][2], cfg, prob)
     m = PoseMeasurement(t=t, target=target, kind=kind, candidates=(to_candidate(s),),
                         n_tags=len(obs), cameras=cams)
     return m, s

@@ -328,6 +328,7 @@ class _Acc:
     det_s: float = 0.0
     full_s: float = 0.0
     pnp_s: float = 0.0
+    pnp_cpu_s: float = 0.0
     cam_frames: int = 0
     roi: RoiStats | None = None
     sol: dict = field(default_factory=lambda: {k: [] for k in SOLVERS})
@@ -419,7 +420,8 @@ def pose_accuracy_table(records: Iterable[Mapping[str, Any]], cfg: PoseConfig | 
         s_flip_rate (rotation error > max(5 deg, 5 bound sigmas)); per camera frame
         [ms]: det_ms (measured over these records), det_roi_ms (frames between full
         searches), det_steady_ms (one full search per ``full_frame_every`` frames),
-        pnp_ms (the configured solver).
+        pnp_ms (the configured solver); det_steady_cpu_ms and pnp_cpu_ms are the same
+        in process CPU time (closer to the quiet-machine wall time when it is shared).
     """
     cfg = cfg or PoseConfig()
     est = PoseEstimator(cfg, tag_map if tag_map is not None else build_tag_map(range(64)))
@@ -462,7 +464,7 @@ def pose_accuracy_table(records: Iterable[Mapping[str, Any]], cfg: PoseConfig | 
         after = est.tracker.stats
         acc.roi = acc.roi or RoiStats()
         for k in ("frames", "full_searches", "roi_searches", "loss_searches", "skipped",
-                  "full_s", "other_s"):
+                  "full_s", "other_s", "full_cpu_s", "other_cpu_s"):
             setattr(acc.roi, k, getattr(acc.roi, k) + getattr(after, k) - getattr(before, k))
         acc.det_s += t1 - t0
         acc.cam_frames += len(frames)
@@ -485,6 +487,7 @@ def pose_accuracy_table(records: Iterable[Mapping[str, Any]], cfg: PoseConfig | 
         obs = {k: v for k, v in obs.items() if k in truth}
         for solver in SOLVERS:
             t2 = time.perf_counter()
+            c2 = time.process_time()
             if solver == "single":
                 solved = [(solve_single(o, cfg.pnp, 0.0, tgt), [o])
                           for tgt in sorted(obs) for o in obs[tgt]]
@@ -494,6 +497,7 @@ def pose_accuracy_table(records: Iterable[Mapping[str, Any]], cfg: PoseConfig | 
                           for m in ms]
             if solver == cfg.solver:
                 acc.pnp_s += time.perf_counter() - t2
+                acc.pnp_cpu_s += time.process_time() - c2
                 est.remember(observer, [m for m, _ in solved])
             for m, used in solved:
                 if solver != "single" and m.kind == "single":
@@ -550,6 +554,9 @@ def pose_accuracy_table(records: Iterable[Mapping[str, Any]], cfg: PoseConfig | 
         row["det_roi_ms"] = st.other_ms if st is not None else float("nan")
         row["det_steady_ms"] = (st.steady_ms(cfg.roi.full_frame_every) if st is not None
                                 else float("nan"))
+        row["det_steady_cpu_ms"] = (st.steady_ms(cfg.roi.full_frame_every, cpu=True)
+                                    if st is not None else float("nan"))
+        row["pnp_cpu_ms"] = 1e3 * acc.pnp_cpu_s / max(acc.cam_frames, 1)
         row["pnp_ms"] = 1e3 * acc.pnp_s / max(acc.cam_frames, 1)
         if time_full_frame:
             row["det_full_ms"] = 1e3 * acc.full_s / max(acc.cam_frames, 1)
