@@ -24,7 +24,8 @@ Usage::
     .venv/bin/python bench/render.py --range    # tag detection range vs tag edge
 
 ``--range`` justifies the rig's tag layout: the observer's +x camera (all sensor
-effects on) looks at the target's +x tag at centre-to-centre range d + 0.1 m, the
+effects on) looks at the target's +x tag at camera-to-tag range d (module centres
+d + 0.1 m apart), the
 target turned by up to +-20 deg and offset by up to +-0.1 m at random (8 frames per
 range, seeded); a detection is pupil-apriltags (tag36h11, full resolution, decision
 margin > 15) returning the right id.
@@ -116,7 +117,7 @@ def detection_range(edges_mm=(56.0, 64.0), resolutions=("QVGA",),
                     img = r.render(sc, 0.1 * i).images["m0/+x"]
                     ids = [x.tag_id for x in det.detect(img) if x.decision_margin > 15]
                     hits += 5 in ids
-                px_cell = r.intrinsics.fx * edge / 1000 / 8 / (d + 0.05)
+                px_cell = r.intrinsics.fx * edge / 1000 / 8 / d   # cell size at range d
                 out.append({"resolution": res, "tag_edge_mm": edge, "range_m": d,
                             "px_per_cell": px_cell, "detection_rate": hits / frames})
     return out

@@ -161,3 +161,34 @@ def test_pupil_apriltags_detects_id() -> None:
     res = r.render(_scene(0.40, -0.03, 185.0), 0.0)
     dets = Detector(families="tag36h11").detect(res.images["m0/+x"])
     assert [d.tag_id for d in dets] == [5]
+
+
+def test_corners_with_mounting_errors() -> None:
+    """Mounting errors move the true camera; truth and image follow it, frames keep the
+    nominal T_b_c (the calibration the estimator is given)."""
+    from rendering.scene import ModuleGeometry
+    from tpods_vision.params import ModuleParams
+    from tpods_vision.rig import RigConfig
+
+    rig = RigConfig(mount_error_deg=1.0, mount_error_mm=1.0)
+    cfg = RenderConfig(camera=CameraConfig(distortion=True), sensor=PLAIN)
+    r = Renderer(cfg, ModuleGeometry(ModuleParams(), rig))
+    scene = _scene(0.30, 0.01, 178.0)
+    res = r.render(scene, 0.0)
+    cam = next(c for c in res.truth["cameras"] if c["name"] == "m0/+x")
+    T_b_c = np.array(cam["T_b_c"])
+    nominal = camera_extrinsics("+x", rig)
+    assert 1e-4 < np.abs(T_b_c - nominal).max() < 0.1
+    np.testing.assert_allclose(cam["T_b_c_nominal"], nominal, atol=1e-15)
+    frame = next(f for f in res.frameset.frames if f.camera == "m0/+x")
+    np.testing.assert_allclose(frame.T_b_c, nominal, atol=1e-15)
+    T_c_t = invert(np.array(cam["T_w_c"])) @ module_pose(scene.states()[1], 0.10) @ \
+        [t for t in module_tags(1, rig) if t.face == "+x"][0].T_b_t
+    corners_c = transform_points(T_c_t, tag_corners_t(rig.tag_edge_mm / 1000))
+    truth_uv = r.intrinsics.project(corners_c)
+    meas = measured_corners(res.images["m0/+x"], r.intrinsics, corners_c,
+                            rig.tag_edge_mm / 1000)
+    assert np.abs(meas - truth_uv).max() < 0.1
+    # the same seed gives the same mounting errors
+    again = r.render(scene, 1.0).truth["cameras"][0]["T_b_c"]
+    assert again == cam["T_b_c"]

@@ -264,6 +264,18 @@ def test_propagate_planar_matches_ode() -> None:
                                atol=1e-12)
 
 
+@settings(max_examples=100, deadline=None)
+@given(x=st.floats(-2, 2), y=st.floats(-2, 2), psi=st.floats(-4, 4), u=st.floats(-0.5, 0.5),
+       v=st.floats(-0.5, 0.5), r=st.floats(-3, 3), a=st.floats(-2, 2), b=st.floats(-2, 2))
+def test_propagate_planar_composes(x, y, psi, u, v, r, a, b) -> None:
+    """Constant-twist motion is a one-parameter group: moving a then b equals a + b."""
+    s0 = np.array([x, y, psi, u, v, r])
+    mid = s0.copy()
+    mid[:3] = propagate_planar(s0, a)[0]
+    np.testing.assert_allclose(propagate_planar(mid, b)[0], propagate_planar(s0, a + b)[0],
+                               atol=1e-9)
+
+
 @settings(max_examples=60, deadline=None)
 @given(fx=st.floats(50, 2000), fy=st.floats(50, 2000), cx=st.floats(-50, 700),
        cy=st.floats(-50, 500), w=st.integers(16, 1024), h=st.integers(16, 1024),
