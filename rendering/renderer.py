@@ -16,6 +16,12 @@ Per :meth:`Renderer.render` call:
 
 GL resources (context, programs, textures, buffers, framebuffers, maps) are created
 once and reused; only uniforms change between calls.
+
+Determinism: the same scene, seed, time and config give the same bits, in any process.
+Noise comes from ``SeedSequence(scene.seed, spawn_key=(2, round(t * 1e6)))`` spawned
+per camera. The rasteriser's output depends (by <= a few DN at a few texture-filtered
+pixels) on where a camera's tile sits in the atlas, which is a function of the number
+of cameras, the tile size and the number of exposure instants only.
 """
 
 from __future__ import annotations
@@ -54,6 +60,8 @@ from .imaging import (
 from .scene import ModuleGeometry, SceneConfig, module_pose, propagate_planar
 from .visibility import tags_visibility
 
+#: largest pinhole atlas [texels] rendered in one pass (RGBA8 + depth: 8 bytes each)
+ATLAS_MAX_PX = 40_000_000
 # seed-sequence spawn keys (first element) of the parts of a render
 _KEY_MOUNT, _KEY_NOISE, _KEY_TABLE = 1, 2, 3
 ANISOTROPY = 1.0  # llvmpipe: anisotropic filtering is costly; see bench notes
@@ -415,7 +423,33 @@ class Renderer:
         """Rasterise ``n_cams`` cameras x ``blur_n`` sub-instants into the atlas, read it
         back once and form the images. ``draw(c, k, P)`` draws camera c, sub-instant k
         with projection P into the current viewport; ``light`` is (unit direction
-        towards the light, ambient, directional)."""
+        towards the light, ambient, directional). Cameras are split into groups when
+        the atlas would exceed ``ATLAS_MAX_PX`` texels (many blur instants at VGA)."""
+        tile = self._optics_for(intr)[0]
+        per_cam = blur_n * tile.width * tile.height
+        group = max(1, min(n_cams, ATLAS_MAX_PX // max(per_cam, 1)))
+        if group >= n_cams:
+            return self._form_group(n_cams, blur_n, draw, intr, sensor, rngs, background,
+                                    light)
+        images: list[np.ndarray] = []
+        timing = {"gl_s": 0.0, "form_s": 0.0}
+        for c0 in range(0, n_cams, group):
+            n = min(group, n_cams - c0)
+
+            def draw_g(c: int, k: int, P: np.ndarray, c0: int = c0) -> None:
+                draw(c0 + c, k, P)
+
+            images += self._form_group(n, blur_n, draw_g, intr, sensor, rngs[c0: c0 + n],
+                                       background, light)
+            for key in timing:
+                timing[key] += self.last_timing[key]
+        self.last_timing.update(timing)
+        return images
+
+    def _form_group(self, n_cams: int, blur_n: int, draw, intr: CameraIntrinsics,
+                    sensor: SensorConfig, rngs: list, background: float,
+                    light: tuple[np.ndarray, float, float]) -> list[np.ndarray]:
+        """One atlas pass of :meth:`_form`."""
         t0 = time.perf_counter()
         ctx, mgl = self.ctx, self._mgl
         tile, rmap, _ = self._optics_for(intr)
