@@ -175,3 +175,21 @@ def test_interrupted_run_is_marked_incomplete(tmp_path, monkeypatch):
     meta = json.loads((d / "run.json").read_text())
     assert meta["complete"] is False
     assert pq.read_table(d / "log.parquet").num_rows == len(out.log) > 0
+
+
+@pytest.mark.parametrize("motion", ["sine", "circle", "trajectory"])
+def test_target_motion_velocity_is_derivative(motion):
+    """Body velocities of a carried target equal R(psi)^T d/dt (x, y) (central FD)."""
+    from tpods_vision.closedloop.scenario import TargetMotion
+    from tpods_vision.closedloop.target import TargetTrajectory
+
+    m = TargetMotion(motion=motion, trajectory_tf_s=10.0)
+    tr = TargetTrajectory(m, np.array([0.5, 0.1, 0.3, 0.0, 0.0, 0.0]))
+    h = 1e-5
+    for t in (0.7, 3.1, 6.4):
+        s = tr.state(t)
+        dp = (tr.state(t + h)[:2] - tr.state(t - h)[:2]) / (2 * h)
+        R = np.array([[np.cos(s[2]), -np.sin(s[2])], [np.sin(s[2]), np.cos(s[2])]])
+        np.testing.assert_allclose(R @ s[3:5], dp, atol=2e-6)
+    if motion == "trajectory":
+        np.testing.assert_allclose(tr.state(10.0)[:2], [0.6, 0.0], atol=1e-6)

@@ -14,7 +14,8 @@ class TargetTrajectory:
     ``state(t)`` returns the dynamics.py state (x, y, psi, u, v, r) with body
     velocities consistent with the world-frame derivative of the pose:
     (u, v) = R(psi)^T (x', y'), r = psi'. The heading is held (r = 0) for
-    ``static``, ``sine`` and ``circle``.
+    ``static``, ``sine`` and ``circle``; a ``trajectory`` is sampled from the optimal
+    solution (linear interpolation) and held at rest after its final time.
     """
 
     def __init__(self, motion: TargetMotion, state0: np.ndarray, plant=None):
@@ -22,43 +23,47 @@ class TargetTrajectory:
         self.state0 = np.asarray(state0, dtype=np.float64).copy()
         self._samples = None
         if motion.motion == "trajectory":
-            from tpods_vision.trajectory import solve_energy_optimal
+            from tpods_vision.dynamics import Plant
+            from tpods_vision.trajectory import TrajectoryProblem, solve
 
+            plant = plant or Plant()
             d = np.asarray(motion.trajectory_to, dtype=np.float64)
-            goal = self.state0[:3] + np.array([d[0], d[1], np.radians(d[2])])
-            res = solve_energy_optimal(self.state0[:3], goal, motion.trajectory_tf_s,
-                                       plant=plant)
+            goal = np.zeros(6)
+            goal[:3] = self.state0[:3] + np.array([d[0], d[1], np.radians(d[2])])
+            start = np.r_[self.state0[:3], np.zeros(3)]
+            res = solve(TrajectoryProblem(plant, start, goal, motion.trajectory_tf_s,
+                                          plant.params.thrust_max_N), direct=False)
             if not res.converged:
                 raise ValueError(f"target trajectory: the optimal-trajectory solver did not "
                                  f"converge ({res.message})")
             self._samples = (np.asarray(res.t), np.asarray(res.states))
 
-    def _world(self, t: float) -> tuple[np.ndarray, np.ndarray, float]:
-        """World position (2,), world velocity (2,) and heading at time t."""
+    def _world(self, t: float) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """World position (2,), world velocity (2,), heading and yaw rate at time t."""
         m, s0 = self.motion, self.state0
         p0, psi0 = s0[:2], s0[2]
         if m.motion == "static":
-            return p0.copy(), np.zeros(2), psi0
+            return p0.copy(), np.zeros(2), psi0, 0.0
         w = 2.0 * np.pi / m.period_s
         if m.motion == "sine":
             a = np.asarray(m.amplitude_m)
-            return p0 + a * np.sin(w * t), a * w * np.cos(w * t), psi0
+            return p0 + a * np.sin(w * t), a * w * np.cos(w * t), psi0, 0.0
         if m.motion == "circle":
             r = m.radius_m
             p = p0 + r * np.array([np.cos(w * t) - 1.0, np.sin(w * t)])
-            return p, r * w * np.array([-np.sin(w * t), np.cos(w * t)]), psi0
+            return p, r * w * np.array([-np.sin(w * t), np.cos(w * t)]), psi0, 0.0
         ts, xs = self._samples
         tc = float(np.clip(t, ts[0], ts[-1]))
         st = np.array([np.interp(tc, ts, xs[:, i]) for i in range(6)])
         if t > ts[-1]:
             st[3:] = 0.0
-        return st[:2], rot2(st[2]) @ st[3:5], st[2]
+        return st[:2], rot2(st[2]) @ st[3:5], st[2], st[5]
 
     def state(self, t: float) -> np.ndarray:
         """Target state (6,) at time ``t`` [s]."""
-        p, v, psi = self._world(t)
+        p, v, psi, r = self._world(t)
         uv = rot2(psi).T @ v
-        return np.array([p[0], p[1], psi, uv[0], uv[1], 0.0])
+        return np.array([p[0], p[1], psi, uv[0], uv[1], r])
 
     def advance(self, t_next: float, dt: float) -> np.ndarray:
         """State at ``t_next`` (the runner's sequential interface)."""
