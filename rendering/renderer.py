@@ -5,7 +5,8 @@ Per :meth:`Renderer.render` call:
 1. Pass 1 (rasterise): for each camera and each exposure sub-instant, the table and
    the other modules are drawn through the camera's supersampled virtual pinhole
    (:func:`rendering.imaging.pinhole_cover`) into one tile of a single atlas
-   framebuffer (RGBA8 + 24-bit depth; grayscale cameras write BT.601 luma). The
+   framebuffer (24-bit depth; grayscale cameras write BT.601 luma into R8, colour
+   cameras RGBA8). The
    observing module itself is not drawn for its own cameras (they sit on its faces,
    looking away from it).
 2. One read-back of the atlas (one byte per texel for grayscale).
@@ -225,22 +226,23 @@ class Renderer:
             self._optics[key] = (tile, rmap, cover)
         return self._optics[key]
 
-    def _atlas(self, n_tiles: int, tile: PinholeTile) -> tuple:
+    def _atlas(self, n_tiles: int, tile: PinholeTile, color: bool) -> tuple:
         """(draw framebuffer, read framebuffer, tile origins, size) of an atlas of
-        ``n_tiles`` pinhole tiles; with MSAA the draw framebuffer is multisampled and
-        resolved into the read framebuffer."""
-        key = (n_tiles, tile.width, tile.height, self.cfg.msaa)
+        ``n_tiles`` pinhole tiles (R8 for grayscale, RGBA8 for colour); with MSAA the
+        draw framebuffer is multisampled and resolved into the read framebuffer."""
+        key = (n_tiles, tile.width, tile.height, self.cfg.msaa, color)
         if key not in self._atlases:
             ctx = self.ctx
             gx, gy = _grid(n_tiles, tile.width, tile.height, self.max_tex)
             size = (gx * tile.width, gy * tile.height)
             samples = self.cfg.msaa if self.cfg.msaa > 1 else 0
-            color = ctx.renderbuffer(size, 4, samples=samples)
+            nc = 4 if color else 1
+            col = ctx.renderbuffer(size, nc, samples=samples)
             depth = ctx.depth_renderbuffer(size, samples=samples)
-            draw = ctx.framebuffer(color_attachments=[color], depth_attachment=depth)
+            draw = ctx.framebuffer(color_attachments=[col], depth_attachment=depth)
             read = draw
             if samples:
-                read = ctx.framebuffer(color_attachments=[ctx.renderbuffer(size, 4)])
+                read = ctx.framebuffer(color_attachments=[ctx.renderbuffer(size, nc)])
             origins = [((i % gx) * tile.width, (i // gx) * tile.height)
                        for i in range(n_tiles)]
             self._atlases[key] = (draw, read, origins, size)
@@ -454,7 +456,7 @@ class Renderer:
         ctx, mgl = self.ctx, self._mgl
         tile, rmap, _ = self._optics_for(intr)
         color = sensor.color != "gray"
-        scene_fbo, read_fbo, origins, size = self._atlas(n_cams * blur_n, tile)
+        scene_fbo, read_fbo, origins, size = self._atlas(n_cams * blur_n, tile, color)
         P = gl.projection_from_intrinsics(tile.fx, tile.fy, tile.cx, tile.cy, tile.width,
                                           tile.height, self.cfg.near_m, self.cfg.far_m)
         scene_fbo.use()
