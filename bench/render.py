@@ -11,9 +11,11 @@ The default scene (configs/scenes/default.toml) has 2 modules = 8 cameras; one
 * all, blur x4 - as above with 4 exposure instants forced (blur_step_px tiny)
 
 in the quality mode (supersample 2, the default) and the fast mode (supersample 1 +
-4x MSAA). Columns split the wall time per call into GL (rasterise + read back), image
-formation (remap, blur average, vignetting, noise; threads over cameras) and ground
-truth (projection, visibility ray casts).
+4x MSAA). "cam fps" is one ``render`` call after another, "piped" is
+``render_iter`` (the next instant rasterised while the previous one's images form).
+Columns split the wall time per call into GL (rasterise + read back), ground truth
+(projection, visibility ray casts) and the wait for the image formation (remap, blur
+average, vignetting, noise; pool threads over cameras) that remains after the truth.
 
 Usage::
 
@@ -72,7 +74,7 @@ def measure(cfg: RenderConfig, scene, calls: int) -> dict:
     """Mean wall time per render call and its split (after one warm-up call)."""
     r = Renderer(cfg)
     r.render(scene, 0.0)
-    acc = {"gl_s": 0.0, "form_s": 0.0, "truth_s": 0.0}
+    acc = {"gl_s": 0.0, "form_wait_s": 0.0, "truth_s": 0.0}
     t0 = time.perf_counter()
     for i in range(calls):
         r.render(scene, 0.1 * (i + 1))
@@ -80,8 +82,13 @@ def measure(cfg: RenderConfig, scene, calls: int) -> dict:
             acc[k] += r.last_timing[k] / calls
     dt = (time.perf_counter() - t0) / calls
     n_cams = len(scene.modules) * 4
-    return {"s_per_call": dt, "camera_fps": n_cams / dt, "blur_instants":
-            r.last_timing["blur_instants"], **acc}
+    # pipelined: the next instant rasterised while the previous one's images form
+    t0 = time.perf_counter()
+    for _ in r.render_iter((scene, 0.1 * (i + 1)) for i in range(calls)):
+        pass
+    dt_pipe = (time.perf_counter() - t0) / calls
+    return {"s_per_call": dt, "camera_fps": n_cams / dt, "camera_fps_pipelined":
+            n_cams / dt_pipe, "blur_instants": r.last_timing["blur_instants"], **acc}
 
 
 def detection_range(edges_mm=(56.0, 64.0), resolutions=("QVGA",),
@@ -172,11 +179,11 @@ def main(argv: list[str] | None = None) -> int:
         emit_json({"machine": info, "goals_camera_fps": GOALS, "rows": out,
                    "profile": prof_txt})
         return 0
-    print(table(["res", "config", "cam fps", "ms/call", "GL ms", "form ms", "truth ms",
-                 "instants"],
-                [[o["resolution"], o["config"], o["camera_fps"], 1e3 * o["s_per_call"],
-                  1e3 * o["gl_s"], 1e3 * o["form_s"], 1e3 * o["truth_s"],
-                  o["blur_instants"]] for o in out],
+    print(table(["res", "config", "cam fps", "piped", "ms/call", "GL ms", "truth ms",
+                 "wait ms", "instants"],
+                [[o["resolution"], o["config"], o["camera_fps"], o["camera_fps_pipelined"],
+                  1e3 * o["s_per_call"], 1e3 * o["gl_s"], 1e3 * o["truth_s"],
+                  1e3 * o["form_wait_s"], o["blur_instants"]] for o in out],
                 title="bench/render.py: default two-module scene, 8 cameras per call",
                 digits=3))
     print(f"goals (all effects): QVGA {GOALS['QVGA']:.0f}, VGA {GOALS['VGA']:.0f} camera "

@@ -29,7 +29,8 @@ from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -210,7 +211,8 @@ class Renderer:
         self._pool = ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)),
                                         thread_name_prefix="tpods-render")
         #: wall time of the last render's stages [s]: gl_s (rasterise + read back),
-        #: form_s (distortion, blur, vignetting, noise), truth_s; and blur_instants
+        #: truth_s, form_wait_s (waiting for distortion, blur, vignetting and noise
+        #: after the truth was done); and blur_instants
         self.last_timing: dict[str, float] = {}
 
     # ----------------------------------------------------------------- resources
@@ -421,10 +423,11 @@ class Renderer:
 
     def _form(self, n_cams: int, blur_n: int, draw, intr: CameraIntrinsics,
               sensor: SensorConfig, rngs: list, background: float,
-              light: tuple[np.ndarray, float, float]) -> list[np.ndarray]:
+              light: tuple[np.ndarray, float, float]) -> list[Future]:
         """Rasterise ``n_cams`` cameras x ``blur_n`` sub-instants into the atlas, read it
-        back once and form the images. ``draw(c, k, P)`` draws camera c, sub-instant k
-        with projection P into the current viewport; ``light`` is (unit direction
+        back once and queue the image formation (futures of the images, in order).
+        ``draw(c, k, P)`` draws camera c, sub-instant k with projection P into the
+        current viewport; ``light`` is (unit direction
         towards the light, ambient, directional). Cameras are split into groups when
         the atlas would exceed ``ATLAS_MAX_PX`` texels (many blur instants at VGA)."""
         tile = self._optics_for(intr)[0]
@@ -433,25 +436,25 @@ class Renderer:
         if group >= n_cams:
             return self._form_group(n_cams, blur_n, draw, intr, sensor, rngs, background,
                                     light)
-        images: list[np.ndarray] = []
-        timing = {"gl_s": 0.0, "form_s": 0.0}
+        futures: list[Future] = []
+        gl_s = 0.0
         for c0 in range(0, n_cams, group):
             n = min(group, n_cams - c0)
 
             def draw_g(c: int, k: int, P: np.ndarray, c0: int = c0) -> None:
                 draw(c0 + c, k, P)
 
-            images += self._form_group(n, blur_n, draw_g, intr, sensor, rngs[c0: c0 + n],
-                                       background, light)
-            for key in timing:
-                timing[key] += self.last_timing[key]
-        self.last_timing.update(timing)
-        return images
+            futures += self._form_group(n, blur_n, draw_g, intr, sensor, rngs[c0: c0 + n],
+                                        background, light)
+            gl_s += self.last_timing["gl_s"]
+        self.last_timing["gl_s"] = gl_s
+        return futures
 
     def _form_group(self, n_cams: int, blur_n: int, draw, intr: CameraIntrinsics,
                     sensor: SensorConfig, rngs: list, background: float,
-                    light: tuple[np.ndarray, float, float]) -> list[np.ndarray]:
-        """One atlas pass of :meth:`_form`."""
+                    light: tuple[np.ndarray, float, float]) -> list[Future]:
+        """One atlas pass of :meth:`_form`: rasterise and read back now; the image
+        formation of each camera is queued on the thread pool (futures returned)."""
         t0 = time.perf_counter()
         ctx, mgl = self.ctx, self._mgl
         tile, rmap, _ = self._optics_for(intr)
@@ -487,10 +490,9 @@ class Renderer:
 
         # cv2 and numpy's generators release the GIL: cameras in parallel threads (each
         # with its own generator, so the bits do not depend on the scheduling)
-        images = list(self._pool.map(one, range(n_cams))) if n_cams > 1 else [one(0)]
-        self.last_timing.update(gl_s=t_read - t0, form_s=time.perf_counter() - t_read,
-                                blur_instants=blur_n)
-        return images
+        futures = [self._pool.submit(one, c) for c in range(n_cams)]
+        self.last_timing.update(gl_s=t_read - t0, blur_instants=blur_n)
+        return futures
 
     # ----------------------------------------------------------------- public API
     def render(self, scene: SceneConfig, t: float = 0.0,
@@ -518,6 +520,28 @@ class Renderer:
             "facing", "occluded", "visible", "distance_m", "view_angle_deg"}]}]};
             corners_px are distorted, OpenCV pixel centres, ArUco corner order.
         """
+        return self._finish(self._submit(scene, t, rng))
+
+    def render_iter(self, items: Iterable[tuple[SceneConfig, float]]
+                    ) -> Iterator[RenderResult]:
+        """Render a sequence of ``(scene, t)`` pipelined; yields results in order.
+
+        The next instant is rasterised (GL, this thread) while the previous one's
+        images are formed (distortion, noise: pool threads). The results are the same
+        bits as :meth:`render` of each item.
+        """
+        pending = None
+        for scene, t in items:
+            job = self._submit(scene, t, None)
+            if pending is not None:
+                yield self._finish(pending)
+            pending = job
+        if pending is not None:
+            yield self._finish(pending)
+
+    def _submit(self, scene: SceneConfig, t: float, rng: np.random.Generator | None
+                ) -> tuple:
+        """Rasterise and read back one instant; image formation queued (see render)."""
         states = scene.states()
         K = len(states)
         self._ensure_modules(K, scene.body_albedo)
@@ -543,17 +567,24 @@ class Renderer:
         else:
             rngs = rng.spawn(len(cams))
         light = (scene.light.direction_w(), scene.light.ambient, scene.light.directional)
-        imgs = self._form(len(cams), n_blur, draw, self.intrinsics, self.cfg.sensor, rngs,
-                          scene.background, light)
-        images = {cam.name: im for cam, im in zip(cams, imgs, strict=True)}
+        futures = self._form(len(cams), n_blur, draw, self.intrinsics, self.cfg.sensor, rngs,
+                             scene.background, light)
+        return scene, float(t), cams, T_w_b, futures, dict(self.last_timing)
+
+    def _finish(self, job: tuple) -> RenderResult:
+        """Ground truth (this thread) and the formed images of a submitted instant."""
+        scene, t, cams, T_w_b, futures, timing = job
         t1 = time.perf_counter()
         truth = self._truth(scene, t, cams, T_w_b)
-        self.last_timing["truth_s"] = time.perf_counter() - t1
+        timing["truth_s"] = time.perf_counter() - t1
+        t2 = time.perf_counter()
+        images = {cam.name: f.result() for cam, f in zip(cams, futures, strict=True)}
+        timing["form_wait_s"] = time.perf_counter() - t2
+        self.last_timing = timing
         frames = tuple(CameraFrame(module=cam.module, camera=cam.name, image=images[cam.name],
-                                   t=float(t), intrinsics=self.intrinsics,
+                                   t=t, intrinsics=self.intrinsics,
                                    T_b_c=cam.T_b_c_nominal.copy()) for cam in cams)
-        return RenderResult(images=images, frameset=FrameSet(float(t), frames, truth),
-                            truth=truth)
+        return RenderResult(images=images, frameset=FrameSet(t, frames, truth), truth=truth)
 
     def _truth(self, scene: SceneConfig, t: float, cams: list[_Camera],
                T_w_b: np.ndarray) -> dict:
@@ -648,7 +679,7 @@ class Renderer:
 
         try:
             out = self._form(1, 1, draw, intr, sensor, [rng], background,
-                             (np.array([0.0, 0.0, -1.0]), ambient, 0.0))[0]
+                             (np.array([0.0, 0.0, -1.0]), ambient, 0.0))[0].result()
         finally:
             vao.release()
             vbo.release()

@@ -119,6 +119,12 @@ def test_default_scene_bit_identical_with_same_seed() -> None:
     # another frame time draws other noise; another seed too
     d = r1.render(scene, 0.35)
     assert not np.array_equal(a.images["m0/+x"], d.images["m0/+x"])
+    # pipelined rendering gives the same bits and truth as one call after another
+    seq = [r1.render(scene, t) for t in (0.25, 0.35, 0.45)]
+    piped = list(r1.render_iter((scene, t) for t in (0.25, 0.35, 0.45)))
+    for x, y in zip(seq, piped, strict=True):
+        assert x.truth == y.truth
+        assert all(np.array_equal(x.images[n], y.images[n]) for n in x.images)
     # explicit generators: same seed, same bits
     e = r1.render(scene, 0.25, rng=np.random.default_rng(5))
     f = r1.render(scene, 0.25, rng=np.random.default_rng(5))
