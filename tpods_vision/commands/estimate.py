@@ -4,6 +4,12 @@ Without ``--scenario`` the three default scenarios of ``configs/estimate/`` run 
 target at 0.5 m and 1 m, target on the paper's 0.2 m / 30 s sinusoid). The estimator
 tuning is ``[estimator]`` of ``configs/module.toml`` (or ``--config``), overridden by the
 scenario file's ``[estimator]`` table.
+
+``--json`` prints one object: for one scenario its figures (keys ``nees_mean``,
+``nees_bounds``, ``nis_mean``, ``nis_bounds``, ``rmse_pos_mm``, ``rmse_yaw_deg``,
+``raw_rmse_pos_mm``, ``gated``, ``runs`` and more, see
+:meth:`tpods_vision.montecarlo.MCResult.summary`); for several, the same keys each holding
+a list in scenario order, plus ``scenario`` (the names).
 """
 
 from __future__ import annotations
