@@ -96,6 +96,35 @@ class KnownThrust:
         return out
 
 
+class TargetAccelEstimator:
+    """The target's acceleration in its own frame, from the filter's relative velocity.
+
+    With the EKF's v = R(psi_o)^T (v_t - v_o) (tpods_vision.ekf), its dynamics
+    v' = R(psi) a_t - a_o - r_o J v give R(psi) a_t = v' + a_o + r_o J v, J = [[0, -1],
+    [1, 0]]. v' is the backward difference of the estimate between controller steps,
+    smoothed by a first-order low-pass of time constant ``tau_s`` (the price is a lag
+    of about tau_s); a_o is the chaser's known acceleration. Returns (a_tx, a_ty, 0) in
+    the target frame G, the frame the controller works in.
+    """
+
+    def __init__(self, tau_s: float = 1.0):
+        self.tau = tau_s
+        self.prev: tuple[float, np.ndarray] | None = None
+        self.a = np.zeros(2)
+
+    def update(self, t: float, z: np.ndarray, a_o: np.ndarray) -> np.ndarray:
+        v = z[3:5]
+        if self.prev is not None and t > self.prev[0]:
+            dt = t - self.prev[0]
+            dv = (v - self.prev[1]) / dt
+            ra = dv + a_o[:2] + z[5] * np.array([-v[1], v[0]])
+            c, s = np.cos(z[2]), np.sin(z[2])
+            a_g = np.array([c * ra[0] + s * ra[1], -s * ra[0] + c * ra[1]])
+            self.a += min(1.0, dt / self.tau) * (a_g - self.a)
+        self.prev = (t, v.copy())
+        return np.array([self.a[0], self.a[1], 0.0])
+
+
 def _on_grid(k: int, every: int) -> bool:
     return every > 0 and k % every == 0
 
@@ -195,6 +224,8 @@ class ClosedLoopRunner:
                                        sc.thrusters.failed)
         ekf = self.ekf_factory() if sc.sensing.mode != "truth" else None
         known_thrust = KnownThrust(self.actuators, tmax, sc.thrusters.failed)
+        accel_est = TargetAccelEstimator(sc.goal.target_accel_tau_s)
+        use_ff = sc.goal.target_feedforward and hasattr(ctrl, "frame_accel")
         rel0 = relative_state(states[ci], states[ti])
         ref, standoff_of_t = self._reference(rel0)
 
@@ -265,10 +296,11 @@ class ClosedLoopRunner:
                 if _on_grid(k, every_ctrl):
                     t0 = time.perf_counter()
                     z_true = relative_state(states[ci], states[ti])
+                    known = known_thrust(bank, cmd)
                     if ekf is None:
                         z_est, P = z_true.copy(), np.zeros((7, 7))
                     else:
-                        ekf.predict_thrust(t, known_thrust(bank, cmd))
+                        ekf.predict_thrust(t, known)
                         z_est = np.asarray(ekf.x, dtype=float)[:7].copy() if ekf.initialised \
                             else np.full(7, np.nan)
                         P = np.asarray(ekf.P, dtype=float)[:7, :7].copy()
@@ -276,6 +308,11 @@ class ClosedLoopRunner:
                     t0 = time.perf_counter()
                     if np.all(np.isfinite(z_est)):
                         x_ctrl = control_state(z_est)
+                        if use_ff:
+                            w = plant.wrench(known)
+                            a_o = np.array([w[0] / plant.params.mass_kg,
+                                            w[1] / plant.params.mass_kg])
+                            ctrl.frame_accel = accel_est.update(t, z_est, a_o)
                         cmd = np.asarray(ctrl.update(t, x_ctrl, ref), dtype=float)
                     else:
                         cmd = np.zeros_like(cmd)      # no track yet: coast

@@ -38,9 +38,10 @@ class ModuleSpec:
 class TargetMotion:
     """Prescribed motion of the target (kinematic: the target is carried).
 
-    ``static``: stays at its initial pose. ``sine``: initial pose plus
-    ``amplitude_m`` (ax, ay) sin(2 pi t / period_s) per axis (the paper's 0.2 m /
-    30 s case). ``circle``: a circle of ``radius_m`` about the initial position,
+    ``static``: stays at its initial pose. ``sine``: the module's ``state`` is the
+    centre, plus ``amplitude_m`` (ax, ay) sin(2 pi t / period_s + phase) per axis
+    (the paper's 0.2 m / 30 s case; ``phase_deg = -90`` starts it at rest).
+    ``circle``: a circle of ``radius_m`` about the initial position,
     one turn per ``period_s``. ``trajectory``: the energy-optimal transfer by
     ``trajectory_to`` (dx, dy [m], dpsi [deg]) in ``trajectory_tf_s``.
     ``controlled``: the target flies the ``sine`` path itself, with its own
@@ -52,6 +53,7 @@ class TargetMotion:
                                          "controlled"))
     amplitude_m: tuple[float, float] = (0.0, 0.2)
     period_s: float = field(default=30.0, metadata=bounds(0.1, None))
+    phase_deg: float = 0.0
     radius_m: float = field(default=0.1, metadata=bounds(0.0, 2.0))
     trajectory_to: tuple[float, float, float] = (0.1, -0.1, 0.0)
     trajectory_tf_s: float = field(default=30.0, metadata=bounds(1.0, 600.0))
@@ -66,13 +68,18 @@ class Goal:
     ``standoff``: hold the target at ``standoff_m`` straight ahead of the chaser's
     +x camera, the chaser facing it (relative heading held at its initial value).
     ``rendezvous``: the stand-off shrinks linearly from ``standoff_m`` to
-    ``docking_m`` over ``approach_s``.
+    ``docking_m`` over ``approach_s``. With ``target_feedforward`` the chaser
+    estimates the target's acceleration from its filter (low-pass
+    ``target_accel_tau_s``) and feeds it forward (controllers that take a
+    feed-forward: the tracker), so it follows a moving target instead of lagging it.
     """
 
     kind: str = field(default="standoff", metadata=choices("standoff", "rendezvous"))
     standoff_m: float = field(default=0.4, metadata=bounds(0.05, 3.0))
     docking_m: float = field(default=0.15, metadata=bounds(0.05, 3.0))
     approach_s: float = field(default=20.0, metadata=bounds(0.1, None))
+    target_feedforward: bool = True
+    target_accel_tau_s: float = field(default=1.0, metadata=bounds(0.01, 100.0))
 
 
 @dataclass(frozen=True)

@@ -47,7 +47,8 @@ class TargetTrajectory:
         w = 2.0 * np.pi / m.period_s
         if m.motion == "sine":
             a = np.asarray(m.amplitude_m)
-            return p0 + a * np.sin(w * t), a * w * np.cos(w * t), psi0, 0.0
+            ph = np.radians(m.phase_deg)
+            return p0 + a * np.sin(w * t + ph), a * w * np.cos(w * t + ph), psi0, 0.0
         if m.motion == "circle":
             r = m.radius_m
             p = p0 + r * np.array([np.cos(w * t) - 1.0, np.sin(w * t)])
@@ -88,8 +89,10 @@ class ControlledTarget:
         self.plant, self.ctrl = plant, controller
         self.x = np.asarray(state0, dtype=np.float64).copy()
         a = np.asarray(motion.amplitude_m, dtype=np.float64)
-        self.ref = Reference.sine((a[0], a[1], 0.0), motion.period_s,
+        ph = np.radians(motion.phase_deg)
+        self.ref = Reference.sine((a[0], a[1], 0.0), motion.period_s, phase=(ph, ph, 0.0),
                                   offset=(self.x[0], self.x[1], self.x[2]))
+        self.x[:2] = self.ref.at(0.0)[0][:2]
         self.bank = ThrusterBank(actuators, plant.B.shape[1], thrust_max)
         self.every = max(1, int(round(controller.period_s / 1e-3)))
         self.k = 0

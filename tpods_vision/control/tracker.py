@@ -91,6 +91,12 @@ class Tracker(StateFeedbackController):
 
     def reset(self) -> None:
         super().reset()
+        #: Acceleration (ax, ay, alpha) of the controller's own reference frame, in that
+        #: frame [m/s^2, rad/s^2]: set by a caller that controls relative to a moving
+        #: frame (the closed loop's target frame). Following a pose held in a frame that
+        #: accelerates by a_f needs the inertial acceleration a_f, so it is added to the
+        #: feed-forward; zero for an inertial frame.
+        self.frame_accel = np.zeros(3)
         self._plan = None          # (t0, T_xy, T_psi, coeffs (6, 3))
         self._target = None
 
@@ -148,6 +154,7 @@ class Tracker(StateFeedbackController):
         _, _, a_lead = self._ref_world(t + self.lead_s, ref)
         vb = rot2(p[2]).T @ vw[0:2]
         x_ref = np.r_[p, vb, vw[2]]
+        a_now, a_lead = a_now + self.frame_accel, a_lead + self.frame_accel
         return x_ref, self._ff_thrust(x[2], a_now), self._ff_thrust(x[2], a_lead)
 
 
