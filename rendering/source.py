@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 
 from tpods_vision.frames import FrameSet
 
@@ -38,6 +38,14 @@ class RenderedFrameSource:
     def frames_at(self, t: float) -> FrameSet:
         """Images of all cameras of all modules at time ``t`` [s], with ``truth``."""
         return self.renderer.render(self.scene_fn(float(t)), float(t)).frameset
+
+    def frames_iter(self, times: Iterable[float]) -> Iterator[FrameSet]:
+        """Frame sets at ``times`` in order, pipelined (:meth:`Renderer.render_iter`);
+        each is bit-identical to ``frames_at(t)``. Only for scene functions that do not
+        depend on earlier frames (e.g. open-loop replays, datasets)."""
+        items = ((self.scene_fn(float(t)), float(t)) for t in times)
+        for res in self.renderer.render_iter(items):
+            yield res.frameset
 
 
 def constant_velocity(scene: SceneConfig, t0: float = 0.0) -> SceneFn:

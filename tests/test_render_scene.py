@@ -246,6 +246,9 @@ def test_frame_source_protocol(plain: Renderer) -> None:
     expect = propagate_planar(scene.states()[1], 2.0)[0]
     np.testing.assert_allclose(fs.truth["modules"][1]["state"][:3], expect, atol=1e-9)
     assert np.array_equal(src.frames_at(2.0).frames[0].image, fs.frames[0].image)
+    it = list(src.frames_iter([2.0, 2.1]))
+    assert [f.t for f in it] == [2.0, 2.1]
+    assert np.array_equal(it[0].frames[3].image, fs.frames[3].image)
     fn = constant_velocity(scene)
     np.testing.assert_allclose(fn(0.0).states(), scene.states(), atol=1e-12)
 
