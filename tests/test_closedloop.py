@@ -193,3 +193,35 @@ def test_target_motion_velocity_is_derivative(motion):
         np.testing.assert_allclose(R @ s[3:5], dp, atol=2e-6)
     if motion == "trajectory":
         np.testing.assert_allclose(tr.state(10.0)[:2], [0.6, 0.0], atol=1e-6)
+
+
+def test_target_feedforward_beats_plain_feedback():
+    """Feeding forward the target's estimated acceleration (TargetAccelEstimator) cuts
+    the tracking error of the moving-target scenario severalfold (truth feedback)."""
+    sc = _short("sine", "truth", 30.0)
+    off = dataclasses.replace(sc, goal=dataclasses.replace(sc.goal, target_feedforward=False))
+    e_on = execute(sc, None, progress=False).summary["track_rms_mm"]
+    e_off = execute(off, None, progress=False).summary["track_rms_mm"]
+    assert e_on < e_off / 3
+
+
+def test_target_accel_estimator_recovers_sine_acceleration():
+    """On exact relative states of a target carried on a sinusoid (chaser at rest),
+    the estimator returns the target's acceleration after its low-pass lag."""
+    from tpods_vision.closedloop.runner import TargetAccelEstimator
+    from tpods_vision.closedloop.scenario import TargetMotion
+    from tpods_vision.closedloop.target import TargetTrajectory
+
+    w = 2 * np.pi / 30.0
+    tr = TargetTrajectory(TargetMotion(motion="sine", amplitude_m=(0.1, 0.2)),
+                          np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    est = TargetAccelEstimator(tau_s=0.5)
+    chaser = np.zeros(6)
+    out = []
+    for k in range(400):
+        t = 0.1 * k
+        out.append((t, est.update(t, relative_state(chaser, tr.state(t)), np.zeros(3))))
+    t, a = out[-1]
+    lag = 0.5 + 0.05          # low-pass lag + half the backward difference
+    a_true = -np.array([0.1, 0.2]) * w**2 * np.sin(w * (t - lag))
+    np.testing.assert_allclose(a[:2], a_true, atol=4e-4)
