@@ -155,14 +155,16 @@ def project(p_c: np.ndarray, intr: CameraIntrinsics) -> np.ndarray:
 
 def simulate_extrinsics(board: Board, truth_intr: CameraIntrinsics, cfg: ExtrinsicsConfig,
                         rng: np.random.Generator, rig: RigConfig | None = None,
-                        edge_m: float = 0.10, imager=None,
-                        progress: bool = False) -> ExtrinsicsData:
+                        edge_m: float = 0.10, imager=None, progress: bool = False,
+                        truth_T_b_c: dict[str, np.ndarray] | None = None) -> ExtrinsicsData:
     """Render the turning module's cameras looking at the fixed board and detect it.
 
     The true T_b_c are the nominal ones mis-mounted by
     :func:`tpods_vision.rig.perturbed_extrinsics` (std ``mount_error_*``). The body origin
     is at height L/2 above the table (cube on the table). ``rng`` is spawned into
     streams for the mounting errors, the body-pose noise and one per rendered image.
+    ``truth_T_b_c`` (camera name -> T_b_c) replaces the drawn mis-mounting, e.g. with
+    the renderer's own true extrinsics, so that calibration and test frames agree.
     """
     from calibration.simulate import BoardImager
 
@@ -171,6 +173,8 @@ def simulate_extrinsics(board: Board, truth_intr: CameraIntrinsics, cfg: Extrins
     mis = RigConfig(mount_error_deg=cfg.mount_error_deg, mount_error_mm=cfg.mount_error_mm)
     truth = {f: perturbed_extrinsics(camera_extrinsics(f, rig, edge_m), mis, g)
              for f, g in zip(SIDE_FACES, g_mount.spawn(len(SIDE_FACES)), strict=True)}
+    if truth_T_b_c is not None:
+        truth = {f: np.asarray(truth_T_b_c[f], dtype=np.float64) for f in SIDE_FACES}
     T_w_p = board_pose_w(board, cfg)
     imager = imager or BoardImager(board, truth_intr)
     yaws = np.deg2rad(np.arange(0.0, 360.0, cfg.yaw_step_deg))
@@ -266,9 +270,13 @@ def _handeye(data: ExtrinsicsData, intr: dict[str, CameraIntrinsics],
         Tg = [data.T_w_b[data.observations[i].k] for i in idx]
         Tt = [pnp[i] for i in idx]
         try:
-            R, t = cv2.calibrateHandEye([T[:3, :3] for T in Tg], [T[:3, 3] for T in Tg],
-                                        [T[:3, :3] for T in Tt], [T[:3, 3] for T in Tt],
-                                        method=cv2.CALIB_HAND_EYE_PARK)
+            # contiguous (3, 3) and (3, 1) float64 inputs, as the C++ API expects
+            R, t = cv2.calibrateHandEye(
+                [np.ascontiguousarray(T[:3, :3]) for T in Tg],
+                [np.ascontiguousarray(T[:3, 3:4]) for T in Tg],
+                [np.ascontiguousarray(T[:3, :3]) for T in Tt],
+                [np.ascontiguousarray(T[:3, 3:4]) for T in Tt],
+                method=cv2.CALIB_HAND_EYE_PARK)
             T = make_transform(np.asarray(R, dtype=np.float64),
                                np.asarray(t, dtype=np.float64).reshape(3))
             out[cam] = T if np.all(np.isfinite(T)) else None

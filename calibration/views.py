@@ -16,8 +16,9 @@ How views are chosen (Zhang 2000; OpenCV calibration practice):
 * **Distance** cycles over ``distances_m`` (near views fill the frame, far ones show
   the whole board in a corner cell).
 * **Fit.** Each view is then pulled towards the image centre (aim point shrunk by
-  10 % steps, up to 8 times) until the whole board outline projects inside the image
-  with a ``margin_px`` border, so every planned view can be fully detected.
+  10 % and distance grown by 5 % per step, up to 20 steps) until the whole board
+  outline projects inside the image with a ``margin_px`` border, so every planned
+  view can be fully detected.
 
 Jitter (optional) comes only from a passed ``numpy.random.Generator``.
 """
@@ -122,7 +123,7 @@ def plan_views(intr: CameraIntrinsics, outline_p: np.ndarray, n_views: int,
         # distance index shifts every grid cycle so each cell is seen at every distance
         d = cfg.distances_m[(i + i // len(_CELLS)) % len(cfg.distances_m)]
         aim = c + cell * half
-        for _ in range(9):
+        for _ in range(20):
             T = board_pose_for_view(intr, outline_p, aim, R_c_p.as_matrix(), d)
             if outline_inside(intr, outline_p, T, cfg.margin_px):
                 out.append(T)
