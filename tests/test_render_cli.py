@@ -29,9 +29,13 @@ def test_render_command_writes_pngs_and_truth(tmp_path, capsys) -> None:
     for p in c:
         q = p + 1.4 * (centre - p) / np.linalg.norm(centre - p)   # 1.4 px inwards
         assert img[int(round(q[1])), int(round(q[0]))] < 50
-    assert main(["render", "--out", str(out), "--resolution", "QQVGA"]) == 0
+    sheet = tmp_path / "sheet.png"
+    assert main(["render", "--out", str(out), "--resolution", "QQVGA", "--sheet",
+                 str(sheet)]) == 0
     txt = capsys.readouterr().out
-    assert "160x120" in txt and "truth.json" in txt
+    assert "160x120" in txt and "truth.json" in txt and "contact sheet" in txt
+    png = cv2.imread(str(sheet))
+    assert png is not None and png.shape[0] > 200 and png.shape[1] > 400
 
 
 def test_render_command_bad_scene(tmp_path, capsys) -> None:

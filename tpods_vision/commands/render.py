@@ -30,7 +30,50 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-distortion", action="store_true", help="pinhole cameras")
     parser.add_argument("--ideal", action="store_true",
                         help="no motion blur, vignetting or noise")
+    parser.add_argument("--sheet", metavar="PNG", help="also write a contact sheet: every "
+                        "camera image with the truth corners of its visible tags")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def contact_sheet(path: str | Path, images: dict, truth: dict) -> None:
+    """Grid of all camera images (one row per module) with each visible tag's truth
+    corners (distorted, OpenCV pixel centres) drawn as a closed polygon, corner 0
+    marked, and its id; axes in pixels. Written atomically as PNG (matplotlib Agg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from tpods_vision.io import atomic_path
+
+    cams = truth["cameras"]
+    n_mod = len(truth["modules"])
+    n_face = max(1, len(cams) // max(n_mod, 1))
+    fig, axes = plt.subplots(n_mod, n_face, figsize=(3.2 * n_face, 2.6 * n_mod + 0.4),
+                             squeeze=False)
+    for ax, cam in zip(axes.ravel(), cams, strict=False):
+        img = images[cam["name"]]
+        h, w = img.shape[:2]
+        ax.imshow(img, cmap="gray", vmin=0, vmax=255, extent=(-0.5, w - 0.5, h - 0.5, -0.5))
+        for tag in cam["tags"]:
+            if not tag["visible"]:
+                continue
+            c = np.array(tag["corners_px"])
+            ax.plot(*np.vstack([c, c[:1]]).T, "-", color="tab:red", lw=0.8)
+            ax.plot(*c[0], "o", color="tab:orange", ms=2.5)
+            ax.text(*c.mean(axis=0), str(tag["id"]), color="tab:red", fontsize=7,
+                    ha="center", va="center")
+        ax.set_title(cam["name"], fontsize=8)
+        ax.set_xlabel("u [px]", fontsize=7)
+        ax.set_ylabel("v [px]", fontsize=7)
+        ax.tick_params(labelsize=6)
+    fig.suptitle(f"tpods render, t = {truth['t']} s: visible tags (truth corners, corner 0 "
+                 "marked)", fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -66,6 +109,8 @@ def run(args: argparse.Namespace) -> int:
         files[name] = str(path)
     truth_path = out / "truth.json"
     write_json(truth_path, res.truth)
+    if args.sheet:
+        contact_sheet(args.sheet, res.images, res.truth)
     rows = []
     for c in res.truth["cameras"]:
         vis = [t["id"] for t in c["tags"] if t["visible"]]
@@ -74,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
                      " ".join(map(str, occ)) or "-"])
     if args.json:
         emit_json({"scene": args.scene or "configs/scenes/default.toml", "t": args.time,
-                   "images": files, "truth": str(truth_path),
+                   "images": files, "truth": str(truth_path), "sheet": args.sheet,
                    "visible_tags": {r[0]: [t["id"] for t in c["tags"] if t["visible"]]
                                     for r, c in zip(rows, res.truth["cameras"],
                                                     strict=True)}})
@@ -84,4 +129,6 @@ def run(args: argparse.Namespace) -> int:
                     title=f"tpods render: {len(files)} cameras, {i.width}x{i.height} "
                           f"{cfg.sensor.color}, t = {args.time} s"))
         print(f"ground truth: {truth_path}")
+        if args.sheet:
+            print(f"contact sheet: {args.sheet}")
     return 0
