@@ -58,6 +58,63 @@ def scenes(ranges, headings, frames, seed):
                 yield {"range_m": r}, scene, 0.1 * k
 
 
+def print_table(all_rows: list[dict], backend: str, frames: int, n_headings: int,
+                full_every: int) -> None:
+    """The issue's table (one row per resolution and range)."""
+    cols = [("res", "res"), ("range_m", "range m"), ("det_rate", "det"),
+            ("corner_rms_px", "corner px")]
+    for s in ("single", "multi", "rig"):
+        cols += [(f"{s}_n", f"{s[:3]} n"), (f"{s}_pos_med_mm", f"{s[:3]} med mm"),
+                 (f"{s}_bound_med_mm", "bound mm"), (f"{s}_med_ratio", "x bound"),
+                 (f"{s}_rot_med_deg", "rot deg"), (f"{s}_flip_rate", "flip")]
+    cols += [("det_steady_ms", "det ms"), ("det_roi_ms", "roi ms"), ("det_full_ms", "full ms"),
+             ("pnp_ms", "pnp ms"), ("det_steady_cpu_ms", "det cpu"), ("pnp_cpu_ms", "pnp cpu")]
+    print(table([c[1] for c in cols], [[r.get(k) for k, _ in cols] for r in all_rows],
+                title=f"pose accuracy ({backend}; {frames} frames x {n_headings} "
+                      f"headings per range; medians; bound = CRLB at the measured corner "
+                      f"noise; ms per camera frame: det = steady state with ROI, one full search "
+                      f"per "
+                      f"{full_every} frames)", digits=3))
+    print("multi/rig columns: solves with >= 2 tags; one-tag targets are single-tag solves "
+          f"(multi one-tag: {sum(r['multi_one_tag'] for r in all_rows)}, "
+          f"rig one-tag: {sum(r['rig_one_tag'] for r in all_rows)})")
+
+
+def plot(rows: list[dict], path: str) -> None:
+    """Median position error per solver and its Cramer-Rao bound against range (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tpods_vision.io import atomic_path
+
+    resolutions = sorted({r["res"] for r in rows}, key=lambda x: -len(x))
+    fig, axes = plt.subplots(1, len(resolutions), figsize=(5.5 * len(resolutions), 4.2),
+                             sharey=True, squeeze=False)
+    styles = {"single": ("tab:orange", "single tag"), "multi": ("tab:blue", "multi-tag"),
+              "rig": ("tab:green", "whole rig")}
+    for ax, res in zip(axes[0], resolutions, strict=True):
+        rr = sorted((r for r in rows if r["res"] == res), key=lambda r: r["range_m"])
+        x = np.array([r["range_m"] for r in rr])
+        for s, (c, label) in styles.items():
+            e = np.array([r[f"{s}_pos_med_mm"] for r in rr], dtype=float)
+            b = np.array([r[f"{s}_bound_med_mm"] for r in rr], dtype=float)
+            ls = ":" if s == "multi" else "-"
+            ax.plot(x, e, ls, marker="o", color=c, label=f"{label}: median error")
+            ax.plot(x, b, "--", color=c, alpha=0.6, label=f"{label}: bound (CRLB)")
+        ax.set_yscale("log")
+        ax.set_xlabel("centre-to-centre range [m]")
+        ax.set_title(f"{res}: target position error")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].set_ylabel("median position error [mm]")
+    axes[0][-1].legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png", dpi=120)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="3 ranges, 2 headings, 3 frames")
@@ -66,7 +123,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--backend", default="apriltag", choices=["apriltag", "aruco"])
     ap.add_argument("--seed", type=int, default=6)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--out", help="also write the rows as JSON to this file")
+    ap.add_argument("--plot", help="write a PNG of error and bound against range")
+    ap.add_argument("--replot", nargs="+", metavar="JSON",
+                    help="no rendering: print the table and plot from saved --out files")
     args = ap.parse_args(argv)
+    if args.replot:
+        import json
+
+        docs = [json.loads(open(f, encoding="utf-8").read()) for f in args.replot]
+        rows = [r for d in docs for r in d["rows"]]
+        if args.plot:
+            plot(rows, args.plot)
+        print_table(rows, docs[0]["backend"], docs[0]["frames_per_condition"],
+                    len(docs[0]["headings_deg"]), PoseConfig().roi.full_frame_every)
+        print("machine:", docs[0]["machine"], "(from", ", ".join(args.replot) + ")")
+        return 0
     from tqdm import tqdm
 
     from rendering.renderer import RenderConfig, Renderer
@@ -91,28 +163,18 @@ def main(argv: list[str] | None = None) -> int:
         rows = pose_accuracy_table(records, cfg, roi_sequences=True, time_full_frame=True,
                                    progress=True)
         all_rows.extend(rows)
+    doc = {"machine": machine(), "backend": args.backend, "ranges_m": ranges,
+           "headings_deg": headings, "frames_per_condition": frames, "rows": all_rows}
+    if args.out:
+        from tpods_vision.io import to_jsonable, write_json
+
+        write_json(args.out, to_jsonable(doc))
+    if args.plot:
+        plot(all_rows, args.plot)
     if args.json:
-        emit_json({"machine": machine(), "backend": args.backend, "ranges_m": ranges,
-                   "headings_deg": headings, "frames_per_condition": frames,
-                   "rows": all_rows})
+        emit_json(doc)
         return 0
-    cols = [("res", "res"), ("range_m", "range m"), ("det_rate", "det"),
-            ("corner_rms_px", "corner px")]
-    for s in ("single", "multi", "rig"):
-        cols += [(f"{s}_n", f"{s[:3]} n"), (f"{s}_pos_med_mm", f"{s[:3]} med mm"),
-                 (f"{s}_bound_med_mm", "bound mm"), (f"{s}_med_ratio", "x bound"),
-                 (f"{s}_rot_med_deg", "rot deg"), (f"{s}_flip_rate", "flip")]
-    cols += [("det_steady_ms", "det ms"), ("det_roi_ms", "roi ms"), ("det_full_ms", "full ms"),
-             ("pnp_ms", "pnp ms"), ("det_steady_cpu_ms", "det cpu"), ("pnp_cpu_ms", "pnp cpu")]
-    print(table([c[1] for c in cols], [[r.get(k) for k, _ in cols] for r in all_rows],
-                title=f"pose accuracy ({args.backend}; {frames} frames x {len(headings)} "
-                      f"headings per range; medians; bound = CRLB at the measured corner "
-                      f"noise; ms per camera frame: det = steady state with ROI, one full search "
-                      f"per "
-                      f"{cfg.roi.full_frame_every} frames)", digits=3))
-    print("multi/rig columns: solves with >= 2 tags; one-tag targets are single-tag solves "
-          f"(multi one-tag: {sum(r['multi_one_tag'] for r in all_rows)}, "
-          f"rig one-tag: {sum(r['rig_one_tag'] for r in all_rows)})")
+    print_table(all_rows, args.backend, frames, len(headings), cfg.roi.full_frame_every)
     print("machine:", machine(), f"(render time {render_s:.1f} s, not included above; "
           "the machine is shared: timings are pessimistic)")
     return 0

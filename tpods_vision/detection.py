@@ -118,6 +118,10 @@ class RoiConfig:
         AprilTag ``quad_decimate`` of the full-frame discovery search (1 = the full-
         resolution detector itself); found tags are re-detected at full resolution in
         their windows.
+    full_res_every : int
+        Every this many full searches of a camera (and its first) use the full-
+        resolution detector, so small tags the decimated search misses are found
+        within ``full_res_every * full_frame_every`` frames.
     """
 
     enabled: bool = True
@@ -125,6 +129,7 @@ class RoiConfig:
     margin_frac: float = field(default=0.5, metadata=bounds(0.0, 10.0))
     margin_px: float = field(default=8.0, metadata=bounds(0.0, 1000.0))
     discovery_decimate: float = field(default=2.0, metadata=bounds(1.0, 8.0))
+    full_res_every: int = field(default=2, metadata=bounds(1, 1000))
 
 
 @dataclass(frozen=True)
@@ -556,11 +561,16 @@ class RoiTracker:
         self.cfg = cfg or RoiConfig()
         self._last: dict[str, dict[int, np.ndarray]] = {}
         self._since_full: dict[str, int] = {}
+        self._n_full: dict[str, int] = {}
         self.stats = RoiStats()
 
     def _full(self, gray: np.ndarray, camera: str,
               intrinsics: CameraIntrinsics | None) -> list[Detection]:
-        if self.discovery is None:
+        n = self._n_full.get(camera, 0)
+        self._n_full[camera] = n + 1
+        # Every ``full_res_every``-th full search (and the first) runs at full
+        # resolution: a decimated search misses small (distant) tags.
+        if self.discovery is None or n % self.cfg.full_res_every == 0:
             return self.detector.detect(gray, camera, intrinsics=intrinsics)
         coarse = self.discovery.detect(gray, camera)
         if not coarse:
@@ -572,6 +582,7 @@ class RoiTracker:
         """Forget all tracks (the next frame of every camera is a full search)."""
         self._last.clear()
         self._since_full.clear()
+        self._n_full.clear()
 
     def detect(self, image: np.ndarray, camera: str,
                predicted: Mapping[int, np.ndarray] | None = None,
