@@ -66,7 +66,9 @@ from .visibility import tags_visibility
 ATLAS_MAX_PX = 40_000_000
 # seed-sequence spawn keys (first element) of the parts of a render
 _KEY_MOUNT, _KEY_NOISE, _KEY_TABLE = 1, 2, 3
-ANISOTROPY = 1.0  # llvmpipe: anisotropic filtering is costly; see bench notes
+# Anisotropic filtering off: on llvmpipe 16x cost ~5x the GL time of a frame (the table
+# is seen at grazing angles), measured 1.6 s vs 0.25 s per 8-camera QVGA render.
+ANISOTROPY = 1.0
 
 
 @dataclass(frozen=True)
