@@ -66,8 +66,9 @@ from .visibility import tags_visibility
 ATLAS_MAX_PX = 40_000_000
 # seed-sequence spawn keys (first element) of the parts of a render
 _KEY_MOUNT, _KEY_NOISE, _KEY_TABLE = 1, 2, 3
-# Anisotropic filtering off: on llvmpipe 16x cost ~5x the GL time of a frame (the table
-# is seen at grazing angles), measured 1.6 s vs 0.25 s per 8-camera QVGA render.
+# Anisotropic filtering off: on llvmpipe 16x anisotropy made an 8-camera QVGA render
+# ~1.5x slower (the table is seen at grazing angles: 1.5 s vs 1.0 s, measured on an
+# early version under heavy load); the supersampling box filter does its job instead.
 ANISOTROPY = 1.0
 
 
