@@ -188,3 +188,18 @@ def test_per_run_bias_option():
     assert np.std(run_mean[:, 1]) == pytest.approx(1.5e-3 / np.sqrt(K), rel=0.15)
     # the reported covariance does not include the bias
     np.testing.assert_allclose(b.cov[0, 0], planar_cov(truth[0, 0], MeasModelConfig()))
+
+
+def test_pose_bias_states_restore_consistency_under_systematic_errors():
+    """A per-run constant pose-stage bias (2 mm, 0.3 deg) makes the plain filter
+    overconfident (NEES far above its bound); the consider-style bias states with the
+    same prior std bring the mean NEES back inside the bounds."""
+    sc = _short("static-1m.toml", duration_s=10.0)
+    sc = replace(sc, measurement=replace(sc.measurement, bias_depth_mm_at_1m=2.0,
+                                         bias_lateral_mm_at_1m=2.0, bias_yaw_deg_at_1m=0.3))
+    plain = run_montecarlo(sc, runs=8)
+    est = replace(sc.estimator, pose_bias_std_m=2e-3, pose_bias_std_rad=np.deg2rad(0.3))
+    with_b = run_montecarlo(replace(sc, estimator=est), runs=8)
+    assert plain.nees_mean > 2 * plain.nees_bounds[1]
+    assert with_b.nees_bounds[0] <= with_b.nees_mean <= with_b.nees_bounds[1]
+    assert with_b.rmse_pos_mm == pytest.approx(plain.rmse_pos_mm, rel=0.05)

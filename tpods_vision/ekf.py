@@ -6,8 +6,8 @@ O is the observer module's body frame (its B: origin at the cube centre, x to th
 z up); W is the table (inertial). The target's body frame is B_t. All state entries are
 expressed in O.
 
-State (``x``, float64, length 7, or 8 with the gyro)
-----------------------------------------------------
+State (``x``, float64, length 7, +1 with the gyro, +3 with the pose-bias states)
+--------------------------------------------------------------------------------
 ====  ======  =====================================================================
 idx   name    meaning
 ====  ======  =====================================================================
@@ -20,6 +20,8 @@ idx   name    meaning
 5     r_o     observer yaw rate [rad/s]
 6     r_t     target yaw rate [rad/s]
 7     b_g     gyro bias [rad/s] (only with ``gyro_enabled``)
+7/8+  b_x..   pose-stage bias (b_x, b_y [m], b_psi [rad]) in O, after b_g if present
+              (only with ``pose_bias_std_m`` / ``_rad`` > 0); h(x) = pose + b
 ====  ======  =====================================================================
 
 Why these velocities: only *relative* translational velocity is observable from
@@ -151,6 +153,13 @@ class EstimatorConfig:
         Spectral density of the bias random walk [rad^2/s^3].
     gyro_gate_prob : float
         Chi-square (1 dof) gate for gyro samples.
+    pose_bias_std_m, pose_bias_std_rad : float
+        If either is > 0, three more states b = (b_x, b_y, b_psi) model a systematic
+        error of the pose stage (z = pose + b + noise), with this prior std per axis
+        [m] / [rad] and random-walk densities ``q_pose_bias_pos`` [m^2/s] and
+        ``q_pose_bias_yaw`` [rad^2/s]. b is not observable from poses alone; it keeps the
+        pose covariance from shrinking below the bias (a Schmidt-style consider state),
+        so NEES stays honest when the pose stage has biases (``bench/estimate.py``).
     """
 
     q_target_accel: float = field(default=2.0e-7, metadata=bounds(0.0, None))
@@ -172,11 +181,25 @@ class EstimatorConfig:
     gyro_bias_std_radps: float = field(default=0.17, metadata=bounds(0.0, None, lo_open=True))
     q_gyro_bias: float = field(default=1.0e-8, metadata=bounds(0.0, None))
     gyro_gate_prob: float = field(default=0.9999, metadata=bounds(0.5, 1.0, hi_open=True))
+    pose_bias_std_m: float = field(default=0.0, metadata=bounds(0.0, None))
+    pose_bias_std_rad: float = field(default=0.0, metadata=bounds(0.0, None))
+    q_pose_bias_pos: float = field(default=0.0, metadata=bounds(0.0, None))
+    q_pose_bias_yaw: float = field(default=0.0, metadata=bounds(0.0, None))
+
+    @property
+    def pose_bias(self) -> bool:
+        """Whether the state carries the measurement-bias states (either std > 0)."""
+        return self.pose_bias_std_m > 0.0 or self.pose_bias_std_rad > 0.0
+
+    @property
+    def bias_index(self) -> int:
+        """Index of the first pose-bias state (b_x, b_y, b_psi) (= 7 or 8)."""
+        return 8 if self.gyro_enabled else 7
 
     @property
     def dim_x(self) -> int:
-        """State dimension (7, or 8 with the gyro bias)."""
-        return 8 if self.gyro_enabled else 7
+        """State dimension: 7, +1 with the gyro bias, +3 with the pose-bias states."""
+        return self.bias_index + (3 if self.pose_bias else 0)
 
 
 @dataclass(frozen=True)
@@ -296,6 +319,10 @@ def q_cont(cfg: EstimatorConfig) -> np.ndarray:
     Qc[IDX_RT, IDX_RT] = cfg.q_target_alpha
     if cfg.gyro_enabled:
         Qc[IDX_BG, IDX_BG] = cfg.q_gyro_bias
+    if cfg.pose_bias:
+        ib = cfg.bias_index
+        Qc[ib, ib] = Qc[ib + 1, ib + 1] = cfg.q_pose_bias_pos
+        Qc[ib + 2, ib + 2] = cfg.q_pose_bias_yaw
     return Qc
 
 
@@ -392,6 +419,12 @@ class RelativeEKF:
         self._kf.P = np.eye(n)
         self._Qc = q_cont(self.cfg)
         self._gate3 = float(chi2.ppf(self.cfg.gate_prob, 3))
+        # pose measurement Jacobian: h(x) = x[0:3] (+ b with the pose-bias states)
+        self._H_pose = np.zeros((3, n))
+        self._H_pose[:, :3] = np.eye(3)
+        if self.cfg.pose_bias:
+            ib = self.cfg.bias_index
+            self._H_pose[:, ib:ib + 3] = np.eye(3)
         self._gate1 = float(chi2.ppf(self.cfg.gyro_gate_prob, 1))
         self.t: float | None = None
         self.initialised = False
@@ -618,14 +651,13 @@ class RelativeEKF:
         if not self.initialised:
             return self._try_init(meas, cands)
         kf = self._kf
-        n = self.cfg.dim_x
-        H = np.zeros((3, n))
-        H[:, :3] = np.eye(3)
-        hx = kf.x[:3, 0]
+        H = self._H_pose
+        hx = (H @ kf.x)[:, 0]
+        HPH = H @ kf.P @ H.T
         best = None
         for i, (z, R) in enumerate(cands):
             y = _residual(z, hx)
-            S = kf.P[:3, :3] + R
+            S = HPH + R
             d2 = float(y @ np.linalg.solve(S, y))
             if best is None or d2 < best[0]:
                 best = (d2, i)
@@ -641,7 +673,7 @@ class RelativeEKF:
         if meas.kind != "single":
             self._gated_run = 0
         z, R = cands[i]
-        kf.update(z.reshape(3, 1), lambda _x: H, lambda x: x[:3], R=R,
+        kf.update(z.reshape(3, 1), lambda _x: H, lambda x: H @ x, R=R,
                   residual=_residual_col)
         kf.x[IDX_PSI, 0] = wrap_angle(kf.x[IDX_PSI, 0])
         kf.P = 0.5 * (kf.P + kf.P.T)
@@ -691,6 +723,14 @@ class RelativeEKF:
         x0[IDX_PSI] = wrap_angle(x0[IDX_PSI])
         P0 = np.zeros((n, n))
         P0[:3, :3] = R
+        if cfg.pose_bias:
+            # z = p + b + noise with b ~ N(0, Pb): p = z - b - noise, so
+            # P_pp = R + Pb, P_pb = -Pb, P_bb = Pb (b estimate 0)
+            ib = cfg.bias_index
+            Pb = np.diag([cfg.pose_bias_std_m ** 2] * 2 + [cfg.pose_bias_std_rad ** 2])
+            P0[:3, :3] += Pb
+            P0[:3, ib:ib + 3] = P0[ib:ib + 3, :3] = -Pb
+            P0[ib:ib + 3, ib:ib + 3] = Pb
         P0[IDX_VX, IDX_VX] = P0[IDX_VY, IDX_VY] = cfg.init_vel_std_mps ** 2
         P0[IDX_RO, IDX_RO] = P0[IDX_RT, IDX_RT] = cfg.init_rate_std_radps ** 2
         if cfg.gyro_enabled:
