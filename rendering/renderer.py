@@ -166,6 +166,8 @@ class Renderer:
     Parameters
     ----------
     render_cfg : RenderConfig, optional
+        Default: ``RenderConfig.load()`` (the ``[render]`` section of the shipped
+        ``configs/module.toml`` over the code defaults).
     module_cfg : ModuleConfig, ModuleGeometry or path to a module TOML file, optional
         Cube size, rig (camera placement, tag layout) and ``[camera]``, the same for
         every module (default: ``load_module_config()``, the shipped
@@ -183,7 +185,7 @@ class Renderer:
 
         from tpods_vision.module_config import load_module_config
 
-        self.cfg = render_cfg or RenderConfig()
+        self.cfg = render_cfg or RenderConfig.load()
         if module_cfg is None or isinstance(module_cfg, (str, Path)):
             module_cfg = load_module_config(module_cfg)
         cam_cfg = self.cfg.camera
