@@ -11,7 +11,8 @@ with the fast model of :mod:`tpods_vision.measmodel`:
 * the mean normalised error d^2 = e^T cov3^-1 e of the raw measurements (3 if the
   reported covariance is honest);
 * the EKF over the rendered sequence (one run: the "honest figure"): filtered position
-  RMSE against the raw single-frame RMSE, and the mean NEES;
+  RMSE against the raw single-frame RMSE, and the mean NEES; then the mean NEES of a
+  second filter with pose-bias states (prior ``--bias-mm`` / ``--bias-deg``);
 * the EKF's cost per camera measurement (on time and 50 ms late, i.e. with replay) and
   per 100 Hz gyro step.
 
@@ -24,6 +25,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 
@@ -44,7 +46,23 @@ def _los_errors(e: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return np.column_stack([c * e[:, 0] + s * e[:, 1], -s * e[:, 0] + c * e[:, 1], e[:, 2]])
 
 
-def run_range(renderer, estimator, rng_m: float, frames: int, seed: int) -> dict:
+def _ekf_over(meas, truth: np.ndarray, cfg: EstimatorConfig) -> tuple[np.ndarray, list]:
+    """Run a fresh filter over stored measurements; pose errors and NEES after init."""
+    f = RelativeEKF(cfg)
+    errs, nees = [], []
+    for m in meas:
+        f.predict_to(m.t, np.zeros(3))
+        f.update(m)
+        if f.initialised:
+            ee = f.relative_pose() - truth
+            ee[2] = wrap_angle(ee[2])
+            errs.append(ee)
+            nees.append(float(ee @ np.linalg.solve(f.relative_pose_cov(), ee)))
+    return np.array(errs), nees
+
+
+def run_range(renderer, estimator, rng_m: float, frames: int, seed: int,
+              bias_cfg: EstimatorConfig | None = None) -> dict:
     from rendering.scene import ModuleState, SceneConfig
 
     yaw = np.deg2rad(150.0)
@@ -86,8 +104,13 @@ def run_range(renderer, estimator, rng_m: float, frames: int, seed: int) -> dict
     d2 = np.einsum("ni,nij,nj->n", e, np.linalg.inv(C), e)
     est_e = np.array(est_e)
     half = len(est_e) // 4          # leave out the first quarter (convergence)
+    nees_b = math.nan
+    if bias_cfg is not None:
+        _, nb = _ekf_over(meas, truth, bias_cfg)
+        nees_b = float(np.mean(nb[len(nb) // 4:]))
     return {
         "range_m": rng_m, "frames": frames, "measured": len(meas),
+        "ekf_bias_states_nees_mean": nees_b,
         "kinds": {k: sum(m.kind == k for m in meas) for k in ("rig", "multi", "single")},
         "ekf_counters": dict(f.counters),
         "std_depth_mm": 1e3 * float(np.std(comp[:, 0])),
@@ -145,6 +168,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--ranges", type=float, nargs="+", default=[0.5, 1.0])
     ap.add_argument("--seed", type=int, default=17)
+    ap.add_argument("--bias-mm", type=float, default=1.0, help="prior std of the EKF's "
+                    "pose-bias states for the second filter run [mm]")
+    ap.add_argument("--bias-deg", type=float, default=1.0, help="same for yaw [deg]")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     from rendering.renderer import RenderConfig, Renderer
@@ -152,7 +178,10 @@ def main(argv: list[str] | None = None) -> int:
 
     renderer = Renderer(RenderConfig())
     estimator = PoseEstimator(load_pose_config(), build_tag_map(2))
-    rows = [run_range(renderer, estimator, r, args.frames, args.seed) for r in args.ranges]
+    bias_cfg = EstimatorConfig(pose_bias_std_m=args.bias_mm * 1e-3,
+                               pose_bias_std_rad=float(np.deg2rad(args.bias_deg)))
+    rows = [run_range(renderer, estimator, r, args.frames, args.seed, bias_cfg)
+            for r in args.ranges]
     info = machine_info()
     timing = ekf_timing()
     if args.json:
@@ -163,6 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     print(table(["range m", "n", "kinds r/m/s", "depth std/bias/rep/law mm",
                  "lat std/bias/rep/law mm",
                  "yaw std/bias/rep/law deg", "raw d2", "raw mm", "EKF mm", "EKF NEES",
+                 f"NEES, bias states {args.bias_mm:g} mm/{args.bias_deg:g} deg",
                  "render ms", "pose ms"],
                 [[r["range_m"], r["measured"], "/".join(str(v) for v in r["kinds"].values()),
                   "/".join(f"{r[k]:.3f}" for k in ("std_depth_mm", "bias_depth_mm",
@@ -172,7 +202,8 @@ def main(argv: list[str] | None = None) -> int:
                   "/".join(f"{r[k]:.3f}" for k in ("std_yaw_deg", "bias_yaw_deg",
                                                    "reported_yaw_deg", "law_yaw_deg")),
                   r["raw_d2_mean"], r["raw_rmse_pos_mm"], r["ekf_rmse_pos_mm"],
-                  r["ekf_nees_mean"], r["render_ms"], r["pose_ms"]] for r in rows],
+                  r["ekf_nees_mean"], r["ekf_bias_states_nees_mean"], r["render_ms"],
+                  r["pose_ms"]] for r in rows],
                 title="Rendered pipeline vs fast measurement model; EKF on rendered frames"))
     print(table(["EKF per camera measurement, on time [us]", "50 ms late (replay) [us]",
                  "per gyro step (predict + update) [us]"],
