@@ -4,7 +4,8 @@ Scenes: observer module 0 at the world origin (psi = 0), target module 1 straigh
 ahead of the observer's +x camera at centre-to-centre range r, turned so that the
 camera sees its faces at heading h (0 = the +x face square on, 45 = a cube corner:
 two tags), with small per-frame jitter (a slowly moving target, so the region-of-
-interest tracker runs in steady state). Frames of one condition are consecutive.
+interest tracker runs in steady state). Frames of one condition are consecutive and
+form one clip (the tracker starts afresh, with a full-resolution search).
 
 For every resolution and range: detection rate, corner RMS error, position error of
 each solver (single tag, multi-tag, whole rig) against ground truth and against its
@@ -41,7 +42,8 @@ def machine() -> dict:
 
 
 def scenes(ranges, headings, frames, seed):
-    """(group, SceneConfig, t) in condition order; jitter from one SeedSequence."""
+    """(group, SceneConfig, t, first-of-clip) in condition order; jitter from one
+    SeedSequence."""
     from rendering.scene import ModuleState, SceneConfig
 
     ss = np.random.SeedSequence(seed)
@@ -55,7 +57,7 @@ def scenes(ranges, headings, frames, seed):
                 psi = 180.0 + h + 0.3 * k + rng.normal(0, 0.2)
                 scene = SceneConfig(seed=seed, modules=(ModuleState(0.0, 0.0, 0.0),
                                                         ModuleState(x, y, psi)))
-                yield {"range_m": r}, scene, 0.1 * k
+                yield {"range_m": r}, scene, 0.1 * k, k == 0
 
 
 def print_table(all_rows: list[dict], backend: str, frames: int, n_headings: int,
@@ -155,11 +157,13 @@ def main(argv: list[str] | None = None) -> int:
         rend = Renderer(RenderConfig(camera=CameraConfig(resolution=res)))
         records = []
         todo = list(scenes(ranges, headings, frames, args.seed))
-        for group, scene, t in tqdm(todo, desc=f"render {res}", file=sys.stderr):
+        for group, scene, t, start in tqdm(todo, desc=f"render {res}", file=sys.stderr):
             t0 = time.perf_counter()
             out = rend.render(scene, t)
             render_s += time.perf_counter() - t0
-            records.append(record_from_frameset(out.frameset, 0, {"res": res, **group}))
+            rec = record_from_frameset(out.frameset, 0, {"res": res, **group})
+            rec["new_sequence"] = start       # each condition is its own clip
+            records.append(rec)
         rows = pose_accuracy_table(records, cfg, roi_sequences=True, time_full_frame=True,
                                    progress=True)
         all_rows.extend(rows)

@@ -386,6 +386,7 @@ def pose_accuracy_table(records: Iterable[Mapping[str, Any]], cfg: PoseConfig | 
              "tags": {tag_id: 4x2 true distorted corners [px] (visible tags only)}},
           ],
           "T_o_t": {target_module: 4x4 true target pose in the observer frame},
+          "new_sequence": False,   # optional: True resets the ROI tracker (a new clip)
         }
 
     Every solver (single, multi, rig) runs on the same detections. Errors are against
@@ -402,7 +403,8 @@ def pose_accuracy_table(records: Iterable[Mapping[str, Any]], cfg: PoseConfig | 
         As :class:`PoseEstimator`; default :func:`build_tag_map` over the modules seen.
     roi_sequences : bool
         Keep the ROI tracker state across records (consecutive records of one
-        sequence); otherwise every record is a full-frame search.
+        sequence, until a record with ``new_sequence``); otherwise every record is a
+        full-frame search.
     progress : bool
         tqdm progress bar on stderr.
     time_full_frame : bool
@@ -454,7 +456,7 @@ def pose_accuracy_table(records: Iterable[Mapping[str, Any]], cfg: PoseConfig | 
                                       check_transform(f["T_b_c"], f"{where}.frames[{j}].T_b_c")))
             true_tags[cam] = {int(k): np.asarray(v, dtype=np.float64).reshape(4, 2)
                               for k, v in f.get("tags", {}).items()}
-        if not roi_sequences:
+        if not roi_sequences or rec.get("new_sequence", False):
             est.tracker.reset()
             est._last_pose.clear()
         before = replace(est.tracker.stats)
