@@ -107,7 +107,7 @@ class CalibrationReport:
                            f"{self.extrinsic_rms_px:.3f} px)")
 
 
-def test_states(n: int, rng: np.random.Generator, r_min: float = 0.3, r_max: float = 0.7,
+def pose_test_states(n: int, rng: np.random.Generator, r_min: float = 0.3, r_max: float = 0.7,
                 half_fov_deg: float = 22.0, tag_turn_deg: float = 30.0) -> np.ndarray:
     """(n, 2, 3) planar poses (x, y, psi) [m, m, rad] of observer (0) and target (1).
 
@@ -211,16 +211,17 @@ def calibration_report(cfg: CalibrationConfig, views: int, frames: int,
 
     # (4) test frames
     g_states, g_noise = rng_frames.spawn(2)
-    states = test_states(frames, g_states)
+    states = pose_test_states(frames, g_states)
     noise = g_noise.spawn(frames)
-    pcfg = replace(load_pose_config(module_config or _module_default()),
-                   predict_from_last=False)
+    pcfg = load_pose_config(module_config or _module_default())
+    # independent frames: no prediction from the last pose, every frame searched in full
+    pcfg = replace(pcfg, predict_from_last=False, roi=replace(pcfg.roi, enabled=False))
     tag_map = build_tag_map(2, rig, edge)
     err = {v: np.full((frames, 3), np.nan) for v in VARIANTS}
     ranges = np.linalg.norm(states[:, 1, :2] - states[:, 0, :2], axis=1)
-    # one estimator per variant, reused: without predictions (predict_from_last off)
-    # each frame is searched in full, so frames stay independent. (Building a fresh
-    # PoseEstimator per frame after the renderer exists corrupted the heap here.)
+    # one estimator per variant, reused, its tracks reset every frame so frames stay
+    # independent. (Building a fresh PoseEstimator per frame after the renderer
+    # exists corrupted the heap in this environment; see the report to the lead.)
     estimators = {v: PoseEstimator(pcfg, tag_map) for v in VARIANTS}
     it = range(frames)
     if progress:
@@ -237,6 +238,7 @@ def calibration_report(cfg: CalibrationConfig, views: int, frames: int,
                 CameraFrame(module=0, camera=f.camera, image=f.image, t=f.t,
                             intrinsics=intr[v], T_b_c=T_b_c[v][f.camera.split("/")[1]])
                 for f in obs_frames))
+            estimators[v].tracker.reset()
             meas = [m for m in estimators[v].estimate(fs, 0) if m.target == 1]
             if meas:
                 err[v][i] = _errors(meas[0].best.T_o_t, T_o_t)
