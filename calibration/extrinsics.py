@@ -36,6 +36,7 @@ is run and reported for comparison, to show why the joint formulation is used he
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -134,6 +135,88 @@ class ExtrinsicsData:
     truth_T_b_c: dict[str, np.ndarray] | None = None
     truth_T_w_p: np.ndarray | None = None
     images: int = 0
+    frames: tuple[tuple[int, str, np.ndarray], ...] = ()
+
+    def write_folder(self, folder: str | Path) -> Path:
+        """Write the kept images as PNG plus ``poses.jsonl`` (one line per image:
+        ``{"image", "camera", "T_w_b"}``), the layout :func:`load_folder` reads.
+
+        Returns the poses file path. Needs ``frames`` (``keep_images=True``).
+        """
+        import json
+
+        from tpods_vision.io import write_bytes, write_text
+
+        if not self.frames:
+            raise ValueError("no images kept: simulate with keep_images=True")
+        folder = Path(folder)
+        lines = []
+        for k, cam, img in self.frames:
+            name = f"k{k:04d}_{cam.replace('+', 'p').replace('-', 'm')}.png"
+            ok, buf = cv2.imencode(".png", img)
+            write_bytes(folder / name, buf.tobytes())
+            lines.append(json.dumps({"image": name, "camera": cam,
+                                     "T_w_b": self.T_w_b[k].tolist()}))
+        write_text(folder / "poses.jsonl", "\n".join(lines) + "\n")
+        return folder / "poses.jsonl"
+
+
+def load_folder(folder: str | Path, board: Board, poses: str | Path | None = None,
+                min_corners: int = 8) -> ExtrinsicsData:
+    """Board images of real (or written) rig-calibration frames and their body poses.
+
+    ``poses`` (default ``<folder>/poses.jsonl``) is JSON Lines, one object per image:
+    ``{"image": "<file in folder>", "camera": "+x" | "+y" | "-x" | "-y",
+    "T_w_b": 4x4 nested list [m]}`` (the body pose when the image was taken).
+
+    Raises
+    ------
+    ValueError
+        Missing files, a malformed line (named by file and line number), an unknown
+        camera name or a bad T_w_b.
+    """
+    import json
+
+    from tpods_vision.geometry import check_transform
+
+    folder = Path(folder)
+    poses = Path(poses) if poses is not None else folder / "poses.jsonl"
+    if not folder.is_dir():
+        raise ValueError(f"{folder}: image folder not found")
+    if not poses.is_file():
+        raise ValueError(f"{poses}: poses file not found (JSON Lines: image, camera, T_w_b)")
+    T_w_b, obs = [], []
+    n_img = 0
+    for ln, line in enumerate(poses.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        where = f"{poses}:{ln}"
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{where}: not valid JSON ({e.msg})") from None
+        for key in ("image", "camera", "T_w_b"):
+            if key not in rec:
+                raise ValueError(f"{where}: missing key '{key}'")
+        if rec["camera"] not in SIDE_FACES:
+            raise ValueError(f"{where}: key 'camera': expected one of {list(SIDE_FACES)}, "
+                             f"got {rec['camera']!r}")
+        try:
+            T = check_transform(np.asarray(rec["T_w_b"], dtype=np.float64), "T_w_b")
+        except ValueError as e:
+            raise ValueError(f"{where}: key 'T_w_b': {e}") from None
+        img = cv2.imread(str(folder / rec["image"]), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise ValueError(f"{where}: image {folder / rec['image']} missing or unreadable")
+        n_img += 1
+        k = len(T_w_b)
+        T_w_b.append(T)
+        det = board.detect(img, min_corners=min_corners)
+        if det is not None:
+            obs.append(Observation(k, rec["camera"], det))
+    if not T_w_b:
+        raise ValueError(f"{poses}: no images listed")
+    return ExtrinsicsData(T_w_b=np.stack(T_w_b), observations=tuple(obs), images=n_img)
 
 
 def project(p_c: np.ndarray, intr: CameraIntrinsics) -> np.ndarray:
@@ -156,7 +239,8 @@ def project(p_c: np.ndarray, intr: CameraIntrinsics) -> np.ndarray:
 def simulate_extrinsics(board: Board, truth_intr: CameraIntrinsics, cfg: ExtrinsicsConfig,
                         rng: np.random.Generator, rig: RigConfig | None = None,
                         edge_m: float = 0.10, imager=None, progress: bool = False,
-                        truth_T_b_c: dict[str, np.ndarray] | None = None) -> ExtrinsicsData:
+                        truth_T_b_c: dict[str, np.ndarray] | None = None,
+                        keep_images: bool = False) -> ExtrinsicsData:
     """Render the turning module's cameras looking at the fixed board and detect it.
 
     The true T_b_c are the nominal ones mis-mounted by
@@ -165,6 +249,8 @@ def simulate_extrinsics(board: Board, truth_intr: CameraIntrinsics, cfg: Extrins
     streams for the mounting errors, the body-pose noise and one per rendered image.
     ``truth_T_b_c`` (camera name -> T_b_c) replaces the drawn mis-mounting, e.g. with
     the renderer's own true extrinsics, so that calibration and test frames agree.
+    ``keep_images`` keeps every rendered image in ``frames`` (for
+    :meth:`ExtrinsicsData.write_folder`).
     """
     from calibration.simulate import BoardImager
 
@@ -193,9 +279,12 @@ def simulate_extrinsics(board: Board, truth_intr: CameraIntrinsics, cfg: Extrins
     if progress:
         from tqdm import tqdm
         it = tqdm(jobs, desc="render rig views", unit="img", leave=False)
-    obs = []
+    obs, kept = [], []
     for (k, f, T_c_p), g in zip(it, img_rngs, strict=False):
-        det = board.detect(imager.render(T_c_p, g), min_corners=cfg.min_corners)
+        img = imager.render(T_c_p, g)
+        if keep_images:
+            kept.append((k, f, img))
+        det = board.detect(img, min_corners=cfg.min_corners)
         if det is not None:
             obs.append(Observation(k, f, det))
     T_w_b = np.stack(poses)
@@ -206,7 +295,7 @@ def simulate_extrinsics(board: Board, truth_intr: CameraIntrinsics, cfg: Extrins
         T_w_b = np.stack([T @ planar_transform(d[0], d[1], a) for T, d, a in
                           zip(T_w_b, dxy, dpsi, strict=True)])
     return ExtrinsicsData(T_w_b=T_w_b, observations=tuple(obs), truth_T_b_c=truth,
-                          truth_T_w_p=T_w_p, images=len(jobs))
+                          truth_T_w_p=T_w_p, images=len(jobs), frames=tuple(kept))
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from calibration.extrinsics import (
     ExtrinsicsConfig,
     board_pose_w,
     estimate_extrinsics,
+    load_folder,
     pose_error,
     project,
     simulate_extrinsics,
@@ -54,7 +55,7 @@ def test_board_faces_the_module():
 def sim():
     b = Board()
     truth = TrueCameraConfig().intrinsics()
-    data = simulate_extrinsics(b, truth, FAST, np.random.default_rng(11))
+    data = simulate_extrinsics(b, truth, FAST, np.random.default_rng(11), keep_images=True)
     return b, truth, data
 
 
@@ -111,6 +112,25 @@ def test_no_views_is_a_clear_error(sim):
     empty = replace(data, observations=())
     with pytest.raises(ValueError, match="no camera saw the board"):
         estimate_extrinsics(empty, truth, b, FAST)
+
+
+def test_folder_round_trip_equals_in_memory(sim, estimate, tmp_path):
+    """The real-data path (PNG folder + poses.jsonl) reproduces the in-memory estimate."""
+    b, truth, data = sim
+    poses = data.write_folder(tmp_path)
+    loaded = load_folder(tmp_path, b)
+    assert loaded.images == data.images and len(loaded.observations) == len(data.observations)
+    est = estimate_extrinsics(loaded, truth, b, FAST)
+    for c in SIDE_FACES:
+        np.testing.assert_allclose(est.cameras[c].T_b_c, estimate.cameras[c].T_b_c, atol=1e-9)
+    lines = poses.read_text().splitlines()
+    poses.write_text("\n".join(lines[:3] + ['{"image": "x.png", "camera": "top"}']) + "\n")
+    with pytest.raises(ValueError, match=r"poses.jsonl:4: missing key 'T_w_b'"):
+        load_folder(tmp_path, b)
+    poses.write_text(lines[0].replace('"+x"', '"top"').replace('"+y"', '"top"')
+                     .replace('"-x"', '"top"').replace('"-y"', '"top"') + "\n")
+    with pytest.raises(ValueError, match=r"poses.jsonl:1: key 'camera'"):
+        load_folder(tmp_path, b)
 
 
 @pytest.mark.slow

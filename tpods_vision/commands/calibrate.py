@@ -5,9 +5,11 @@
     result is OpenCV FileStorage YAML (camera_matrix, distortion_coefficients,
     image_width, image_height, rms_px, n_views, n_corners, std_*), the format
     ``[camera].calibration_file`` loads.
-``tpods calibrate extrinsics --simulate [--intrinsics FILE.yaml] [--out FILE.json]``
-    Each camera's T_b_c from a fixed board seen while the module turns on the table,
-    compared with the (mis-mounted) truth, the nominal rig and cv2.calibrateHandEye.
+``tpods calibrate extrinsics --simulate | --images DIR --intrinsics FILE.yaml
+[--poses FILE.jsonl] [--out FILE.json]``
+    Each camera's T_b_c from a fixed board seen while the module turns on the table;
+    simulated runs compare with the (mis-mounted) truth, the nominal rig and
+    cv2.calibrateHandEye. Real runs read DIR/poses.jsonl (image, camera, T_w_b).
 ``tpods calibrate report``
     Pose error of the pose stage on the same rendered frames with the true, the
     estimated and the nominal (datasheet) calibration.
@@ -53,10 +55,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     p = sub.add_parser("extrinsics", parents=[common], help="each camera's T_b_c from a "
                        "fixed board seen while the module turns (simulated)")
-    p.add_argument("--simulate", action="store_true", required=True,
-                   help="render the turning module (the only data source so far)")
-    p.add_argument("--intrinsics", metavar="FILE.yaml",
-                   help="intrinsics to use (default: the true simulated camera)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--simulate", action="store_true",
+                     help="render the turning module looking at the fixed board")
+    src.add_argument("--images", metavar="DIR", help="folder of board images taken while "
+                     "the module turned, with poses.jsonl (image, camera, T_w_b per line)")
+    p.add_argument("--poses", metavar="FILE.jsonl",
+                   help="body poses of the images (default DIR/poses.jsonl)")
+    p.add_argument("--intrinsics", metavar="FILE.yaml", help="intrinsics to use (required "
+                   "with --images; default with --simulate: the true simulated camera)")
+    p.add_argument("--save-images", metavar="DIR",
+                   help="with --simulate: also write the images and poses.jsonl")
     p.add_argument("--mount-error-deg", type=float, default=None,
                    help="override [extrinsics].mount_error_deg")
     p.add_argument("--mount-error-mm", type=float, default=None,
@@ -151,7 +160,12 @@ def _run_extrinsics(args, cfg) -> int:
 
     from calibration.boards import Board
     from calibration.config import sensor_config
-    from calibration.extrinsics import estimate_extrinsics, pose_error, simulate_extrinsics
+    from calibration.extrinsics import (
+        estimate_extrinsics,
+        load_folder,
+        pose_error,
+        simulate_extrinsics,
+    )
     from calibration.simulate import BoardImager
     from tpods_vision.camera import CameraIntrinsics
     from tpods_vision.io import write_json
@@ -163,27 +177,41 @@ def _run_extrinsics(args, cfg) -> int:
     if args.mount_error_mm is not None:
         ecfg = replace(ecfg, mount_error_mm=args.mount_error_mm)
     board = Board(cfg.board)
-    truth_intr = cfg.true_camera.intrinsics()
-    intr = CameraIntrinsics.from_yaml(args.intrinsics) if args.intrinsics else truth_intr
-    imager = BoardImager(board, truth_intr, cfg.print, sensor_config())
-    data = simulate_extrinsics(board, truth_intr, ecfg, _rng(cfg, args, "extrinsics"),
-                               imager=imager, progress=True)
+    if args.images:
+        if not args.intrinsics:
+            raise ValueError("--images needs --intrinsics FILE.yaml (the cameras' "
+                             "calibration, e.g. from 'tpods calibrate intrinsics')")
+        intr = CameraIntrinsics.from_yaml(args.intrinsics)
+        data = load_folder(args.images, board, args.poses, ecfg.min_corners)
+    else:
+        truth_intr = cfg.true_camera.intrinsics()
+        intr = CameraIntrinsics.from_yaml(args.intrinsics) if args.intrinsics else truth_intr
+        imager = BoardImager(board, truth_intr, cfg.print, sensor_config())
+        data = simulate_extrinsics(board, truth_intr, ecfg, _rng(cfg, args, "extrinsics"),
+                                   imager=imager, progress=True,
+                                   keep_images=bool(args.save_images))
+        if args.save_images:
+            data.write_folder(args.save_images)
     res = estimate_extrinsics(data, intr, board, ecfg)
     cams = {}
     for c, e in res.cameras.items():
-        T_true = data.truth_T_b_c[c]
         he = res.handeye.get(c)
         cams[c] = {"T_b_c": e.T_b_c, "views": e.views, "rms_px": e.rms_px,
-                   "std_rot_deg": e.std_rot_deg, "std_trans_mm": e.std_trans_mm,
-                   "T_b_c_true": T_true,
-                   "rot_err_deg": pose_error(e.T_b_c, T_true)[0],
-                   "trans_err_mm": pose_error(e.T_b_c, T_true)[1],
-                   "nominal_rot_err_deg": pose_error(camera_extrinsics(c), T_true)[0],
-                   "nominal_trans_err_mm": pose_error(camera_extrinsics(c), T_true)[1],
-                   "handeye_rot_err_deg": None if he is None else pose_error(he, T_true)[0],
-                   "handeye_trans_err_mm": None if he is None else pose_error(he, T_true)[1]}
+                   "std_rot_deg": e.std_rot_deg, "std_trans_mm": e.std_trans_mm}
+        if data.truth_T_b_c is None:
+            continue
+        T_true = data.truth_T_b_c[c]
+        cams[c].update({
+            "T_b_c_true": T_true,
+            "rot_err_deg": pose_error(e.T_b_c, T_true)[0],
+            "trans_err_mm": pose_error(e.T_b_c, T_true)[1],
+            "nominal_rot_err_deg": pose_error(camera_extrinsics(c), T_true)[0],
+            "nominal_trans_err_mm": pose_error(camera_extrinsics(c), T_true)[1],
+            "handeye_rot_err_deg": None if he is None else pose_error(he, T_true)[0],
+            "handeye_trans_err_mm": None if he is None else pose_error(he, T_true)[1]})
     summary = {"rms_px": res.rms_px, "n_corners": res.n_corners, "images": data.images,
                "views": len(data.observations), "intrinsics": args.intrinsics or "true",
+               "source": args.images or "simulated",
                "mount_error_deg": ecfg.mount_error_deg, "mount_error_mm": ecfg.mount_error_mm,
                "board_T_w_p": res.T_w_p, "board_T_w_p_true": data.truth_T_w_p,
                "cameras": cams}
@@ -199,10 +227,10 @@ def _run_extrinsics(args, cfg) -> int:
     if args.json:
         emit_json(summary)
         return 0
-    rows = [[c, v["views"], v["rms_px"], v["rot_err_deg"], v["trans_err_mm"],
+    rows = [[c, v["views"], v["rms_px"], v.get("rot_err_deg"), v.get("trans_err_mm"),
              float(np.max(v["std_rot_deg"])), float(np.max(v["std_trans_mm"])),
-             v["nominal_rot_err_deg"], v["nominal_trans_err_mm"], v["handeye_rot_err_deg"]]
-            for c, v in cams.items()]
+             v.get("nominal_rot_err_deg"), v.get("nominal_trans_err_mm"),
+             v.get("handeye_rot_err_deg")] for c, v in cams.items()]
     print(table(["camera", "views", "rms px", "rot err deg", "trans err mm", "max std deg",
                  "max std mm", "nominal deg", "nominal mm", "hand-eye deg"], rows,
                 title=f"extrinsics: {len(data.observations)} board views of {data.images} "
