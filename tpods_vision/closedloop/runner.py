@@ -287,10 +287,11 @@ class ClosedLoopRunner:
                         res = ekf.update(m)
                         if res.accepted:
                             counts["accepted"] += 1
-                            last_nis = float(res.nis)
-                            last_y = np.asarray(ekf.y, dtype=float).reshape(-1)[:3].copy()
-                        else:
-                            counts["gated"] += 1
+                            if np.isfinite(res.nis):     # an initialisation has no NIS
+                                last_nis = float(res.nis)
+                                last_y = np.asarray(ekf.y, dtype=float).reshape(-1)[:3].copy()
+                        else:   # "gated", "init_pending", "too_old", "no_candidates"
+                            counts[res.reason] = counts.get(res.reason, 0) + 1
                     timings["ekf"] += time.perf_counter() - t0
                 # ---- control
                 if _on_grid(k, every_ctrl):
@@ -421,6 +422,8 @@ def summarize(log: list[dict], counts: dict, timings: dict, wall: float, sim_t: 
     out["detection_rate"] = counts["measured"] / counts["epochs"] if counts["epochs"] else None
     out["measurements_accepted"] = counts["accepted"]
     out["measurements_gated"] = counts["gated"]
+    out["measurements_other"] = {k: v for k, v in counts.items()
+                                 if k not in ("epochs", "measured", "accepted", "gated")}
     out["ekf_counters"] = dict(ekf_counters)
     # tracking: true relative position against the goal, over the second half
     goal = np.array([[r["goal_standoff_m"], 0.0] for r in log])
