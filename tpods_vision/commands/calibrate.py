@@ -54,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="also write the simulated images as PNG (a folder --images reads)")
 
     p = sub.add_parser("extrinsics", parents=[common], help="each camera's T_b_c from a "
-                       "fixed board seen while the module turns (simulated)")
+                       "fixed board seen while the module turns (simulated or real)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--simulate", action="store_true",
                      help="render the turning module looking at the fixed board")
