@@ -19,7 +19,7 @@ from calibration.intrinsics import (
 )
 from calibration.simulate import BoardImager, TrueCameraConfig, simulate_sequence
 from calibration.views import ViewPlanConfig, plan_views
-from tpods_vision.camera import CameraIntrinsics, openmv_h7
+from tpods_vision.camera import CameraConfig, CameraIntrinsics, openmv_h7
 from tpods_vision.config import ConfigError
 
 
@@ -141,6 +141,17 @@ def test_yaml_round_trips_through_filestorage(result, tmp_path):
     assert (w, h) == (320, 240)
     assert rms == result.rms_px and n == len(result.used)
     assert CameraIntrinsics.from_yaml(path) == result.intrinsics
+    # the pose pipeline's camera model loads it as [camera].calibration_file
+    assert CameraConfig(calibration_file=str(path)).intrinsics() == result.intrinsics
+
+
+def test_sequence_is_deterministic_per_seed(board, truth):
+    a = simulate_sequence(board, truth, 3, np.random.default_rng(5))
+    b = simulate_sequence(board, truth, 3, np.random.default_rng(5))
+    c = simulate_sequence(board, truth, 3, np.random.default_rng(6))
+    for x, y in zip(a.images, b.images, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert any(np.any(x != z) for x, z in zip(a.images, c.images, strict=True))
 
 
 def test_folder_of_pngs_equals_in_memory(board, sequence, tmp_path):
