@@ -389,6 +389,9 @@ class _RoiDetector:
         return _dedupe(dets)
 
 
+_PUPIL_DETECTORS: dict[tuple, object] = {}
+
+
 class AprilTagDetector(_RoiDetector):
     """pupil-apriltags (AprilTag 3) backend.
 
@@ -401,11 +404,19 @@ class AprilTagDetector(_RoiDetector):
         import pupil_apriltags
 
         self.cfg = cfg or DetectorConfig()
-        self._det = pupil_apriltags.Detector(
-            families=self.cfg.family, nthreads=self.cfg.threads,
-            quad_decimate=self.cfg.quad_decimate, quad_sigma=self.cfg.quad_sigma,
-            refine_edges=int(self.cfg.refine_edges),
-            decode_sharpening=self.cfg.decode_sharpening)
+        key = (self.cfg.family, self.cfg.threads, self.cfg.quad_decimate,
+               self.cfg.quad_sigma, bool(self.cfg.refine_edges), self.cfg.decode_sharpening)
+        # One native detector per parameter set and process, never destroyed: creating
+        # and destroying many (one per estimator) was seen to coincide with heap
+        # corruption next to the EGL renderer. Detection is single-threaded per
+        # process; do not call one AprilTagDetector from several threads at once.
+        if key not in _PUPIL_DETECTORS:
+            _PUPIL_DETECTORS[key] = pupil_apriltags.Detector(
+                families=self.cfg.family, nthreads=self.cfg.threads,
+                quad_decimate=self.cfg.quad_decimate, quad_sigma=self.cfg.quad_sigma,
+                refine_edges=int(self.cfg.refine_edges),
+                decode_sharpening=self.cfg.decode_sharpening)
+        self._det = _PUPIL_DETECTORS[key]
 
     def _detect_gray(self, gray: np.ndarray, camera: str) -> list[Detection]:
         out = []
