@@ -12,9 +12,10 @@ One simulated lab session, end to end:
 4. Test frames: two modules on the table, the target at 0.3-0.7 m in some camera's
    field with one of its tags turned towards the observer. The pose stage
    (``tpods_vision.pose.PoseEstimator``: AprilTag detection + the rig PnP solve) runs
-   on the *same images* three times, the frames carrying (a) the true, (b) the
-   estimated, (c) the nominal calibration (datasheet intrinsics without distortion,
-   as the OpenMV firmware assumes, and the nominal T_b_c of ``rig.camera_extrinsics``).
+   on the *same images* once per variant, the frames carrying (a) the true, (b) the
+   estimated, (b') the estimated intrinsics with the nominal rig, (c) the nominal
+   calibration (datasheet intrinsics without distortion, as the OpenMV firmware
+   assumes, and the nominal T_b_c of ``rig.camera_extrinsics``).
    Errors are those of the target's pose in the observer body frame, T_o_t.
 """
 
@@ -31,7 +32,9 @@ from tpods_vision.camera import CameraConfig, CameraIntrinsics, openmv_h7
 from tpods_vision.geometry import invert
 from tpods_vision.rig import FACE_YAW, SIDE_FACES, camera_extrinsics
 
-VARIANTS = ("true", "estimated", "nominal")
+#: (a) true, (b) estimated, (b') estimated intrinsics with the nominal rig (what the
+#: rig calibration adds on top of the intrinsic one), (c) nominal datasheet values.
+VARIANTS = ("true", "estimated", "intrinsics_only", "nominal")
 
 
 @dataclass(frozen=True)
@@ -203,10 +206,12 @@ def calibration_report(cfg: CalibrationConfig, views: int, frames: int,
     eres = estimate_extrinsics(data, ires.intrinsics, board, ecfg)
 
     intr = {"true": truth_intr, "estimated": ires.intrinsics,
+            "intrinsics_only": ires.intrinsics,
             "nominal": openmv_h7(cfg.true_camera.resolution, distorted=False)}  # type: ignore
     T_b_c = {"true": true_T_b_c,
              "estimated": {f: (eres.cameras[f].T_b_c if f in eres.cameras else
                                camera_extrinsics(f, rig, edge)) for f in SIDE_FACES},
+             "intrinsics_only": {f: camera_extrinsics(f, rig, edge) for f in SIDE_FACES},
              "nominal": {f: camera_extrinsics(f, rig, edge) for f in SIDE_FACES}}
 
     # (4) test frames
@@ -265,7 +270,7 @@ def plot_report(rep: CalibrationReport, path: str | Path) -> None:
     from tpods_vision.io import atomic_path
 
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-    marks = {"true": "o", "estimated": "s", "nominal": "^"}
+    marks = {"true": "o", "estimated": "s", "intrinsics_only": "x", "nominal": "^"}
     for v in VARIANTS:
         ok = np.isfinite(rep.pos_err_mm[v])
         ax[0].plot(rep.range_m[ok], rep.pos_err_mm[v][ok], marks[v], ms=4, alpha=0.75,
@@ -281,7 +286,7 @@ def plot_report(rep: CalibrationReport, path: str | Path) -> None:
     for a in ax:
         a.grid(True, which="both", alpha=0.3)
         a.legend(title="calibration")
-    fig.suptitle("Pose-stage error with true / estimated / nominal calibration")
+    fig.suptitle("Pose-stage error by calibration (2 modules, AprilTags, rig PnP solve)")
     fig.tight_layout()
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=120, format="png")

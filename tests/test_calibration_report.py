@@ -50,3 +50,5 @@ def test_report_calibration_beats_nominal(capsys):
     assert j["estimated"]["pos_median_mm"] < 2.0 * j["true"]["pos_median_mm"] + 1.0
     assert j["nominal"]["pos_median_mm"] > 3.0 * j["estimated"]["pos_median_mm"]
     assert j["nominal"]["yaw_median_deg"] > 3.0 * j["estimated"]["yaw_median_deg"]
+    # with mis-mounted cameras the intrinsics alone do not fix the position
+    assert j["intrinsics_only"]["pos_median_mm"] > 3.0 * j["estimated"]["pos_median_mm"]
