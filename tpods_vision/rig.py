@@ -11,10 +11,17 @@ camera that sees it). Corners in OpenCV ArUco order (top-left, top-right,
 bottom-right, bottom-left) = (-s/2, s/2, 0), (s/2, s/2, 0), (s/2, -s/2, 0),
 (-s/2, -s/2, 0) for tag edge s (the black square).
 
-Default layout (justify in README/rendering notes): one 56 mm tag per side face,
-centred horizontally and 12 mm below the face centre; the camera lens 30 mm above
-the face centre. Ids: module k uses ids 5 k + (0, 1, 2, 3) on +x, +y, -x, -y and
-5 k + 4 on top, so ids are unique across modules.
+Default layout: one 56 mm tag per side face (70 mm with its one-cell white quiet
+zone), centred horizontally, its centre 12 mm below the face centre; the camera lens
+30 mm above the face centre. Range it gives (bench/render.py --range, pupil-apriltags,
+all sensor effects): 100 % detection to 1.0 m and 88 % at 1.25 m at QVGA, none at
+1.5 m (tag36h11 needs ~1.25 px per cell: 10 px per tag); at VGA 100 % to 2.0 m.
+A 64 mm tag (offset -7 mm, lens at +40 mm) reads to 1.5 m at QVGA, but with it the
+multi-tag solve lost its advantage over single tags in tests/test_pnp.py (not yet
+understood), so the default stays at 56 mm.
+
+Ids: module k uses ids 5 k + (0, 1, 2, 3) on +x, +y, -x, -y and 5 k + 4 on top, so
+ids are unique across modules.
 """
 
 from __future__ import annotations
