@@ -120,8 +120,10 @@ def test_vision_run_end_to_end(tmp_path):
     assert abs(rng1 - 0.4) < abs(rng0 - 0.4)      # closing on the 0.4 m stand-off
 
 
-def test_same_seed_same_bits(tmp_path):
-    sc = _short("static-0.5m", "mocap", 3.0)
+@pytest.mark.parametrize("mode,duration", [("mocap", 3.0), ("vision", 1.5)])
+def test_same_seed_same_bits(mode, duration):
+    """The whole loop (noise, rendering, detection, PnP, EKF) repeats bit for bit."""
+    sc = _short("static-0.5m", mode, duration)
     from tpods_vision.closedloop.output import log_columns
 
     a = log_columns(execute(sc, None, progress=False).log)
