@@ -65,3 +65,29 @@ def test_failed_thruster_uses_lp_and_respects_it():
     ref = allocate_lp(PLANT.B, w, TMAX, failed=(0,))
     np.testing.assert_allclose(a.thrust, ref.thrust, atol=1e-12)
     np.testing.assert_allclose(PLANT.B @ a.thrust, a.scale * w, atol=1e-10)
+
+
+def test_least_squares_allocation_with_a_failed_thruster():
+    """With T1 failed, a wrench outside the cone: the bounded least-squares allocator's
+    answer is optimal (no feasible thrust does better; checked against a dense random
+    search) while direction-preserving scaling gives a worse residual."""
+    from tpods_vision.control.allocation import LeastSquaresAllocator
+
+    rng = np.random.default_rng(0)
+    ls = LeastSquaresAllocator(PLANT.B, TMAX, failed=(0,))
+    dp = Allocator(PLANT.B, TMAX, failed=(0,))
+    arm = np.max(np.abs(PLANT.B[2]))
+    W = np.diag([1 / TMAX, 1 / TMAX, 1 / (TMAX * arm)])
+    w = np.array([0.01, 0.0, 0.0005])          # forward push with a CCW moment
+    a, b = ls.allocate(w), dp.allocate(w)
+    assert a.thrust[0] == 0.0 and np.all(a.thrust >= 0) and np.all(a.thrust <= TMAX)
+    r_ls = np.linalg.norm(W @ (PLANT.B @ a.thrust - w))
+    r_dp = np.linalg.norm(W @ (PLANT.B @ b.thrust - w))
+    assert r_ls < r_dp
+    T = rng.uniform(0, TMAX, size=(20000, 4))
+    T[:, 0] = 0.0
+    r = np.linalg.norm((W @ (PLANT.B @ T.T - w[:, None])), axis=0)
+    assert r_ls <= r.min() + 1e-9
+    # a feasible wrench is still delivered exactly
+    f = np.array([0.005, 0.0, 0.0])
+    np.testing.assert_allclose(PLANT.B @ ls.allocate(f).thrust, f, atol=1e-12)

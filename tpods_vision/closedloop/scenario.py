@@ -113,10 +113,18 @@ class Control:
 
 @dataclass(frozen=True)
 class Thrusters:
-    """Thruster limit override and failed thrusters (1-based, as T1..T4)."""
+    """Thruster limit override, failed thrusters (1-based, as T1..T4) and allocation.
+
+    ``allocation``: "direction" scales an unreachable wrench down along its direction
+    (the controllers' default); "least-squares" delivers the closest reachable wrench
+    (control.allocation.LeastSquaresAllocator), which matters once a thruster has
+    failed and most wrench directions are unreachable.
+    """
 
     thrust_max_N: float | None = field(default=None, metadata=bounds(0.0, 10.0, lo_open=True))
     failed: tuple[int, ...] = ()
+    allocation: str = field(default="direction", metadata=choices("direction",
+                                                                  "least-squares"))
 
 
 @dataclass(frozen=True)

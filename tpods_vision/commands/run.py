@@ -67,7 +67,7 @@ def execute(sc: Scenario, out: Path | None, progress: bool = True,
             plots: bool = True) -> RunOutcome:
     """Run a scenario (and write its directory when ``out`` is given)."""
     from tpods_vision.config import from_dict
-    from tpods_vision.control.allocation import Allocator
+    from tpods_vision.control.allocation import Allocator, LeastSquaresAllocator
     from tpods_vision.control.config import ControllerConfig
     from tpods_vision.control.controllers import make_controller
     from tpods_vision.ekf import EstimatorConfig, RelativeEKF
@@ -87,9 +87,11 @@ def execute(sc: Scenario, out: Path | None, progress: bool = True,
 
     def controller_factory(name, plant_, period, failed):
         c = make_controller(name, plant_, period, ccfg, actuators=mcfg.actuators)
-        if failed:   # the allocator must know which thrusters are gone (0-based indices)
-            c.allocator = Allocator(plant_.B, plant_.params.thrust_max_N,
-                                    tuple(f - 1 for f in failed))
+        ls = sc.thrusters.allocation == "least-squares"
+        if failed or ls:   # the allocator must know the failed thrusters (0-based)
+            cls = LeastSquaresAllocator if ls else Allocator
+            c.allocator = cls(plant_.B, plant_.params.thrust_max_N,
+                              tuple(f - 1 for f in failed))
         return c
 
     vision = build_vision(sc, sc.module_config) if sc.sensing.mode == "vision" else None

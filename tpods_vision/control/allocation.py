@@ -137,3 +137,40 @@ def allocate_lp(B: np.ndarray, wrench: np.ndarray, thrust_max: float,
         res2 = linprog(np.ones(n), A_eq=B, b_eq=alpha * w, bounds=bnds, method="highs")
     t = np.clip(res2.x, 0.0, thrust_max)
     return Allocation(t, alpha, B @ t)
+
+
+class LeastSquaresAllocator(Allocator):
+    """Exact allocation when feasible; otherwise the closest wrench the thrusters can make.
+
+    When the wanted wrench w is outside the set reachable with 0 <= T <= Tmax (always
+    the case for most directions once a thruster of the X configuration has failed: the
+    working thrusters no longer positively span (Fx, Fy, Mz)), direction-preserving
+    scaling can collapse to zero thrust. This allocator instead solves the bounded
+    least-squares problem
+
+        min_T || W (B T - w) ||^2,  0 <= T_i <= Tmax,  T_failed = 0,
+
+    (scipy ``lsq_linear``) with W = diag(1/F, 1/F, 1/M), F = Tmax and M = Tmax times
+    the largest moment arm, so force and moment errors weigh alike relative to what
+    one thruster can do. ``scale`` reports the projection (w . B T) / |w|^2 of the
+    delivered on the wanted wrench, clipped to [0, 1].
+    """
+
+    def allocate(self, wrench: np.ndarray) -> Allocation:
+        from scipy.optimize import lsq_linear
+
+        a = super().allocate(wrench)
+        if not a.saturated:
+            return a
+        w = np.asarray(wrench, dtype=np.float64).reshape(3)
+        Bw = self.B[:, self.working]
+        arm = float(np.max(np.abs(self.B[2]))) or 1.0
+        W = np.diag([1.0 / self.thrust_max, 1.0 / self.thrust_max,
+                     1.0 / (self.thrust_max * arm)])
+        res = lsq_linear(W @ Bw, W @ w, bounds=(0.0, self.thrust_max), method="bvls")
+        t = np.zeros(self.n)
+        t[self.working] = np.clip(res.x, 0.0, self.thrust_max)
+        delivered = self.B @ t
+        ww = float(w @ w)
+        scale = float(np.clip(w @ delivered / ww, 0.0, 1.0)) if ww > 0 else 1.0
+        return Allocation(t, min(scale, 1.0 - 1e-9), delivered)
