@@ -174,14 +174,42 @@ def test_ippe_keeps_both_solutions_and_the_true_one_is_among_them(rng):
         assert 0.0 < m.ambiguity_ratio <= 1.0
 
 
-def test_multi_tag_beats_single_tag_on_the_same_rendered_frames(rng):
-    """Two side tags of a cube seen by one camera: the joint solve is more accurate."""
+def test_multi_tag_beats_single_tag_with_independent_corner_noise(rng):
+    """Two side tags of a cube seen by one camera, corners = projection + N(0, 0.05 px):
+    the joint solve is several times more accurate than either single-tag solve."""
+    T_o_c = camera_extrinsics("+x")
+    tags = module_tags(1)[:4]
+    single_err, multi_err, single_rot, multi_rot = [], [], [], []
+    for _ in range(30):
+        T = corner_view(0.7 + 0.1 * rng.random(), 225.0 + rng.uniform(-5, 5),
+                        rng.uniform(-0.03, 0.03))
+        obs = observations(T, [("+x", T_o_c)], tags, rng=rng, sigma=0.05,
+                           cam=openmv_h7("QVGA", distorted=False))
+        assert len(obs) == 2
+        for o in obs:
+            pe, re = pose_errors(solve_single(o).best.T_o_t, T)
+            single_err.append(pe)
+            single_rot.append(re)
+        pe, re = pose_errors(solve_joint(obs)[0].best.T_o_t, T)
+        multi_err.append(pe)
+        multi_rot.append(re)
+    assert np.median(multi_err) < 0.6 * np.median(single_err), (multi_err, single_err)
+    assert np.median(multi_rot) < 0.8 * np.median(single_rot), (multi_rot, single_rot)
+
+
+def test_multi_tag_on_rendered_frames_accuracy_and_no_flips(rng):
+    """The same on flat-tag renders through the detector. Here the detector's corners
+    carry systematic biases of 0.03-0.1 px at this 45 degree view (3-5 times their
+    random scatter; opposite in sign on the two tags), which the joint solve turns into
+    a depth error of about 1 mm: on these frames it does NOT beat the single-tag solves
+    (their median is 0.4-0.9 mm depending on the seed; see the note on issue 6). What is
+    checked: median position error under 2 mm at 0.7-0.8 m, and no flips."""
     cam = openmv_h7("QVGA", distorted=False)
     T_o_c = camera_extrinsics("+x")
     tags = module_tags(1)[:4]
     det = AprilTagDetector()
-    single_err, multi_err, single_rot, multi_rot = [], [], [], []
-    for _ in range(8):
+    single_err, multi_err, multi_rot = [], [], []
+    for _ in range(12):
         T = corner_view(0.7 + 0.1 * rng.random(), 225.0 + rng.uniform(-5, 5),
                         rng.uniform(-0.03, 0.03))
         T_c_t = invert(T_o_c) @ T
@@ -192,15 +220,12 @@ def test_multi_tag_beats_single_tag_on_the_same_rendered_frames(rng):
                               spec[d.tag_id].T_b_t, spec[d.tag_id].edge_m)
                for d in det.detect(img) if d.tag_id in spec]
         assert len(obs) == 2
-        for o in obs:
-            pe, re = pose_errors(solve_single(o).best.T_o_t, T)
-            single_err.append(pe)
-            single_rot.append(re)
+        single_err += [pose_errors(solve_single(o).best.T_o_t, T)[0] for o in obs]
         pe, re = pose_errors(solve_joint(obs)[0].best.T_o_t, T)
         multi_err.append(pe)
         multi_rot.append(re)
-    assert np.median(multi_err) < 0.9 * np.median(single_err), (multi_err, single_err)
-    assert np.median(multi_rot) < 0.8 * np.median(single_rot), (multi_rot, single_rot)
+    assert np.median(multi_err) < 2.0e-3, (multi_err, single_err)
+    assert max(multi_rot) < np.radians(2.0)      # no flip: a flip is tens of degrees
 
 
 def test_whole_rig_uses_two_cameras_and_beats_each_camera_alone(rng):
