@@ -167,11 +167,13 @@ def write_plots(out: Path, c: dict[str, np.ndarray], outcome: RunOutcome) -> Non
     n = sum(1 for k in c if k.startswith("cmd_T"))
     fig, axs = plt.subplots(n, 1, figsize=(7.5, 1.6 * n + 1), sharex=True)
     for j, ax in enumerate(np.atleast_1d(axs)):
-        ax.step(t, 1000 * c[f"cmd_T{j + 1}"], "C0-", where="post", lw=1, label="commanded")
-        ax.plot(t, 1000 * c[f"thrust_T{j + 1}"], "C3-", lw=0.8, label="actual (step mean)")
-        v = c[f"valve_T{j + 1}"].astype(float)
-        ax.fill_between(t, 0, 1000 * outcome_tmax(outcome) * v, step="post", color="C2",
-                        alpha=0.15, label="valve open")
+        ax.step(t, 1000 * c[f"cmd_T{j + 1}"], "C0-", where="post", lw=1,
+                label="commanded (to the PWM, valve-compensated)")
+        ax.step(t, 1000 * c[f"thrust_T{j + 1}"], "C3-", where="pre", lw=0.9,
+                label="actual (mean over each control period)")
+        v = c[f"valve_frac_T{j + 1}"].astype(float)
+        ax.fill_between(t, 0, 1000 * outcome_tmax(outcome) * v, step="pre", color="C2",
+                        alpha=0.2, label="valve open fraction (x Tmax)")
         ax.set_ylabel(f"T{j + 1} [mN]")
         ax.grid(True, alpha=0.3)
     np.atleast_1d(axs)[0].legend(fontsize=7, loc="upper right", ncol=3)

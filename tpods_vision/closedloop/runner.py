@@ -244,6 +244,7 @@ class ClosedLoopRunner:
         last_nis, last_y = np.nan, np.full(3, np.nan)
         cmd = np.zeros(plant.B.shape[1])
         thrust = np.zeros_like(cmd)
+        imp_prev, open_prev, t_prev = np.zeros_like(cmd), np.zeros_like(cmd), 0.0
         det_counts: dict[str, int] = {}
         complete = True
         wall0 = time.perf_counter()
@@ -319,7 +320,14 @@ class ClosedLoopRunner:
                         cmd = np.zeros_like(cmd)      # no track yet: coast
                     bank.command(cmd, t)
                     timings["control"] += time.perf_counter() - t0
-                    log.append(self._row(t, states, z_true, z_est, P, cmd, thrust, bank,
+                    # mean thrust and valve-open fraction over the interval just ended
+                    # (instantaneous values alias with the PWM period)
+                    imp, vo = np.asarray(bank.impulse_Ns), np.asarray(bank.valve_open_s)
+                    span = t - t_prev
+                    mean_T = (imp - imp_prev) / span if span > 0 else np.zeros_like(imp)
+                    frac = (vo - open_prev) / span if span > 0 else np.zeros_like(vo)
+                    imp_prev, open_prev, t_prev = imp.copy(), vo.copy(), t
+                    log.append(self._row(t, states, z_true, z_est, P, cmd, mean_T, frac, bank,
                                          last_nis, last_y, det_counts, standoff_of_t(t),
                                          float(rel0[2])))
                 if k == n_steps:
@@ -345,8 +353,8 @@ class ClosedLoopRunner:
                             ekf.counters if ekf is not None else {})
         return RunOutcome(sc, log, summary, complete, snapshots, timings)
 
-    def _row(self, t, states, z_true, z_est, P, cmd, thrust, bank, nis, y, det, standoff,
-             psi_d) -> dict:
+    def _row(self, t, states, z_true, z_est, P, cmd, thrust, open_frac, bank, nis, y, det,
+             standoff, psi_d) -> dict:
         ci, ti = self.sc.chaser, self.sc.target_index
         row = {"t": t}
         for name, vec in (("chaser", states[ci]), ("target", states[ti])):
@@ -364,8 +372,9 @@ class ClosedLoopRunner:
         row["nis"] = float(nis)
         for j in range(len(cmd)):
             row[f"cmd_T{j + 1}"] = float(cmd[j])
-            row[f"thrust_T{j + 1}"] = float(thrust[j])
-            row[f"valve_T{j + 1}"] = bool(np.asarray(bank.valve_open).reshape(-1)[j])
+            row[f"thrust_T{j + 1}"] = float(thrust[j])        # mean over the last interval
+            row[f"valve_frac_T{j + 1}"] = float(open_frac[j])  # open fraction, same interval
+            row[f"valve_T{j + 1}"] = bool(np.asarray(bank.valve_open).reshape(-1)[j])  # at t
         row["goal_standoff_m"] = float(standoff)
         row["goal_rel_psi"] = float(psi_d)
         row["detections"] = int(sum(det.values())) if det else 0
