@@ -115,25 +115,33 @@ void main() {
 }
 """
 
+# Planes (table, calibration board) are flat: one normal per draw, so the Lambertian
+# shade is computed once per vertex and passed flat (the provoking vertex's value,
+# exactly), not per fragment; on llvmpipe the table is most of the shaded texels.
 PLANE_VS = """
 #version 330
 uniform mat4 mvp; uniform mat3 R_w_b;
+uniform vec3 light_dir; uniform float ambient; uniform float directional;
+uniform float two_sided;
 in vec3 in_pos; in vec3 in_nrm; in vec2 in_uv;
-out vec3 v_nrm; out vec2 v_uv;
-void main() { gl_Position = mvp * vec4(in_pos, 1.0); v_nrm = R_w_b * in_nrm; v_uv = in_uv; }
+flat out float v_shade; out vec2 v_uv;
+void main() {
+    gl_Position = mvp * vec4(in_pos, 1.0);
+    float d = dot(normalize(R_w_b * in_nrm), light_dir);
+    d = two_sided > 0.5 ? abs(d) : max(d, 0.0);
+    v_shade = ambient + directional * d;
+    v_uv = in_uv;
+}
 """
 
 PLANE_FS = """
 #version 330
 uniform sampler2D tex;
-uniform vec3 light_dir; uniform float ambient; uniform float directional;
-uniform float two_sided; uniform int gray;
-in vec3 v_nrm; in vec2 v_uv;
+uniform int gray;
+flat in float v_shade; in vec2 v_uv;
 out vec4 frag;
 void main() {
-    float d = dot(normalize(v_nrm), light_dir);
-    d = two_sided > 0.5 ? abs(d) : max(d, 0.0);
-    vec3 c = texture(tex, v_uv).rgb * (ambient + directional * d);
+    vec3 c = texture(tex, v_uv).rgb * v_shade;
     if (gray == 1) c = vec3(dot(c, vec3(0.299, 0.587, 0.114)));
     frag = vec4(c, 1.0);
 }

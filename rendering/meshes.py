@@ -116,8 +116,21 @@ def table_texture(cfg, rng: np.random.Generator) -> np.ndarray:
         chk = ((ij[:, None] + ij[None, :]) % 2) * 2.0 - 1.0
         refl = cfg.albedo * (1.0 + cfg.contrast * chk) + 0.02 * rng.standard_normal((n, n))
         tint = np.ones(3)
-    rgb = np.clip(refl[..., None] * tint * 255.0, 0, 255)
-    return np.round(rgb).astype(np.uint8)
+    # per channel and in row blocks (same float64 operations, in the same order, as
+    # round(clip(refl * tint * 255, 0, 255)), so the same bits): no (N, N, 3) float64
+    # temporaries, which made this ~0.5 s of a renderer's start-up at 2048 px
+    out = np.empty((n, n, 3), dtype=np.uint8)
+    buf = np.empty((min(n, 256), n), dtype=np.float64)
+    for r0 in range(0, n, 256):
+        rows = refl[r0: r0 + 256]
+        b = buf[: len(rows)]
+        for ch in range(3):
+            np.multiply(rows, tint[ch], out=b)
+            b *= 255.0
+            np.clip(b, 0, 255, out=b)
+            np.rint(b, out=b)
+            out[r0: r0 + 256, :, ch] = b
+    return out
 
 
 def table_vertices(size_m: float) -> np.ndarray:

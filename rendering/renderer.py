@@ -60,7 +60,7 @@ from .imaging import (
     undistort_normalised,
 )
 from .scene import ModuleGeometry, SceneConfig, module_pose, propagate_planar
-from .visibility import tags_visibility
+from .visibility import cameras_tags_visibility
 
 #: largest pinhole atlas [texels] rendered in one pass (RGBA8 + depth: 8 bytes each)
 ATLAS_MAX_PX = 40_000_000
@@ -158,6 +158,24 @@ def _grid(n: int, w: int, h: int, max_size: int) -> tuple[int, int]:
         raise ValueError(f"{n} tiles of {w}x{h} px do not fit a {max_size}^2 texture; "
                          "lower supersample or blur_samples_max")
     return gx, gy
+
+
+_TABLE_IMAGES: dict = {}
+
+
+def _table_image(table) -> np.ndarray:
+    """The table texture of a TableConfig (uint8, read-only), generated once per process
+    (it depends on the table config only; ~0.2 s at 2048 px)."""
+    img = _TABLE_IMAGES.get(table)
+    if img is None:
+        rng = np.random.default_rng(np.random.SeedSequence(table.texture_seed,
+                                                           spawn_key=(_KEY_TABLE,)))
+        img = meshes.table_texture(table, rng)
+        img.flags.writeable = False
+        if len(_TABLE_IMAGES) >= 2:
+            _TABLE_IMAGES.pop(next(iter(_TABLE_IMAGES)))
+        _TABLE_IMAGES[table] = img
+    return img
 
 
 class Renderer:
@@ -304,9 +322,7 @@ class Renderer:
         if self._table is not None:
             for r in self._table:
                 r.release()
-        rng = np.random.default_rng(np.random.SeedSequence(scene.table.texture_seed,
-                                                           spawn_key=(_KEY_TABLE,)))
-        img = meshes.table_texture(scene.table, rng)
+        img = _table_image(scene.table)
         tex = ctx.texture((img.shape[1], img.shape[0]), 3, img.tobytes())
         tex.build_mipmaps()
         # mip-nearest: ~1/3 cheaper than trilinear on llvmpipe, where the table is most
@@ -594,27 +610,32 @@ class Renderer:
     def _truth(self, scene: SceneConfig, t: float, cams: list[_Camera],
                T_w_b: np.ndarray) -> dict:
         states = scene.states()
-        tags_by_module: list[list[TagSpec]] = [m[3] for m in self._modules[: len(states)]]
+        K = len(states)
+        tags_by_module: list[list[TagSpec]] = [m[3] for m in self._modules[:K]]
+        # every tag of every module once (module-major); each camera reports the tags
+        # of the other modules, all cameras in one vectorised pass
+        mod_of = np.concatenate([np.full(len(tg), m) for m, tg in enumerate(tags_by_module)])
+        all_tags = [tg for tags in tags_by_module for tg in tags]
+        T_b_t = np.array([tg.T_b_t for tg in all_tags])
+        T_w_t = T_w_b[mod_of] @ T_b_t
+        T_w_cs = np.array([T_w_b[cam.module] @ cam.T_b_c_true for cam in cams])
+        select = [np.flatnonzero(mod_of != cam.module) for cam in cams]
+        occluders = [T_w_b[np.arange(K) != cam.module] for cam in cams]
+        vis = cameras_tags_visibility(T_w_t, [tg.edge_m for tg in all_tags], T_w_cs, select,
+                                      self.intrinsics, self.cover_xy, occluders,
+                                      self.module.edge_m, self.cfg.near_m)
+        intr = _intrinsics_dict(self.intrinsics)
         out_cams = []
-        for cam in cams:
-            T_w_c = T_w_b[cam.module] @ cam.T_b_c_true
-            occluders = np.array([T_w_b[m] for m in range(len(states)) if m != cam.module])
-            specs = [(m, tag) for m in range(len(states)) if m != cam.module
-                     for tag in tags_by_module[m]]
-            vis = tags_visibility([tg for _, tg in specs],
-                                  np.array([T_w_b[m] for m, _ in specs]).reshape(-1, 4, 4),
-                                  T_w_c, self.intrinsics, self.cover_xy,
-                                  occluders.reshape(-1, 4, 4), self.module.edge_m,
-                                  self.cfg.near_m)
-            tags = [{"id": tg.tag_id, "module": m, "face": tg.face, **v}
-                    for (m, tg), v in zip(specs, vis, strict=True)]
+        for cam, T_w_c, idx, v_cam in zip(cams, T_w_cs, select, vis, strict=True):
+            tags = [{"id": all_tags[i].tag_id, "module": int(mod_of[i]),
+                     "face": all_tags[i].face, **v} for i, v in zip(idx, v_cam, strict=True)]
             out_cams.append({"name": cam.name, "module": cam.module, "face": cam.face,
                              "T_w_c": T_w_c.tolist(), "T_b_c": cam.T_b_c_true.tolist(),
                              "T_b_c_nominal": cam.T_b_c_nominal.tolist(),
-                             "intrinsics": _intrinsics_dict(self.intrinsics), "tags": tags})
+                             "intrinsics": dict(intr, dist=list(intr["dist"])), "tags": tags})
         return {"t": float(t),
                 "modules": [{"index": k, "T_w_b": T_w_b[k].tolist(),
-                             "state": states[k].tolist()} for k in range(len(states))],
+                             "state": states[k].tolist()} for k in range(K)],
                 "cameras": out_cams}
 
     def render_board(self, image: np.ndarray, T_c_board: np.ndarray,

@@ -106,17 +106,67 @@ def tags_visibility(tags: list[TagSpec], T_w_bs_tags: np.ndarray, T_w_c: np.ndar
         in_image, facing, occluded, visible, distance_m (camera centre to tag centre),
         view_angle_deg (between the tag normal and the line of sight).
     """
-    n = len(tags)
-    if n == 0:
+    if len(tags) == 0:
         return []
-    T_c_w = invert(T_w_c)
     T_w_t = np.asarray(T_w_bs_tags, dtype=np.float64) @ np.array([t.T_b_t for t in tags])
-    corners_t = np.array([tag_corners_t(t.edge_m) for t in tags])             # (N, 4, 3)
-    corners_w = np.einsum("nij,nkj->nki", T_w_t[:, :3, :3], corners_t) + T_w_t[:, None, :3, 3]
-    corners_c = corners_w @ T_c_w[:3, :3].T + T_c_w[:3, 3]
+    return cameras_tags_visibility(T_w_t, [t.edge_m for t in tags], [T_w_c],
+                                   [np.arange(len(tags))], intr, cover_xy,
+                                   [T_w_occluders], edge_m, near)[0]
+
+
+def _tag_points_t(edges: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Corners (N, 4, 3) and occlusion sample points (N, 9, 3) of tags, tag frame."""
+    key = edges
+    if key not in _POINTS_CACHE:
+        if len(_POINTS_CACHE) > 64:
+            _POINTS_CACHE.clear()
+        _POINTS_CACHE[key] = (np.array([tag_corners_t(e) for e in edges]),
+                              np.array([tag_sample_points_t(e) for e in edges]))
+    return _POINTS_CACHE[key]
+
+
+_POINTS_CACHE: dict[tuple[float, ...], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def cameras_tags_visibility(T_w_t: np.ndarray, tag_edges_m, T_w_cs, select: list,
+                            intr: CameraIntrinsics,
+                            cover_xy: tuple[float, float, float, float],
+                            T_w_occluders: list, edge_m: float, near: float = 0.01
+                            ) -> list[list[dict]]:
+    """Ground truth of tags in several cameras at once (as :func:`tags_visibility`).
+
+    Parameters
+    ----------
+    T_w_t : (N, 4, 4) tag poses in the world.
+    tag_edges_m : (N,) black-square edges [m].
+    T_w_cs : (C, 4, 4) camera poses.
+    select : list of C index arrays into the N tags: the tags each camera reports.
+    intr, cover_xy, edge_m, near : as :func:`tags_visibility`.
+    T_w_occluders : list of C arrays (M_c, 4, 4): the cubes that may occlude per camera.
+
+    Returns
+    -------
+    list (per camera) of lists (per selected tag) of dicts, as :func:`tags_visibility`.
+    """
+    T_w_t = np.asarray(T_w_t, dtype=np.float64).reshape(-1, 4, 4)
+    corners_t, samples_t = _tag_points_t(tuple(float(e) for e in tag_edges_m))
+    R_w_t, p_w_t = T_w_t[:, :3, :3], T_w_t[:, :3, 3]
+    corners_w = np.einsum("nij,nkj->nki", R_w_t, corners_t) + p_w_t[:, None]    # (N, 4, 3)
+    samples_w = np.einsum("nij,nkj->nki", R_w_t, samples_t) + p_w_t[:, None]    # (N, 9, 3)
+    T_w_cs = np.asarray(T_w_cs, dtype=np.float64).reshape(-1, 4, 4)
+    sel = [np.asarray(s, dtype=np.intp).reshape(-1) for s in select]
+    counts = [len(s) for s in sel]
+    if sum(counts) == 0:
+        return [[] for _ in sel]
+    ti = np.concatenate(sel)                                  # tag of each row
+    ci = np.repeat(np.arange(len(sel)), counts)               # camera of each row
+    T_c_w = invert(T_w_cs)
+    corners_c = (np.einsum("nij,nkj->nki", T_c_w[ci, :3, :3], corners_w[ti])
+                 + T_c_w[ci, None, :3, 3])
     z = corners_c[..., 2]
     zs = np.where(z > near, z, near)
     xy = corners_c[..., :2] / zs[..., None]
+    n = len(ti)
     uv = intr.project(np.column_stack([xy.reshape(-1, 2), np.ones(4 * n)])).reshape(n, 4, 2)
     x0, x1, y0, y1 = cover_xy
     in_front = np.all(z > near, axis=1)
@@ -125,22 +175,32 @@ def tags_visibility(tags: list[TagSpec], T_w_bs_tags: np.ndarray, T_w_c: np.ndar
     in_px = np.all((uv[..., 0] >= -0.5) & (uv[..., 0] <= intr.width - 0.5)
                    & (uv[..., 1] >= -0.5) & (uv[..., 1] <= intr.height - 0.5), axis=1)
     in_image = in_front & in_cover & in_px
-    cam_w = T_w_c[:3, 3]
-    los = cam_w - T_w_t[:, :3, 3]
+    cam_w = T_w_cs[ci, :3, 3]
+    los = cam_w - p_w_t[ti]
     dist = np.linalg.norm(los, axis=1)
-    cosang = np.einsum("ni,ni->n", T_w_t[:, :3, 2], los) / np.maximum(dist, 1e-300)
+    cosang = np.einsum("ni,ni->n", T_w_t[ti, :3, 2], los) / np.maximum(dist, 1e-300)
     facing = cosang > 0.0
-    samples_t = np.array([tag_sample_points_t(t.edge_m) for t in tags])      # (N, 9, 3)
-    samples_w = np.einsum("nij,nkj->nki", T_w_t[:, :3, :3], samples_t) + T_w_t[:, None, :3, 3]
-    blocked = segments_blocked(cam_w, samples_w.reshape(-1, 3),
-                               np.asarray(T_w_occluders).reshape(-1, 4, 4), edge_m / 2)
-    occluded = blocked.reshape(n, 9).any(axis=1)
+    occluded = np.zeros(n, dtype=bool)
+    r0 = 0
+    for c, s in enumerate(sel):
+        if len(s):
+            blocked = segments_blocked(T_w_cs[c, :3, 3], samples_w[s].reshape(-1, 3),
+                                       np.asarray(T_w_occluders[c]).reshape(-1, 4, 4),
+                                       edge_m / 2)
+            occluded[r0: r0 + len(s)] = blocked.reshape(len(s), 9).any(axis=1)
+        r0 += len(s)
     visible = in_image & facing & ~occluded
     angle = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
-    return [{"corners_px": uv[i].tolist(), "in_image": bool(in_image[i]),
-             "facing": bool(facing[i]), "occluded": bool(occluded[i]),
-             "visible": bool(visible[i]), "distance_m": float(dist[i]),
-             "view_angle_deg": float(angle[i])} for i in range(n)]
+    uv_l, ii_l, fa_l, oc_l = uv.tolist(), in_image.tolist(), facing.tolist(), occluded.tolist()
+    vi_l, di_l, an_l = visible.tolist(), dist.tolist(), angle.tolist()
+    rows = [{"corners_px": uv_l[i], "in_image": ii_l[i], "facing": fa_l[i],
+             "occluded": oc_l[i], "visible": vi_l[i], "distance_m": di_l[i],
+             "view_angle_deg": an_l[i]} for i in range(n)]
+    out, r0 = [], 0
+    for k in counts:
+        out.append(rows[r0: r0 + k])
+        r0 += k
+    return out
 
 
 def tag_visibility(tag: TagSpec, T_w_b_tag: np.ndarray, T_w_c: np.ndarray,
