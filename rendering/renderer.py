@@ -420,7 +420,25 @@ class Renderer:
                     skip_module: int, scene: SceneConfig) -> None:
         """Draw the table and all modules but ``skip_module`` into the current viewport."""
         PV = P @ T_c_w
-        # modules first, the table last: hidden table fragments fail the early depth test
+        # The table first, without depth test or depth writes, then the modules with
+        # the depth test. Exact here: cameras and modules are above the table plane
+        # (planar motion on it), so the table hides nothing; a pixel where a module
+        # covers the table is overwritten by the module as before (where the table was
+        # drawn last and failed the depth test). It spares the table, most of the
+        # shaded texels, every depth read and write (llvmpipe).
+        mgl = self._mgl
+        # camera centre height above the table: -(R_c_w^T t_c_w)_z
+        if -(T_c_w[:3, :3].T @ T_c_w[:3, 3])[2] > 0.0:
+            self.ctx.disable(mgl.DEPTH_TEST)
+        # (a camera at or below the table plane: the table depth-tested like the rest)
+        self.ctx.polygon_offset = (0.0, 0.0)
+        tex, _, vao = self._table
+        tex.use(0)
+        self.prog_plane["mvp"].write(gl.gl_mat4(PV))
+        self.prog_plane["R_w_b"].write(gl.gl_mat3(np.eye(3)))
+        self.prog_plane["two_sided"].value = 0.0
+        vao.render(mgl.TRIANGLES)
+        self.ctx.enable(mgl.DEPTH_TEST)
         self._tag_tex.use(0)
         for k, (mvao, n_cube, n_tot, *_) in enumerate(self._modules[: len(T_w_bs)]):
             if k == skip_module:
@@ -428,18 +446,11 @@ class Renderer:
             self.prog_scene["mvp"].write(gl.gl_mat4(PV @ T_w_bs[k]))
             self.prog_scene["R_w_b"].write(gl.gl_mat3(T_w_bs[k][:3, :3]))
             self.ctx.polygon_offset = (0.0, 0.0)
-            mvao.render(self._mgl.TRIANGLES, vertices=n_cube)
+            mvao.render(mgl.TRIANGLES, vertices=n_cube)
             # tags are coplanar with the cube faces: pull them forward in depth only
             # (geometry unchanged, so their corners stay exactly where projected)
             self.ctx.polygon_offset = (-1.0, -4.0)
-            mvao.render(self._mgl.TRIANGLES, vertices=n_tot - n_cube, first=n_cube)
-        self.ctx.polygon_offset = (0.0, 0.0)
-        tex, _, vao = self._table
-        tex.use(0)
-        self.prog_plane["mvp"].write(gl.gl_mat4(PV))
-        self.prog_plane["R_w_b"].write(gl.gl_mat3(np.eye(3)))
-        self.prog_plane["two_sided"].value = 0.0
-        vao.render(self._mgl.TRIANGLES)
+            mvao.render(mgl.TRIANGLES, vertices=n_tot - n_cube, first=n_cube)
         self.ctx.polygon_offset = (0.0, 0.0)
 
     def _form(self, n_cams: int, blur_n: int, draw, intr: CameraIntrinsics,
