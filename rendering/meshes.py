@@ -101,14 +101,27 @@ def table_texture(cfg, rng: np.random.Generator) -> np.ndarray:
     """
     n = int(cfg.texture_px)
     if cfg.texture == "granite":
+        # in-place float64 arithmetic, the same operations as
+        # albedo (1 + contrast (acc - mean) / std), acc = sum resize / sqrt(octave)
         acc = np.zeros((n, n), dtype=np.float64)
+        up = np.empty((n, n), dtype=np.float64)
         for octave in range(2, 9):
             g = 2**octave
             grid = rng.standard_normal((g, g))
-            acc += cv2.resize(grid, (n, n), interpolation=cv2.INTER_CUBIC) / np.sqrt(octave)
-        acc += 0.8 * rng.standard_normal((n, n))
-        acc = (acc - acc.mean()) / acc.std()
-        refl = cfg.albedo * (1.0 + cfg.contrast * acc)
+            cv2.resize(grid, (n, n), dst=up, interpolation=cv2.INTER_CUBIC)
+            up /= np.sqrt(octave)
+            acc += up
+        speckle = rng.standard_normal((n, n))
+        speckle *= 0.8
+        acc += speckle
+        del up, speckle
+        m, sd = acc.mean(), acc.std()
+        acc -= m
+        acc /= sd
+        acc *= cfg.contrast
+        acc += 1.0
+        acc *= cfg.albedo
+        refl = acc
         tint = np.array([1.0, 0.97, 0.92])
     else:
         squares = int(round(cfg.size_m / 0.05))

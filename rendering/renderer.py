@@ -59,7 +59,7 @@ from .imaging import (
     resample_map,
     undistort_normalised,
 )
-from .scene import ModuleGeometry, SceneConfig, module_pose, propagate_planar
+from .scene import ModuleGeometry, SceneConfig, TableConfig, module_pose, propagate_planar
 from .visibility import cameras_tags_visibility
 
 #: largest pinhole atlas [texels] rendered in one pass (RGBA8 + depth: 8 bytes each)
@@ -237,6 +237,9 @@ class Renderer:
         #: truth_s, form_wait_s (waiting for distortion, blur, vignetting and noise
         #: after the truth was done); and blur_instants
         self.last_timing: dict[str, float] = {}
+        # the default table's texture now (one-off, ~0.3 s at 2048 px with its mipmaps)
+        # rather than in the first render; another table is built when a scene has it
+        self._ensure_table(TableConfig())
 
     # ----------------------------------------------------------------- resources
     def _optics_for(self, intr: CameraIntrinsics) -> tuple[PinholeTile, ResampleMap, tuple]:
@@ -314,22 +317,22 @@ class Renderer:
             vbo.release()
         self._modules = []
 
-    def _ensure_table(self, scene: SceneConfig) -> None:
-        key = scene.table          # the texture depends on the table config only
+    def _ensure_table(self, table: TableConfig) -> None:
+        key = table                # the texture depends on the table config only
         if self._table_key == key:
             return
         ctx, mgl = self.ctx, self._mgl
         if self._table is not None:
             for r in self._table:
                 r.release()
-        img = _table_image(scene.table)
+        img = _table_image(table)
         tex = ctx.texture((img.shape[1], img.shape[0]), 3, img.tobytes())
         tex.build_mipmaps()
         # mip-nearest: ~1/3 cheaper than trilinear on llvmpipe, where the table is most
         # of the rasterised pixels; level pops are invisible in this low-contrast texture
         tex.filter = (mgl.LINEAR_MIPMAP_NEAREST, mgl.LINEAR)
         tex.anisotropy = ANISOTROPY
-        vbo = ctx.buffer(meshes.table_vertices(scene.table.size_m).tobytes())
+        vbo = ctx.buffer(meshes.table_vertices(table.size_m).tobytes())
         vao = ctx.vertex_array(self.prog_plane, [(vbo, "3f 3f 2f", "in_pos", "in_nrm",
                                                   "in_uv")])
         self._table = (tex, vbo, vao)
@@ -577,7 +580,7 @@ class Renderer:
         states = scene.states()
         K = len(states)
         self._ensure_modules(K, scene.body_albedo)
-        self._ensure_table(scene)
+        self._ensure_table(scene.table)
         edge = self.module.edge_m
         cams = self.cameras(scene)
         T_w_b = np.array([module_pose(s, edge) for s in states])
