@@ -327,3 +327,61 @@ def test_missing_egl_message(monkeypatch) -> None:
         gl.get_context()
     for pkg in ("libegl1", "libgl1-mesa-dri", "libegl-mesa0", "libgbm1", "scripts/setup.sh"):
         assert pkg in str(e.value)
+
+
+def test_cameras_batch_visibility_matches_per_camera(plain: Renderer) -> None:
+    """cameras_tags_visibility (all cameras at once, used by the renderer) equals
+    tags_visibility camera by camera."""
+    from rendering.scene import module_pose
+    from rendering.visibility import cameras_tags_visibility, tags_visibility
+    from tpods_vision.rig import SIDE_FACES, camera_extrinsics, module_tags
+
+    rng = np.random.default_rng(9)
+    st_ = np.array([[0, 0, 0, 0, 0, 0], [0.5, 0.1, 2.0, 0, 0, 0], [0.3, -0.4, -1.0, 0, 0, 0]])
+    T = np.array([module_pose(s, 0.1) for s in st_ + rng.normal(0, 0.02, st_.shape)])
+    tags = [tg for m in range(3) for tg in module_tags(m)]
+    mod = np.repeat(np.arange(3), 5)
+    T_w_t = T[mod] @ np.array([tg.T_b_t for tg in tags])
+    cams = [(m, T[m] @ camera_extrinsics(f)) for m in range(3) for f in SIDE_FACES]
+    select = [np.flatnonzero(mod != m) for m, _ in cams]
+    occ = [T[np.arange(3) != m] for m, _ in cams]
+    batch = cameras_tags_visibility(T_w_t, [tg.edge_m for tg in tags], [c for _, c in cams],
+                                    select, plain.intrinsics, plain.cover_xy, occ, 0.1)
+    for (_m, T_w_c), idx, o, b in zip(cams, select, occ, batch, strict=True):
+        one = tags_visibility([tags[i] for i in idx], T[mod[idx]], T_w_c, plain.intrinsics,
+                              plain.cover_xy, o, 0.1)
+        assert len(one) == len(b)
+        for x, y in zip(one, b, strict=True):
+            assert {k: v for k, v in x.items() if k != "corners_px"} == pytest.approx(
+                {k: v for k, v in y.items() if k != "corners_px"})
+            np.testing.assert_allclose(x["corners_px"], y["corners_px"], atol=1e-9)
+
+
+@pytest.mark.parametrize("texture", ["granite", "checker"])
+def test_table_texture_matches_reference_formula(texture: str) -> None:
+    """The in-place table texture equals the plain-numpy formula bit for bit."""
+    from rendering.meshes import table_texture
+    from rendering.scene import TableConfig
+
+    cfg = TableConfig(texture=texture, texture_px=300)
+    got = table_texture(cfg, np.random.default_rng(5))
+    rng = np.random.default_rng(5)
+    n = cfg.texture_px
+    if texture == "granite":
+        acc = np.zeros((n, n))
+        for octave in range(2, 9):
+            g = 2**octave
+            acc += cv2.resize(rng.standard_normal((g, g)), (n, n),
+                              interpolation=cv2.INTER_CUBIC) / np.sqrt(octave)
+        acc += 0.8 * rng.standard_normal((n, n))
+        acc = (acc - acc.mean()) / acc.std()
+        refl = cfg.albedo * (1.0 + cfg.contrast * acc)
+        tint = np.array([1.0, 0.97, 0.92])
+    else:
+        squares = int(round(cfg.size_m / 0.05))
+        ij = np.arange(n) * squares // n
+        chk = ((ij[:, None] + ij[None, :]) % 2) * 2.0 - 1.0
+        refl = cfg.albedo * (1.0 + cfg.contrast * chk) + 0.02 * rng.standard_normal((n, n))
+        tint = np.ones(3)
+    ref = np.round(np.clip(refl[..., None] * tint * 255.0, 0, 255)).astype(np.uint8)
+    np.testing.assert_array_equal(got, ref)
