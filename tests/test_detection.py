@@ -214,3 +214,38 @@ def test_camera_with_nothing_predicted_waits_for_the_periodic_search(rng):
     got = [len(tr.detect(tagged, "c")) for _ in range(5)]
     assert got == [0, 0, 0, 1, 1]               # full searches at frames 0 and 4
     assert tr.stats.skipped == 3 and tr.stats.full_searches == 2 and tr.stats.roi_searches == 1
+
+
+def test_model_fit_removes_the_edge_fits_corner_bias_at_45_degrees(rng):
+    """Tags turned 45 deg at 0.75 m (QVGA, ~1.6 x 2.3 px per cell): the edge-line fit's
+    corners are biased by 0.015-0.1 px (code cells and the quiet zone's border inside
+    its edge profiles; 3-10x its scatter); the whole-tag model fit is not.
+
+    Renders at supersample 16: at 4, render_planar_tags' point-sampled texture warp
+    itself is off by up to 17 DN at edges (vs 32x), 0.04 px of corner shift; at 8 the
+    fit's noise-free mean |bias| is still 0.003-0.007 px, at 16 0.001-0.005, at 32
+    0.0005-0.0024 (the renderer converging, not the fit). 4 frames with 2 DN noise add
+    ~0.002 px of scatter to the mean: over seeds 0-9 the largest per-tag value was
+    0.003-0.005 px, hence 0.01 px; the edge fit's smallest was 0.017-0.07 px.
+    """
+    cam = openmv_h7("QVGA", distorted=False)
+    edge = AprilTagDetector()
+    model = AprilTagDetector(DetectorConfig(model_refine=True))
+    bias, scatter = {"edge": [], "model": []}, {"edge": [], "model": []}
+    for tag_id, yaw in ((5, 45.0), (8, -45.0), (21, 45.0), (3, -45.0)):
+        R = Rotation.from_euler("y", yaw, degrees=True).as_matrix() @ FACING
+        T = make_transform(R, [rng.uniform(-0.03, 0.03), rng.uniform(-0.02, 0.02), 0.75])
+        truth = truth_corners(cam, T)
+        errs = {"edge": [], "model": []}
+        for _ in range(4):
+            img = render_planar_tags(cam, [(tag_id, EDGE, T)], supersample=16, noise_std=2.0,
+                                     rng=rng)
+            for name, det in (("edge", edge), ("model", model)):
+                (d,) = det.detect(img)
+                errs[name].append(d.corners_px - truth)
+        for name, e in errs.items():
+            bias[name].append(float(np.abs(np.mean(e, axis=0)).mean()))  # mean |bias| per corner
+            scatter[name].append(float(np.std(e, axis=0).mean()))
+    assert max(bias["model"]) < 0.01, bias
+    assert np.mean(bias["model"]) < 0.3 * np.mean(bias["edge"]), bias
+    assert np.mean(scatter["model"]) <= np.mean(scatter["edge"]), scatter
