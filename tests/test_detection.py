@@ -229,7 +229,7 @@ def test_model_fit_removes_the_edge_fits_corner_bias_at_45_degrees(rng):
     0.003-0.005 px, hence 0.01 px; the edge fit's smallest was 0.017-0.07 px.
     """
     cam = openmv_h7("QVGA", distorted=False)
-    edge = AprilTagDetector()
+    edge = AprilTagDetector(DetectorConfig(model_refine=False))
     model = AprilTagDetector(DetectorConfig(model_refine=True))
     bias, scatter = {"edge": [], "model": []}, {"edge": [], "model": []}
     for tag_id, yaw in ((5, 45.0), (8, -45.0), (21, 45.0), (3, -45.0)):

@@ -121,7 +121,8 @@ def test_covariance_consistent_over_seeded_noisy_renders(renderer):
                                                                            strict=True)]
     # chi-square(6) mean 6; over 12 samples a 99% band of the mean is about [3.2, 9.5]
     assert 2.5 < np.mean(truth) < 12.0, (np.mean(truth), sigma)
-    assert 0.02 < sigma < 0.2
+    # measured corner RMS: 0.012 px with the tag-model fit (0.02-0.03 px with edge lines)
+    assert 0.005 < sigma < 0.2
     assert stats.kstest(truth, stats.chi2(6).cdf).pvalue > 1e-3
     assert np.mean(scatter) < np.mean(truth) + 1e-9
 

@@ -87,9 +87,9 @@ class DetectorConfig:
     model_refine : bool
         Then fit the whole tag's known image model to the pixels (:func:`fit_tag_model`,
         ~6 ms a tag): removes the edge fit's code- and view-dependent corner biases
-        (0.02-0.1 px at 45 deg on rendered QVGA tags, to 0.002-0.015 px). Off by default
-        for now: tests/test_pnp_stage.py asserts a measured corner RMS above 0.02 px,
-        and with the fit it is 0.012 px.
+        (0.02-0.1 px at 45 deg on rendered QVGA tags, to 0.002-0.015 px). On by
+        default: it makes the multi-tag solve 2.4x better than single tags on rendered
+        frames (without it the biases cancel the gain).
     """
 
     backend: str = field(default="apriltag", metadata=choices("apriltag", "aruco"))
@@ -105,7 +105,7 @@ class DetectorConfig:
                               metadata=choices("subpix", "contour", "apriltag", "none"))
     min_side_px: float = field(default=6.0, metadata=bounds(0.0, None))
     edge_refine: bool = True
-    model_refine: bool = False
+    model_refine: bool = True
 
 
 @dataclass(frozen=True)
