@@ -249,3 +249,15 @@ def test_model_fit_removes_the_edge_fits_corner_bias_at_45_degrees(rng):
     assert max(bias["model"]) < 0.01, bias
     assert np.mean(bias["model"]) < 0.3 * np.mean(bias["edge"]), bias
     assert np.mean(scatter["model"]) <= np.mean(scatter["edge"]), scatter
+
+
+def test_model_fit_handles_a_tag_filling_the_image():
+    """A 287 px tag at VGA 9 cm away: the model fit's pixel set exceeds cv2.remap's
+    32767-row limit (it used to raise); corners still land on the projection."""
+    cam = openmv_h7("VGA", distorted=False)
+    T = make_transform(FACING, np.array([0.0, 0.0, 0.09]))
+    img = render_planar_tags(cam, [(3, EDGE, T)], supersample=8)
+    (d,) = AprilTagDetector(DetectorConfig(model_refine=True)).detect(img)
+    assert d.min_side_px > 250
+    err = np.abs(d.corners_px - truth_corners(cam, T))
+    assert err.max() < 0.1, err

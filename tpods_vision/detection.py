@@ -440,7 +440,11 @@ def fit_tag_model(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
         return den, qx, qy, mx, my
 
     def remap(t: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
-        return cv2.remap(t, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        # cv2.remap takes maps of fewer than 32767 rows: large (close) tags in chunks
+        step = 32000
+        return np.concatenate([cv2.remap(t, mx[i:i + step], my[i:i + step],
+                                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                               for i in range(0, mx.shape[0], step)], axis=0)
 
     for _ in range(iterations):
         den, qx, qy, mx, my = sample(G)
@@ -573,10 +577,18 @@ class _RoiDetector:
             dets = [replace(d, corners_px=refine_corners(gray, d.corners_px, intrinsics))
                     for d in dets]
         if self.cfg.model_refine:
-            dets = [replace(d, corners_px=fit_tag_model(gray, d.corners_px, d.tag_id,
-                                                        intrinsics))
-                    for d in dets]
+            dets = [replace(d, corners_px=_safe_model_fit(gray, d, intrinsics)) for d in dets]
         return _dedupe(dets)
+
+
+def _safe_model_fit(gray: np.ndarray, d: Detection,
+                    intrinsics: CameraIntrinsics | None) -> np.ndarray:
+    """:func:`fit_tag_model`, keeping the edge-fit corners if the fit raises (a detection
+    must never take the pose stage down)."""
+    try:
+        return fit_tag_model(gray, d.corners_px, d.tag_id, intrinsics)
+    except (cv2.error, np.linalg.LinAlgError, ValueError, FloatingPointError):
+        return d.corners_px
 
 
 _PUPIL_DETECTORS: dict[tuple, object] = {}
