@@ -198,12 +198,13 @@ def test_multi_tag_beats_single_tag_with_independent_corner_noise(rng):
 
 
 def test_multi_tag_on_rendered_frames_accuracy_and_no_flips(rng):
-    """The same on flat-tag renders through the detector. Here the detector's corners
-    carry systematic biases of 0.03-0.1 px at this 45 degree view (3-5 times their
-    random scatter; opposite in sign on the two tags), which the joint solve turns into
-    a depth error of about 1 mm: on these frames it does NOT beat the single-tag solves
-    (their median is 0.4-0.9 mm depending on the seed; see the note on issue 6). What is
-    checked: median position error under 2 mm at 0.7-0.8 m, and no flips."""
+    """The same on flat-tag renders through the detector. The edge-line corners alone
+    carry systematic biases of 0.03-0.1 px at this 45 degree view, opposite in sign on
+    the two tags, which cancel the joint solve's gain; the tag-model fit (the default)
+    removes most of it (median 0.19 mm multi vs 0.23 mm single on seed 1), but this
+    supersample-4 flat renderer is itself biased by up to 0.04 px at edges, so the gain
+    here is modest (see the note on issue 6). Checked: median position error under
+    1 mm at 0.7-0.8 m, and no flips."""
     cam = openmv_h7("QVGA", distorted=False)
     T_o_c = camera_extrinsics("+x")
     tags = module_tags(1)[:4]
@@ -224,7 +225,7 @@ def test_multi_tag_on_rendered_frames_accuracy_and_no_flips(rng):
         pe, re = pose_errors(solve_joint(obs)[0].best.T_o_t, T)
         multi_err.append(pe)
         multi_rot.append(re)
-    assert np.median(multi_err) < 2.0e-3, (multi_err, single_err)
+    assert np.median(multi_err) < 1.0e-3, (multi_err, single_err)
     assert max(multi_rot) < np.radians(2.0)      # no flip: a flip is tens of degrees
 
 
