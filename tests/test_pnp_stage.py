@@ -27,11 +27,11 @@ from tpods_vision.pose import (
 
 @pytest.fixture(scope="module")
 def renderer():
-    rr = pytest.importorskip("rendering.renderer")
-    try:
-        return rr.Renderer()
-    except Exception as e:  # no EGL on this machine
-        pytest.skip(f"renderer unavailable: {e}")
+    # no skip: a machine set up by scripts/setup.sh has EGL, and a missing renderer
+    # must fail loudly (rendering.gl raises with the packages to install)
+    from rendering.renderer import Renderer
+
+    return Renderer()
 
 
 def scene(x, y, psi_deg, seed=0):
@@ -144,3 +144,36 @@ def test_accuracy_table_on_rendered_records(renderer):
     assert row["rig_pos_med_mm"] < 4 * row["rig_bound_med_mm"] + 0.5
     for k in ("det_ms", "det_roi_ms", "det_full_ms", "pnp_ms"):
         assert row[k] > 0
+
+
+def test_multi_tag_beats_single_tag_on_rendered_frames(renderer):
+    """Target at 0.6-0.9 m turned about 225 deg so two of its side tags face the
+    observer's +x camera (one camera, two tags): the joint solve over both tags is
+    more accurate than the single-tag solves, in position and rotation. Median ratios
+    multi/single over scene seeds 0-7 (12 views each): position 0.42-0.87, rotation
+    0.49-0.77; without the tag-model corner fit they were about 1.1 (the edge-fit
+    corner biases cancelled the gain)."""
+    from tpods_vision.detection import AprilTagDetector
+    from tpods_vision.pnp import TagObservation, solve_joint, solve_single
+    from tpods_vision.rig import module_tags
+
+    spec = {s.tag_id: s for s in module_tags(1)}
+    det = AprilTagDetector()
+    rng = np.random.default_rng(0)
+    single, multi = [], []
+    for k in range(12):
+        x, y, h = 0.6 + 0.3 * rng.random(), rng.uniform(-0.05, 0.05), 225 + rng.uniform(-8, 8)
+        res = renderer.render(scene(x, y, h, seed=k), 0.0)
+        f = next(f for f in res.frameset.frames if f.camera == "m0/+x")
+        T_true = true_T_o_t(res.truth)
+        obs = [TagObservation(d.tag_id, f.camera, d.corners_px, f.intrinsics, f.T_b_c,
+                              spec[d.tag_id].T_b_t, spec[d.tag_id].edge_m)
+               for d in det.detect(f.image) if d.tag_id in spec]
+        if len(obs) != 2:
+            continue
+        single += [pose_errors(solve_single(o).best.T_o_t, T_true) for o in obs]
+        multi.append(pose_errors(solve_joint(obs)[0].best.T_o_t, T_true))
+    assert len(multi) >= 8
+    s, m = np.median(single, axis=0), np.median(multi, axis=0)
+    assert m[0] < 0.9 * s[0], (m, s)
+    assert m[1] < 0.9 * s[1], (m, s)
