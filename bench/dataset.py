@@ -20,27 +20,23 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import platform
 import shutil
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
+from tpods_vision.report import machine_info
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
 def machine() -> dict:
+    """The shared machine facts (report.machine_info) plus the OpenCV version."""
     import cv2
 
-    return {"platform": platform.platform(), "cpus": os.cpu_count(),
-            "load_avg_1min": os.getloadavg()[0],
-            "python": platform.python_version(), "numpy": np.__version__,
-            "opencv": cv2.__version__}
+    return {**machine_info(), "opencv": cv2.__version__}
 
 
 def worker_startup_s(recipe_json: str, workers: int = 2) -> float:

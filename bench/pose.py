@@ -22,8 +22,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import time
 
@@ -32,13 +30,7 @@ import numpy as np
 from tpods_vision.camera import CameraConfig
 from tpods_vision.detection import DetectorConfig
 from tpods_vision.pose import PoseConfig, pose_accuracy_table, record_from_frameset
-from tpods_vision.report import emit_json, table
-
-
-def machine() -> dict:
-    """Platform facts printed with the figures."""
-    return {"platform": platform.platform(), "cpus": os.cpu_count(),
-            "python": platform.python_version(), "numpy": np.__version__}
+from tpods_vision.report import emit_json, machine_info, table
 
 
 def scenes(ranges, headings, frames, seed):
@@ -167,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = pose_accuracy_table(records, cfg, roi_sequences=True, time_full_frame=True,
                                    progress=True)
         all_rows.extend(rows)
-    doc = {"machine": machine(), "backend": args.backend, "ranges_m": ranges,
+    doc = {"machine": machine_info(), "backend": args.backend, "ranges_m": ranges,
            "headings_deg": headings, "frames_per_condition": frames, "rows": all_rows}
     if args.out:
         from tpods_vision.io import to_jsonable, write_json
@@ -179,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         emit_json(doc)
         return 0
     print_table(all_rows, args.backend, frames, len(headings), cfg.roi.full_frame_every)
-    print("machine:", machine(), f"(render time {render_s:.1f} s, not included above; "
+    print("machine:", machine_info(), f"(render time {render_s:.1f} s, not included above; "
           "the machine is shared: timings are pessimistic)")
     return 0
 
