@@ -30,7 +30,6 @@ import sys
 import time
 
 import numpy as np
-from tqdm import tqdm
 
 from tpods_vision.estimation.ekf import EstimatorConfig, RelativeEKF
 from tpods_vision.estimation.measmodel import MeasModelConfig, planar_cov
@@ -38,6 +37,7 @@ from tpods_vision.evaluation import NEES
 from tpods_vision.geometry import planar_transform
 from tpods_vision.model.dynamics import wrap_angle
 from tpods_vision.report import emit_json, machine_info, table
+from tpods_vision.report import progress as tqdm  # quiet unless stderr is a tty
 
 
 def _los_errors(e: np.ndarray, truth: np.ndarray) -> np.ndarray:

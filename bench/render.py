@@ -48,9 +48,9 @@ from dataclasses import replace
 
 from tpods_vision.rendering.renderer import RenderConfig, Renderer
 from tpods_vision.rendering.scene import load_scene
-from tqdm import tqdm
 
 from tpods_vision.report import emit_json, machine_info, table
+from tpods_vision.report import progress as tqdm  # quiet unless stderr is a tty
 from tpods_vision.vision.camera import CameraConfig
 
 GOALS = {"QVGA": 300.0, "VGA": 80.0}   # camera frames/s with all effects (issue 5)

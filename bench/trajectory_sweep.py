@@ -17,9 +17,9 @@ import time
 
 import numpy as np
 import scipy
-from tqdm import tqdm
 
 from tpods_vision.report import emit_json, machine_info, table
+from tpods_vision.report import progress as tqdm  # quiet unless stderr is a tty
 from tpods_vision.trajectory import TrajectoryConfig, problem_from_config
 from tpods_vision.trajectory.bvp import solve_tpbvp
 from tpods_vision.trajectory.direct import direct_result, solve_direct
