@@ -563,6 +563,9 @@ def _generate_locked(recipe: Recipe, out: Path, workers: int, scheduler: str | N
     finally:
         bar.close()
     manifest = build_manifest(out, recipe)
+    from tpods_vision.datasets.card import add_card
+
+    manifest = add_card(out, manifest)  # README.md + contact sheet, listed in the manifest
     write_bytes(out / MANIFEST, canonical_json(manifest))
     n_cam = len(recipe.cameras)
     return GenerateResult(out, S, S - len(pending), len(pending), len(pending) * F,
