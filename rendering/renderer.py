@@ -900,6 +900,42 @@ class Renderer:
             tex.release()
         return out
 
+    def use_intrinsics(self, intr: CameraIntrinsics) -> None:
+        """Make ``intr`` the true camera of every camera from the next render on.
+
+        For dataset lens randomisation (``datasets.render``: one render per camera,
+        each with its own drawn lens). Cached optics maps and atlases of intrinsics
+        other than ``intr`` and the constructor's are released (GL objects included),
+        so drawing many lenses does not grow memory. Rendering with the constructor's
+        intrinsics again gives the same bits as before the swap.
+        """
+        if intr == self.intrinsics:
+            return
+        if not hasattr(self, "_intrinsics0"):
+            self._intrinsics0 = self.intrinsics
+        self.intrinsics = intr
+        self.tile, self._rmap, self.cover_xy = self._optics_for(intr)
+        keep = (intr, self._intrinsics0)
+        for key in [k for k in self._optics if k[0] not in keep]:
+            del self._optics[key]
+        sizes = {(t.width, t.height) for t, _, _ in self._optics.values()}
+        for key in [k for k in self._atlases if (k[1], k[2]) not in sizes]:
+            draw, read, *_ = self._atlases.pop(key)
+            for fb in {draw, read}:
+                for a in (*fb.color_attachments, fb.depth_attachment):
+                    if a is not None:
+                        a.release()
+                fb.release()
+
+    def use_module_geometry(self, geometry: ModuleGeometry) -> None:
+        """Replace the module geometry (cube, rig: tag sizes and layout) from the next
+        render on; the module meshes are rebuilt then (dataset tag-size randomisation)."""
+        if geometry == self.module:
+            return
+        self.module = geometry
+        self._release_modules()
+        self._n_tag_modules = 0   # tag textures follow the rig's tag ids
+
     def undistort_cover(self) -> tuple[float, float, float, float]:
         """Normalised (x_min, x_max, y_min, y_max) that the pinhole tiles cover."""
         return self.cover_xy
