@@ -111,6 +111,10 @@ def shard_files(recipe: Recipe, sequence: int) -> list[str]:
     """Relative paths of every file shard ``sequence`` writes (marker last)."""
     F = recipe.dataset.frames_per_sequence
     files = [image_path(c, sequence * F + i) for i in range(F) for c in recipe.cameras]
+    if recipe.randomise.active:  # domain randomisation records (datasets.randomise)
+        from tpods_vision.datasets.randomise import random_path
+
+        files.append(random_path(sequence))
     return files + [truth_path(sequence), marker_path(sequence)]
 
 
@@ -233,8 +237,9 @@ def generate_shard(out: str, recipe_json: str, sequence: int,
         if futs and on_frame is not None:
             on_frame(1)
 
+    draws = renderer.draws(plan)   # domain randomisation (None: off)
     for i in range(len(plan.times)):
-        images, truth = renderer.render_instant(plan, i)
+        images, truth = renderer.render_instant(plan, i, None if draws is None else draws[i])
         finish(inflight)  # frame i-1's files are written while frame i renders
         rows += build_rows(recipe, sequence, i, float(plan.times[i]), truth)
         frame = sequence * recipe.dataset.frames_per_sequence + i
@@ -244,6 +249,13 @@ def generate_shard(out: str, recipe_json: str, sequence: int,
             cameras = {cam: {"intrinsics": truth["cameras"][cam]["intrinsics"],
                              "T_b_c": truth["cameras"][cam]["T_b_c"]} for cam in recipe.cameras}
     finish(inflight)
+    if draws is not None:
+        from tpods_vision.datasets.randomise import random_path, record_bytes, record_rows
+
+        intr = renderer.renderer.intrinsics
+        rdata = record_bytes(record_rows(recipe, sequence, draws, intr.width, intr.height))
+        _write_shard_file(root / random_path(sequence), rdata)
+        files[random_path(sequence)] = {"sha256": sha256_bytes(rdata), "bytes": len(rdata)}
     data = truth_bytes(rows)
     _write_shard_file(root / truth_path(sequence), data)
     files[truth_path(sequence)] = {"sha256": sha256_bytes(data), "bytes": len(data)}

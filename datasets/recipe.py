@@ -9,6 +9,8 @@ A recipe has four tables (every key optional, defaults in code)::
     [camera]    resolution, color, distortion, exposure_ms, noise, read_noise_dn,
                 light_intensity, light_azimuth_deg, light_elevation_deg, supersample
     [rig]       tpods_vision.vision.rig.RigConfig (tag layout and camera placement, mm)
+    [randomise] domain randomisation, one sub-table per quantity, all off by default
+                (tpods_vision.datasets.randomise; left out of the recipe's JSON when off)
 
 Ranges are two-element arrays ``[lo, hi]`` sampled uniformly per sequence (``lo == hi``
 fixes the value). Angles are in degrees and lengths in metres in the file (the key
@@ -28,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tpods_vision.datasets.randomise import RandomiseSection, validate_section
 
 from tpods_vision.config import ConfigError, bounds, choices, from_dict, read_toml
 from tpods_vision.vision.camera import RESOLUTIONS, CameraIntrinsics
@@ -159,6 +162,7 @@ class Recipe:
     scene: SceneSection = field(default_factory=SceneSection)
     camera: CameraSection = field(default_factory=CameraSection)
     rig: RigConfig = field(default_factory=RigConfig)
+    randomise: RandomiseSection = field(default_factory=RandomiseSection)
 
     @property
     def n_frames(self) -> int:
@@ -173,8 +177,14 @@ class Recipe:
         return tuple(f"m{k}/{f}" for k in range(self.scene.modules) for f in SIDE_FACES)
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain-JSON form (tuples as lists), round-trips through :func:`recipe_from_dict`."""
-        return json.loads(json.dumps(dataclasses.asdict(self)))
+        """Plain-JSON form (tuples as lists), round-trips through :func:`recipe_from_dict`.
+
+        ``randomise`` is left out when no quantity is on, so recipes without domain
+        randomisation keep their canonical JSON (and their datasets their bytes)."""
+        d = json.loads(json.dumps(dataclasses.asdict(self)))
+        if not self.randomise.active:
+            del d["randomise"]
+        return d
 
     def to_json(self) -> str:
         """Canonical JSON (sorted keys): equal recipes give equal strings."""
@@ -196,6 +206,7 @@ _PAIRS = {
 
 def _validate(recipe: Recipe, source: str) -> Recipe:
     """Cross-field checks that the per-field metadata cannot express."""
+    validate_section(recipe.randomise, source)
     for sec, names in _PAIRS.items():
         for name in names:
             lo, hi = getattr(getattr(recipe, sec), name)
