@@ -50,6 +50,10 @@ def verify(root: str | Path, progress: bool = False) -> VerifyReport:
             missing.append(rel)
         elif p.stat().st_size != entry["bytes"] or sha256_file(p) != entry["sha256"]:
             corrupt.append(rel)
+    from tpods_vision.datasets.randomise import check_dataset
+
+    # domain-randomisation records: present, listed, readable, one row per frame x camera
+    corrupt += [rel for rel in check_dataset(root, man) if rel not in missing + corrupt]
     listed = set(man["files"]) | {MANIFEST}
     extra = sorted(p.relative_to(root).as_posix() for p in root.rglob("*")
                    if (p.is_file() or p.is_symlink())
