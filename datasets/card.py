@@ -28,7 +28,8 @@ tables, never from the recipe's intended ranges):
   fraction, and the images / frames with at least one visible tag,
 - the contact sheet: a PNG grid of thumbnails of up to 16 frames spread evenly over
   the dataset (per frame the image with the most visible tags), with the ground-truth
-  tag outlines drawn (green: visible, corner 0 marked; red: projected but not visible).
+  tag outlines drawn (green: visible, corner 0 marked; red: facing the camera but
+  occluded or not wholly inside the image; back-facing tags are not drawn).
 
 Everything is deterministic (sorted JSON, fixed PNG encoder, OpenCV's Hershey fonts),
 so the card, like the rest of the folder, is bit-identical for any worker count.
@@ -53,6 +54,7 @@ import pyarrow.compute as pc
 from tpods_vision.datasets.format import (
     FORMAT_VERSION,
     DatasetError,
+    canonical_json,
     decode_png,
     encode_png,
     read_truth,
@@ -63,7 +65,8 @@ from tpods_vision.datasets.manifest import safe_path
 CARD = "README.md"
 SHEET = "contact_sheet.png"
 SHEET_SAMPLES = 16
-THUMB_MAX_W = 240          # thumbnails wider than this are shrunk (INTER_AREA) [px]
+THUMB_W = 320              # thumbnail width: wider images shrunk (INTER_AREA), narrower
+                           # ones enlarged by an integer factor (nearest) [px]
 _LABEL_H = 14              # label strip under each thumbnail [px]
 _GAP = 2                   # gap between thumbnails [px]
 _GREEN, _RED, _YELLOW = (0, 255, 0), (255, 0, 0), (255, 255, 0)   # RGB
@@ -95,6 +98,9 @@ class Distribution:
         q = np.quantile(v, [0.0, 0.05, 0.5, 0.95, 1.0])
         return cls(int(v.size), *(float(x) for x in q[:2]), float(q[2]), float(q[3]),
                    float(q[4]), float(v.mean()))
+
+
+DIST_FIELDS = ("n", "min", "p5", "median", "p95", "max", "mean")
 
 
 @dataclass(frozen=True)
@@ -240,6 +246,9 @@ def _table_stats(table: pa.Table, n_modules: int,
 def compute_card(root: str | Path, manifest: dict[str, Any]) -> DatasetCard:
     """The card of the dataset at ``root`` described by ``manifest`` (read or in memory)."""
     root = Path(root)
+    # the manifest's on-disk form (keys sorted at every level): a card computed during
+    # generate (manifest in memory) and by `info` (manifest read back) are the same
+    manifest = json.loads(canonical_json(manifest))
     recipe = manifest["recipe"]
     n_modules = int(recipe["scene"]["modules"])
     poses = _tag_poses(manifest)
@@ -276,7 +285,8 @@ def compute_card(root: str | Path, manifest: dict[str, Any]) -> DatasetCard:
 
 # --------------------------------------------------------------------------- contact sheet
 
-def _sheet_rows(root: Path, manifest: dict[str, Any]) -> list[tuple[int, str, str, list]]:
+def _sheet_rows(root: Path, manifest: dict[str, Any],
+                samples: int) -> list[tuple[int, str, str, list]]:
     """(frame, camera, image path, tags) of the sheet's images."""
     best: dict[int, tuple[int, int, str, str, list]] = {}
     order = {c: i for i, c in enumerate(manifest["cameras"])}
@@ -292,7 +302,7 @@ def _sheet_rows(root: Path, manifest: dict[str, Any]) -> list[tuple[int, str, st
     frames = sorted(best)
     if not frames:
         return []
-    k = min(SHEET_SAMPLES, len(frames))
+    k = min(samples, len(frames))
     pick = np.unique(np.round(np.linspace(0, len(frames) - 1, k)).astype(int))
     return [(frames[i], best[frames[i]][2], best[frames[i]][3], best[frames[i]][4])
             for i in pick]
@@ -305,17 +315,20 @@ def _pts(corners: list[float], s: float) -> np.ndarray:
     return np.round(c * 16.0).astype(np.int32).reshape(-1, 1, 2)
 
 
-def contact_sheet_png(root: str | Path, manifest: dict[str, Any], compression: int = 3) -> bytes:
-    """PNG bytes of the contact sheet (RGB; see the module docstring), deterministic."""
+def contact_sheet_png(root: str | Path, manifest: dict[str, Any], compression: int = 3,
+                      samples: int = SHEET_SAMPLES) -> bytes:
+    """PNG bytes of the contact sheet (RGB; see the module docstring), deterministic:
+    ``samples`` frames at most, spread evenly over the dataset."""
     root = Path(root)
     thumbs = []
-    for frame, cam, rel, tags in _sheet_rows(root, manifest):
+    for frame, cam, rel, tags in _sheet_rows(root, manifest, samples):
         img = decode_png(safe_path(root, rel, "image").read_bytes(), rel)
         rgb = img if img.ndim == 3 else np.repeat(img[:, :, None], 3, axis=2)
         h, w = rgb.shape[:2]
-        s = min(1.0, THUMB_MAX_W / w)
-        if s < 1.0:
-            rgb = cv2.resize(rgb, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+        s = THUMB_W / w if w > THUMB_W else float(max(1, THUMB_W // w))
+        if s != 1.0:
+            rgb = cv2.resize(rgb, (round(w * s), round(h * s)),
+                             interpolation=cv2.INTER_AREA if s < 1.0 else cv2.INTER_NEAREST)
         rgb = np.ascontiguousarray(rgb)
         for g in tags:
             p = _pts(g["corners_px"], s)
@@ -323,7 +336,7 @@ def contact_sheet_png(root: str | Path, manifest: dict[str, Any], compression: i
                 cv2.polylines(rgb, [p], True, _GREEN, 1, cv2.LINE_AA, shift=4)
                 cv2.circle(rgb, tuple(int(x) for x in p[0, 0]), 2 * 16, _YELLOW, 1,
                            cv2.LINE_AA, shift=4)
-            else:
+            elif g["facing"]:  # facing but occluded or outside the image (back faces: none)
                 cv2.polylines(rgb, [p], True, _RED, 1, cv2.LINE_AA, shift=4)
         label = np.zeros((_LABEL_H, rgb.shape[1], 3), np.uint8)
         cv2.putText(label, f"f{frame} {cam}", (2, _LABEL_H - 4), cv2.FONT_HERSHEY_PLAIN, 0.8,
@@ -404,8 +417,7 @@ def card_rows(card: DatasetCard) -> list[list[Any]]:
     rows += [["counts", k, v] for k, v in card.counts.items()]
     for k, d in card.statistics.items():
         rows.append(["statistics", k, ", ".join(
-            f"{f}={_fmt(getattr(d, f))}" for f in ("n", "min", "p5", "median", "p95", "max",
-                                                   "mean"))])
+            f"{f}={_fmt(getattr(d, f))}" for f in DIST_FIELDS)])
     rows += [["visibility", k, v] for k, v in asdict(card.visibility).items()]
     rows += [["generator", k, v] for k, v in card.generator.items()]
     rows.append(["files", "contact_sheet", card.contact_sheet])
@@ -420,7 +432,7 @@ def _fmt(v: Any) -> str:
 
 def render_markdown(card: DatasetCard) -> str:
     """The README.md text of a dataset card."""
-    stats = [[k, d.n, d.min, d.p5, d.median, d.p95, d.max, d.mean, STAT_DOC[k]]
+    stats = [[k, *(getattr(d, f) for f in DIST_FIELDS), STAT_DOC[k]]
              for k, d in card.statistics.items()]
     v = card.visibility
     front = ["---", f"pretty_name: {json.dumps(card.name)}",
@@ -450,7 +462,7 @@ def render_markdown(card: DatasetCard) -> str:
         "versions.", "",
         "## Statistics", "",
         "Computed from the ground truth (not the recipe's intended ranges).", "",
-        _md_table(["quantity", "n", "min", "p5", "median", "p95", "max", "mean", "meaning"],
+        _md_table(["quantity", *DIST_FIELDS, "meaning"],
                   stats), "",
         "## Visibility", "",
         _md_table(["quantity", "value"], [[k, val] for k, val in asdict(v).items()]), "",
@@ -460,7 +472,7 @@ def render_markdown(card: DatasetCard) -> str:
         f"![contact sheet]({card.contact_sheet})", "",
         "Up to 16 frames spread over the dataset, per frame the image with the most "
         "visible tags; ground-truth tag outlines: green visible (yellow circle: corner 0, "
-        "top-left), red projected but not visible.", "",
+        "top-left), red facing the camera but occluded or not wholly in the image.", "",
         "## Recipe", "",
         "`tpods dataset generate` reads this back as a recipe file (the same recipe):", "",
         "```toml", recipe_toml(card.recipe).rstrip(), "```", ""]

@@ -35,7 +35,8 @@ def test_two_workers_bit_identical(one_worker, tmp_path):
     assert res.shards_generated == 2
     a, b = tree_bytes(one_worker), tree_bytes(tmp_path)
     assert sorted(a) == sorted(b)
-    assert len(a) == 2 * 2 * 8 + 2 + 2 + 2  # images, tables, markers, recipe + manifest
+    # images, tables, markers, recipe + manifest, card (README.md + contact_sheet.png)
+    assert len(a) == 2 * 2 * 8 + 2 + 2 + 2 + 2
     assert all(a[k] == b[k] for k in a), [k for k in a if a[k] != b[k]]
 
 
