@@ -1,0 +1,118 @@
+"""Assembly of a swarm run: scenario -> plant, controllers, filters, sensor -> runner.
+
+The swarm's composition root (the only place that wires the renderer into the N-module
+loop, imported lazily for ``sensing.mode = "vision"``). ``tpods run`` dispatches a
+``format = "swarm"`` scenario here (:func:`execute`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from tpods_vision.swarm.runner import SensorFactory, SwarmOutcome, SwarmRunner
+from tpods_vision.swarm.scenario import SwarmScenario
+from tpods_vision.swarm.sensors import MocapSwarmSensor, RenderedSwarmSensor
+
+
+def build_vision(sc: SwarmScenario) -> SensorFactory:
+    """The rendered sensor of a swarm scenario: one renderer over all modules (the
+    module config's rig and camera at ``sensing.resolution``), one pose stage per
+    observer (the two-module path's settings, closedloop.assemble.build_vision)."""
+    from tpods_vision.module_config import load_module_config, load_section
+    from tpods_vision.rendering.renderer import RenderConfig, Renderer
+    from tpods_vision.rendering.scene import ModuleState, SceneConfig
+    from tpods_vision.rendering.source import RenderedFrameSource
+    from tpods_vision.vision.pose import PoseConfig, PoseEstimator, build_tag_map
+    from tpods_vision.vision.rig import SIDE_FACES
+
+    path = sc.module_config
+    mcfg = load_module_config(path)
+    rcfg = load_section(RenderConfig, "render", path)
+    rcfg = dataclasses.replace(rcfg, camera=dataclasses.replace(
+        rcfg.camera or mcfg.camera, resolution=sc.sensing.resolution))
+    pcfg = load_section(PoseConfig, "pose", path)
+    pcfg = dataclasses.replace(pcfg, detector=dataclasses.replace(
+        pcfg.detector, backend=sc.sensing.detector))
+    mods = tuple(ModuleState(m.state[0], m.state[1], m.state[2]) for m in sc.modules)
+    scene = SceneConfig(seed=sc.seed, modules=mods)
+    tag_map = build_tag_map(len(mods), mcfg.rig, mcfg.module.edge_m)
+
+    def factory(truth_at, allowed: dict[int, set[int]]) -> RenderedSwarmSensor:
+        source = RenderedFrameSource.from_poses(Renderer(rcfg, mcfg), scene, truth_at)
+        ests = {o: PoseEstimator(pcfg, tag_map) for o in sorted(allowed)}
+        cams = [f"m{o}/{face}" for o in sorted(allowed) for face in SIDE_FACES]
+        return RenderedSwarmSensor(source, ests, cams, allowed)
+
+    return factory
+
+
+def build_mocap(sc: SwarmScenario, seed: np.random.SeedSequence) -> SensorFactory:
+    """The motion-capture sensor (``sensing.mocap_*``) over every allowed pair."""
+    s = sc.sensing
+
+    def factory(truth_at, allowed):
+        return MocapSwarmSensor(truth_at, {o: sorted(v) for o, v in allowed.items()},
+                                s.mocap_pos_std_mm / 1000.0, np.radians(s.mocap_yaw_std_deg),
+                                np.random.default_rng(seed))
+
+    return factory
+
+
+def build_runner(sc: SwarmScenario, progress: bool = False,
+                 sensor_factory: SensorFactory | None = None) -> SwarmRunner:
+    """The runner of a swarm scenario. ``sensor_factory`` replaces the scenario's own
+    sensor (e.g. the corner-projection sensor); default: rendered for "vision",
+    motion capture for "mocap", none for "truth"."""
+    from tpods_vision.config import from_dict
+    from tpods_vision.control.config import ControllerConfig
+    from tpods_vision.control.controllers import make_controller
+    from tpods_vision.estimation.ekf import EstimatorConfig
+    from tpods_vision.estimation.imm import make_filter
+    from tpods_vision.module_config import load_module_config, load_section
+
+    mcfg = load_module_config(sc.module_config)
+    plant = mcfg.plant()
+    ccfg = load_section(ControllerConfig, "controller", sc.module_config)
+    ecfg = load_section(EstimatorConfig, "estimator", sc.module_config)
+    if sc.estimator:
+        ecfg = from_dict(EstimatorConfig, sc.estimator, source=f"scenario {sc.name!r}",
+                         prefix="estimator", base=ecfg)
+    if sc.control.controller == "mpc":
+        from tpods_vision.config import ConfigError
+
+        raise ConfigError(f"scenario {sc.name!r}", "control.controller", "a state-feedback "
+                          "controller (tracker, sdr, pinzsp, dlqr) in multi-module runs",
+                          "mpc")
+
+    def controller_factory(name, plant_, period):
+        return make_controller(name, plant_, period, ccfg, actuators=mcfg.actuators)
+
+    root = np.random.SeedSequence(sc.seed)
+    s_sensor, s_runner = root.spawn(2)
+    if sensor_factory is None:
+        if sc.sensing.mode == "vision":
+            sensor_factory = build_vision(sc)
+        elif sc.sensing.mode == "mocap":
+            sensor_factory = build_mocap(sc, s_sensor)
+    return SwarmRunner(sc, plant, mcfg.actuators, controller_factory,
+                       lambda: make_filter(ecfg, plant), sensor_factory, dt_s=mcfg.sim.dt_s,
+                       seed_sequence=s_runner, edge_m=mcfg.module.edge_m, progress=progress)
+
+
+def execute(sc: SwarmScenario, out: Path | None, progress: bool = False, plots: bool = True,
+            sensor_factory: SensorFactory | None = None) -> SwarmOutcome:
+    """Run a swarm scenario (and write its directory when ``out`` is given)."""
+    from tpods_vision.io import to_jsonable
+    from tpods_vision.swarm.output import write_header, write_run
+
+    sc_dict = to_jsonable(dataclasses.asdict(sc))
+    runner = build_runner(sc, progress=progress, sensor_factory=sensor_factory)
+    if out is not None:
+        write_header(out, sc_dict, sc.seed)
+    outcome = runner.run()
+    if out is not None:
+        write_run(out, outcome, sc_dict, plots=plots)
+    return outcome

@@ -1,0 +1,513 @@
+"""The N-module closed loop: every module senses, tracks, shares, and controls itself.
+
+Per fine step ``dt`` (1 ms, as the two-module runner, closedloop.runner):
+
+* **sense** (sensing grid): one call of the swarm sensor (tpods_vision.swarm.sensors)
+  for all observers; each measurement is queued for ``sensing.latency_s``;
+* **deliver**: due measurements go to the EKF of their (observer, target) track (one
+  ``make_filter`` filter per pair, created at the pair's first measurement);
+* **control** (controller grid): every track is propagated with its observer's known
+  thrust (closedloop.runner.KnownThrust); shared estimates that arrived over the link
+  are taken in; each active module forms the estimate of its goal frame (own track, or
+  own track of ``via`` composed with via's shared estimate, tpods_vision.swarm.compose;
+  a table goal from the motion capture of its own pose), turns it into its state in the
+  goal frame (closedloop.relative.control_state), moves the set point out of the keep-out
+  circles of the neighbours it tracks (swarm.contact.keepout_setpoint) and latches its
+  controller's thrust command; sharing modules broadcast their estimates (lost with
+  the link's probability, delivered after its latency); one log row per module and per
+  track;
+* **advance**: the active modules' thruster banks and rigid bodies (``Plant.step_batch``
+  over all active modules), the passive modules' prescribed motion, contact and
+  table-edge events from the true states.
+
+Ground truth reaches the sensor only through ``truth_at`` (the factory's argument).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tpods_vision.closedloop.relative import (
+    control_state,
+    mocap_relative,
+    planar_to_T,
+    relative_state,
+)
+from tpods_vision.closedloop.runner import KnownThrust
+from tpods_vision.closedloop.target import TargetTrajectory
+from tpods_vision.control.reference import Reference
+from tpods_vision.model.actuators import ThrusterBank
+from tpods_vision.model.dynamics import Plant, wrap_angle
+from tpods_vision.swarm.compose import compose, goal_frame_position, propagate
+from tpods_vision.swarm.contact import ContactMonitor, keepout_setpoint
+from tpods_vision.swarm.scenario import TABLE, SwarmScenario
+
+#: ``(truth_at, allowed) -> sensor``: ``allowed`` = {observer: set of target indices}.
+SensorFactory = Callable[[Callable[[float], np.ndarray], dict[int, set[int]]], object]
+
+STAGES = ("render", "detect", "pnp", "ekf", "link", "control", "dynamics", "contact")
+
+
+@dataclass
+class Track:
+    """One (observer, target) track: its filter and what it logged."""
+
+    observer: int
+    target: int
+    ekf: object
+    cameras: list[str] = field(default_factory=list)
+    rows: list[tuple] = field(default_factory=list)   # (t, z_true (3,), z_est (3,), var (3,))
+
+
+@dataclass
+class ModuleRow:
+    """One module at one controller step."""
+
+    t: float
+    module: int
+    state: np.ndarray          # true (x, y, psi, u, v, r)
+    cmd: np.ndarray            # thrust command (4,) [N]
+    goal_err_m: float          # true position error to the final goal pose (NaN: none)
+    goal_yaw_err: float        # [rad]
+    setpoint: np.ndarray       # commanded set point in the goal frame (NaN: coasting)
+    has_estimate: bool
+
+
+@dataclass
+class SwarmOutcome:
+    """What a swarm run produced."""
+
+    scenario: SwarmScenario
+    modules: list[ModuleRow]
+    tracks: dict[tuple[int, int], Track]
+    events: list
+    summary: dict
+    complete: bool
+    timings_s: dict[str, float]
+
+
+def initial_states(sc: SwarmScenario) -> np.ndarray:
+    """Module states (N, 6) in SI units (degrees in the file)."""
+    return np.array([np.concatenate([m.state[:2], [np.radians(m.state[2])], m.state[3:5],
+                                     [np.radians(m.state[5])]]) for m in sc.modules],
+                    dtype=np.float64)
+
+
+def pose_rad(p) -> np.ndarray:
+    return np.array([p[0], p[1], np.radians(p[2])], dtype=np.float64)
+
+
+class SwarmRunner:
+    """Run one :class:`~tpods_vision.swarm.scenario.SwarmScenario`.
+
+    Parameters
+    ----------
+    scenario : SwarmScenario
+    plant : Plant
+        Every module's rigid-body model (identical modules).
+    actuators : ActuatorConfig
+        Every active module's thruster model.
+    controller_factory : callable ``(name, plant, period_s) -> controller``
+    ekf_factory : callable ``() -> filter`` (a new track's filter)
+    sensor_factory : SensorFactory, optional
+        ``(truth_at, allowed) -> sensor``; ``None`` with ``sensing.mode = "truth"`` (no
+        sensing, the true relative states). Built once per run.
+    dt_s : float
+    seed_sequence : numpy.random.SeedSequence
+        Root of the run's noise streams (table mocap, link loss).
+    edge_m : float
+        The cube's edge (footprints for contact).
+    """
+
+    def __init__(self, scenario: SwarmScenario, plant: Plant, actuators, controller_factory,
+                 ekf_factory, sensor_factory: SensorFactory | None, dt_s: float = 1e-3,
+                 seed_sequence: np.random.SeedSequence | None = None, edge_m: float = 0.10,
+                 progress: bool = False):
+        self.sc, self.plant, self.actuators = scenario, plant, actuators
+        self.controller_factory, self.ekf_factory = controller_factory, ekf_factory
+        self.sensor_factory = sensor_factory
+        if scenario.sensing.mode != "truth" and sensor_factory is None:
+            raise ValueError(f"sensing.mode = {scenario.sensing.mode!r} needs a sensor")
+        self.dt = float(dt_s)
+        ss = seed_sequence if seed_sequence is not None else np.random.SeedSequence(
+            scenario.seed)
+        r_table, r_link = ss.spawn(2)
+        self.rng_table = np.random.default_rng(r_table)
+        self.rng_link = np.random.default_rng(r_link)
+        self.edge_m = float(edge_m)
+        self.progress = progress
+        self._setup()
+
+    # ------------------------------------------------------------------ setup
+    def _setup(self) -> None:
+        sc, plant, dt = self.sc, self.plant, self.dt
+        n = len(sc.modules)
+        self.n = n
+        self.states = initial_states(sc)
+        self.t, self.k = 0.0, 0
+        m_thr = plant.B.shape[1]
+        tmax = plant.params.thrust_max_N
+        self.motions: dict[int, TargetTrajectory] = {}
+        self.banks: dict[int, ThrusterBank] = {}
+        self.known: dict[int, KnownThrust] = {}
+        self.controllers: dict[int, object] = {}
+        self.commands = np.zeros((n, m_thr))
+        for i, m in enumerate(sc.modules):
+            if m.role == "passive":
+                if m.motion.motion != "static":
+                    self.motions[i] = TargetTrajectory(m.motion, self.states[i], plant)
+                    self.states[i] = self.motions[i].state(0.0)
+            else:
+                self.banks[i] = ThrusterBank(self.actuators, m_thr, tmax)
+                self.known[i] = KnownThrust(self.actuators, tmax, ())
+                if m.goal.relative_to:
+                    self.controllers[i] = self.controller_factory(
+                        sc.control.controller, plant, sc.control.period_s)
+        self.active = sorted(self.banks)
+        names = sc.names
+        self.allowed: dict[int, set[int]] = {}
+        for i, m in enumerate(sc.modules):
+            if m.observes:
+                self.allowed[i] = ({names.index(s) for s in m.sees} if m.sees is not None
+                                   else set(range(n)) - {i})
+        # goal frames: index, or -1 for the table
+        self.goal_frame: dict[int, int] = {}
+        self.hold: dict[int, np.ndarray] = {}
+        for i in self.controllers:
+            g = sc.modules[i].goal
+            j = -1 if g.relative_to == TABLE else names.index(g.relative_to)
+            self.goal_frame[i] = j
+            z0 = relative_state(self.states[i], self._frame_state(j))
+            self.hold[i] = control_state(z0)[:3]       # initial pose in the goal frame
+        # shared estimates: (sender, target) -> receivers
+        self.shares: dict[tuple[int, int], list[int]] = {}
+        for i in self.controllers:
+            g = sc.modules[i].goal
+            if g.via:
+                self._need_share(names.index(g.via), self.goal_frame[i], i)
+        self.link_queue: list[tuple[float, int, int, int, float, np.ndarray, np.ndarray]] = []
+        self.received: dict[tuple[int, int, int], tuple[float, np.ndarray, np.ndarray]] = {}
+        self.link_counts = {"sent": 0, "lost": 0, "delivered": 0}
+        self.tracks: dict[tuple[int, int], Track] = {}
+        self.pending: list[tuple[int, int, object]] = []
+        self.monitor = ContactMonitor(self.edge_m, sc.contact.table_m, self._planned)
+        self.module_rows: list[ModuleRow] = []
+        self.times = dict.fromkeys(STAGES, 0.0)
+        self.epochs = 0
+        self.camera_images = 0
+        s = sc.sensing
+        rate = s.camera_rate_hz if s.mode == "vision" else s.mocap_rate_hz
+        self.n_steps = int(round(sc.duration_s / dt))
+        self.every_control = max(1, int(round(sc.control.period_s / dt)))
+        self.every_sense = max(1, int(round(1.0 / (rate * dt)))) if s.mode != "truth" else 0
+        self.latency_steps = int(round(s.latency_s / dt))
+        self.every_link = max(1, int(round(sc.link.period_s / dt)))
+        self.link_latency_steps = int(round(sc.link.latency_s / dt))
+        self.sensor = self.sensor_factory(self.truth_at, self.allowed) \
+            if self.sensor_factory is not None else None
+        self.monitor.check(0.0, self.states)
+
+    def _need_share(self, sender: int, target: int, receiver: int) -> None:
+        key = (sender, target)
+        if receiver not in self.shares.setdefault(key, []):
+            self.shares[key].append(receiver)
+        g = self.sc.modules[sender].goal
+        if self.goal_frame.get(sender) == target and g.via:     # its own estimate is shared
+            self._need_share(self.sc.index(g.via), target, sender)
+
+    def _frame_state(self, j: int) -> np.ndarray:
+        return np.zeros(6) if j < 0 else self.states[j]
+
+    def _planned(self, i: int, j: int, t: float) -> bool:
+        for a, b in ((i, j), (j, i)):
+            g = self.sc.modules[a].goal
+            if g.dock and self.goal_frame.get(a) == b and t >= g.start_s:
+                return True
+        return False
+
+    def truth_at(self, t: float) -> np.ndarray:
+        """True module states (N, 6) at ``t`` (only the loop's present exists)."""
+        if abs(float(t) - self.t) > 0.5 * self.dt:
+            raise ValueError(f"truth requested at t={t!r} s, the loop is at t={self.t!r} s")
+        return self.states.copy()
+
+    # ------------------------------------------------------------------ stages
+    def _track(self, o: int, tg: int) -> Track:
+        tr = self.tracks.get((o, tg))
+        if tr is None:
+            tr = self.tracks[(o, tg)] = Track(o, tg, self.ekf_factory())
+        return tr
+
+    def sense(self) -> None:
+        pred = {}
+        for (o, tg), tr in self.tracks.items():
+            if tr.ekf.initialised:
+                pred.setdefault(o, {})[tg] = planar_to_T(np.asarray(tr.ekf.relative_pose()))
+        res = self.sensor(self.t, pred)
+        self.epochs += 1
+        self.camera_images += res.cameras
+        self.times["render"] += res.render_s
+        self.times["detect"] += res.detect_s
+        self.times["pnp"] += res.pnp_s
+        due = self.k + self.latency_steps
+        for o in sorted(res.measurements):
+            for m in res.measurements[o]:
+                if m.target in self.allowed.get(o, ()):
+                    self.pending.append((due, o, m))
+
+    def deliver(self) -> None:
+        due = [p for p in self.pending if p[0] <= self.k]
+        if not due:
+            return
+        self.pending = [p for p in self.pending if p[0] > self.k]
+        t0 = time.perf_counter()
+        for _, o, m in due:
+            tr = self._track(o, m.target)
+            r = tr.ekf.update(m)
+            if r.accepted:
+                for c in m.cameras:
+                    if not tr.cameras or tr.cameras[-1] != c:
+                        tr.cameras.append(c)
+        self.times["ekf"] += time.perf_counter() - t0
+
+    def _estimate(self, o: int, tg: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """Module o's estimate of module tg (z (7,), P (7, 7)) at t, or None."""
+        g = self.sc.modules[o].goal
+        if self.goal_frame.get(o) == tg and g.via:
+            via = self.sc.index(g.via)
+            own = self._own(o, via)
+            msg = self.received.get((o, via, tg))
+            if own is None or msg is None:
+                return None
+            t_sent, z_bc, P_bc = msg
+            z_bc, P_bc = propagate(z_bc, P_bc, self.t - t_sent, self.sc.link.accel_std_mps2)
+            return compose(own[0], own[1], z_bc, P_bc)
+        return self._own(o, tg)
+
+    def _own(self, o: int, tg: int) -> tuple[np.ndarray, np.ndarray] | None:
+        if self.sensor is None:      # truth mode
+            return relative_state(self.states[o], self.states[tg]), np.zeros((7, 7))
+        tr = self.tracks.get((o, tg))
+        if tr is None or not tr.ekf.initialised:
+            return None
+        return (np.asarray(tr.ekf.x, dtype=float)[:7].copy(),
+                np.asarray(tr.ekf.P, dtype=float)[:7, :7].copy())
+
+    def _table_estimate(self, o: int) -> tuple[np.ndarray, np.ndarray]:
+        """The table origin seen from module o, from the motion capture of o's pose."""
+        s = self.sc.sensing
+        sp, sy = s.mocap_pos_std_mm / 1000.0, np.radians(s.mocap_yaw_std_deg)
+        own = self.states[o]
+        if self.sensor is None:
+            return relative_state(own, np.zeros(6)), np.zeros((7, 7))
+        meas = own[:3] + self.rng_table.standard_normal(3) * np.array([sp, sp, sy])
+        rel, cov = mocap_relative(meas, np.zeros(3), sp, sy)
+        cov = cov - np.diag([sp ** 2, sp ** 2, sy ** 2])     # the table's pose is exact
+        z = relative_state(np.r_[meas, own[3:]], np.zeros(6))   # velocity: own (IMU) rate
+        z[:3] = rel
+        P = np.zeros((7, 7))
+        P[:3, :3] = cov
+        return z, P
+
+    def control(self) -> None:
+        t = self.t
+        t0 = time.perf_counter()
+        for (o, _tg), tr in self.tracks.items():
+            thrust = self.known[o](self.banks[o], self.commands[o]) if o in self.banks \
+                else np.zeros(self.commands.shape[1])
+            tr.ekf.predict_thrust(t, thrust)
+        self.times["ekf"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        self._link_receive()
+        if self.k % self.every_link == 0:
+            self._link_send()
+        self.times["link"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for i in range(self.n):
+            self._control_module(i)
+        self.times["control"] += time.perf_counter() - t0
+        for (o, tg), tr in self.tracks.items():
+            zt = relative_state(self.states[o], self.states[tg])[:3]
+            if tr.ekf.initialised:
+                ze = np.asarray(tr.ekf.x, dtype=float)[:3].reshape(-1)
+                var = np.diag(np.asarray(tr.ekf.P, dtype=float))[:3]
+            else:
+                ze = var = np.full(3, np.nan)
+            tr.rows.append((t, zt, ze.copy(), var.copy()))
+
+    def _link_receive(self) -> None:
+        keep = []
+        for item in self.link_queue:
+            arrive, sender, target, receiver, t_sent, z, P = item
+            if arrive <= self.k:
+                self.received[(receiver, sender, target)] = (t_sent, z, P)
+                self.link_counts["delivered"] += 1
+            else:
+                keep.append(item)
+        self.link_queue = keep
+
+    def _link_send(self) -> None:
+        for (sender, target), receivers in sorted(self.shares.items()):
+            est = self._estimate(sender, target)
+            if est is None:
+                continue
+            for r in receivers:
+                self.link_counts["sent"] += 1
+                if self.rng_link.random() < self.sc.link.loss:
+                    self.link_counts["lost"] += 1
+                    continue
+                self.link_queue.append((self.k + self.link_latency_steps, sender, target, r,
+                                        self.t, est[0].copy(), est[1].copy()))
+
+    def _setpoint(self, i: int) -> np.ndarray:
+        g = self.sc.modules[i].goal
+        if self.t >= g.start_s:
+            return pose_rad(g.pose)
+        return pose_rad(g.staging) if g.staging is not None else self.hold[i].copy()
+
+    def _control_module(self, i: int) -> None:
+        m_thr = self.commands.shape[1]
+        cmd = np.zeros(m_thr)
+        sp = np.full(3, np.nan)
+        has = False
+        j = self.goal_frame.get(i)
+        if i in self.controllers:
+            est = self._table_estimate(i) if j == -1 else self._estimate(i, j)
+            if est is not None and np.all(np.isfinite(est[0])):
+                has = True
+                z = est[0]
+                x_ctrl = control_state(z)
+                sp = self._setpoint(i)
+                obstacles = []
+                g = self.sc.modules[i].goal
+                for k in range(self.n):
+                    if k in (i, j):
+                        continue
+                    zk = self._own(i, k)
+                    if zk is not None:
+                        obstacles.append(goal_frame_position(z, zk[0]))
+                if j >= 0 and not (g.dock and self.t >= g.start_s):
+                    obstacles.append(np.zeros(2))
+                sp = keepout_setpoint(sp, x_ctrl[:2], obstacles, self.sc.contact.keepout_m)
+                cmd = np.asarray(self.controllers[i].update(self.t, x_ctrl,
+                                                            Reference.constant(sp)),
+                                 dtype=float)
+        if i in self.banks:
+            self.banks[i].command(cmd, self.t)
+            self.commands[i] = cmd
+        err, yerr = np.nan, np.nan
+        if j is not None:
+            q = control_state(relative_state(self.states[i], self._frame_state(j)))
+            gp = pose_rad(self.sc.modules[i].goal.pose)
+            err = float(np.hypot(q[0] - gp[0], q[1] - gp[1]))
+            yerr = float(wrap_angle(q[2] - gp[2]))
+        self.module_rows.append(ModuleRow(self.t, i, self.states[i].copy(), cmd.copy(), err,
+                                          yerr, sp.copy(), has))
+
+    def advance(self) -> None:
+        dt = self.dt
+        t0 = time.perf_counter()
+        if self.active:
+            thr = np.stack([self.banks[i].step(dt) for i in self.active])
+            self.states[self.active] = self.plant.step_batch(self.states[self.active], thr, dt)
+        for i, mo in self.motions.items():
+            self.states[i] = mo.advance(self.t + dt, dt)
+        self.times["dynamics"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        self.monitor.check(self.t + dt, self.states)
+        self.times["contact"] += time.perf_counter() - t0
+
+    def step(self) -> None:
+        if self.sensor is not None and self.k % self.every_sense == 0:
+            self.sense()
+        if self.pending:
+            self.deliver()
+        if self.k % self.every_control == 0:
+            self.control()
+        if self.k < self.n_steps:
+            self.advance()
+
+    # --------------------------------------------------------------------- run
+    def run(self) -> SwarmOutcome:
+        complete = True
+        wall0 = time.perf_counter()
+        bar = None
+        if self.progress:
+            from tpods_vision.report import progress as tqdm
+
+            bar = tqdm(total=self.n_steps, unit="ms", desc=self.sc.name, leave=False,
+                       mininterval=0.5)
+        try:
+            for k in range(self.n_steps + 1):
+                self.k, self.t = k, k * self.dt
+                self.step()
+                if bar is not None and k < self.n_steps and k % 100 == 0:
+                    bar.update(100)
+        except KeyboardInterrupt:
+            complete = False
+        finally:
+            if bar is not None:
+                bar.close()
+        wall = time.perf_counter() - wall0
+        summary = summarize(self, wall, complete)
+        return SwarmOutcome(self.sc, self.module_rows, self.tracks, self.monitor.events,
+                            summary, complete, dict(self.times))
+
+
+def track_key(sc: SwarmScenario, o: int, tg: int) -> str:
+    """The track id: "observer->target" (module names)."""
+    return f"{sc.modules[o].name}->{sc.modules[tg].name}"
+
+
+def summarize(r: SwarmRunner, wall: float, complete: bool) -> dict:
+    """Summary of a swarm run (docs/multi-module.md)."""
+    sc = r.sc
+    names = sc.names
+    sim_t = r.module_rows[-1].t if r.module_rows else 0.0
+    out: dict = {"complete": complete, "scenario": sc.name, "modules": len(sc.modules),
+                 "active": len(r.active), "sensing": sc.sensing.mode,
+                 "sim_time_s": sim_t, "wall_time_s": wall, "rtf": sim_t / max(wall, 1e-9)}
+    out.update(r.monitor.counts())
+    out["contact_events"] = [e.as_dict(names) for e in r.monitor.events]
+    # goal errors over the settled window
+    per = {}
+    sq_all = []
+    for i in r.controllers:
+        rows = [row for row in r.module_rows if row.module == i and row.t >= sc.settle]
+        e = np.array([row.goal_err_m for row in rows])
+        y = np.array([row.goal_yaw_err for row in rows])
+        if e.size:
+            per[names[i]] = {"goal_rms_mm": 1000 * float(np.sqrt(np.mean(e ** 2))),
+                             "goal_final_mm": 1000 * float(e[-1]),
+                             "goal_rms_yaw_deg": float(np.degrees(np.sqrt(np.mean(y ** 2))))}
+            sq_all.extend((e ** 2).tolist())
+    out["goals"] = per
+    if sc.formation:
+        out["formation_rms_mm"] = 1000 * float(np.sqrt(np.mean(sq_all))) if sq_all else None
+    tracks = {}
+    for (o, tg), tr in sorted(r.tracks.items()):
+        zt = np.array([row[1] for row in tr.rows]).reshape(-1, 3)
+        ze = np.array([row[2] for row in tr.rows]).reshape(-1, 3)
+        ok = np.all(np.isfinite(ze), axis=1)
+        d = {"inits": int(tr.ekf.stats.get("init", 0)), "lost": int(tr.ekf.stats.get("lost", 0)),
+             "accepted": int(tr.ekf.counters.get("accepted", 0)),
+             "gated": int(tr.ekf.counters.get("gated", 0)), "cameras": list(tr.cameras),
+             "tracked_frac": float(ok.mean()) if ok.size else 0.0}
+        if ok.any():
+            e = ze[ok] - zt[ok]
+            e[:, 2] = wrap_angle(e[:, 2])
+            d["est_rmse_pos_mm"] = 1000 * float(np.sqrt(np.mean(np.sum(e[:, :2] ** 2, axis=1))))
+            d["est_rmse_yaw_deg"] = float(np.degrees(np.sqrt(np.mean(e[:, 2] ** 2))))
+        else:
+            d["est_rmse_pos_mm"] = d["est_rmse_yaw_deg"] = None
+        tracks[track_key(sc, o, tg)] = d
+    out["tracks"] = tracks
+    out["link"] = dict(r.link_counts)
+    out["impulse_Ns"] = {names[i]: float(np.sum(r.banks[i].impulse_Ns)) for i in r.active}
+    out["camera_images"] = r.camera_images
+    out["s_per_sim_s"] = {k: v / max(sim_t, 1e-9) for k, v in r.times.items()}
+    return out
