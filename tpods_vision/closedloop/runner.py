@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,6 +79,17 @@ class RunOutcome:
     complete: bool
     snapshots: list[Snapshot]
     timings_s: dict[str, float]
+
+
+@dataclass
+class _VisionJob:
+    """A vision epoch being processed on the sensor's worker (pipelined runs)."""
+
+    future: Future
+    k: int                      # fine step of the capture
+    t: float
+    epoch: int
+    rows: list[dict]            # log rows' detections written before it was done
 
 
 class KnownThrust:
@@ -191,12 +203,25 @@ class ClosedLoopRunner:
         Keep the images of every n-th vision epoch (for plots).
     hooks : Hooks, optional
         Callables run after each stage (:class:`~tpods_vision.closedloop.state.Hooks`).
+    pipeline : bool
+        Overlap an epoch's detection and PnP (a worker thread) with the dynamics up to
+        the next epoch and that epoch's rendering (this thread), where it cannot change
+        the result: a vision sensor with ``submit`` (:class:`~tpods_vision.closedloop.
+        vision.VisionSensor`), a latency of at least one fine step and no sense,
+        deliver or control hooks (they see each stage's results as it happens). The
+        frames at t_{n+1} depend only on the commands up to t_n, which use the
+        measurements up to t_{n-1}; the EKF receives the same calls in the same order
+        (a measurement due while its epoch is still processed is applied before the
+        filter's next use: a control step or the next epoch's prediction), and the log
+        rows written meanwhile get the epoch's detections when it is done: the same
+        bits as ``pipeline=False`` (tested).
     """
 
     def __init__(self, scenario: Scenario, plant: Plant, actuators, controller_factory,
                  ekf_factory, vision: VisionFactory | None = None, dt_s: float = 1e-3,
                  rng: np.random.Generator | None = None, progress: bool = True,
-                 snapshot_every: int = 50, hooks: Hooks | None = None):
+                 snapshot_every: int = 50, hooks: Hooks | None = None,
+                 pipeline: bool = True):
         if scenario.sensing.mode == "vision" and vision is None:
             raise ValueError("scenario sensing.mode = 'vision' needs a vision sensor")
         self.sc = scenario
@@ -210,6 +235,9 @@ class ClosedLoopRunner:
         self.progress = progress
         self.snapshot_every = snapshot_every
         self.hooks = hooks if hooks is not None else Hooks()
+        self.pipeline = bool(pipeline)
+        self._pipe = False              # this run pipelines its vision epochs
+        self._job: _VisionJob | None = None
 
     # ------------------------------------------------------------------ helpers
     def _reference(self, rel0: np.ndarray) -> tuple[Reference, Callable[[float], float]]:
@@ -294,26 +322,26 @@ class ClosedLoopRunner:
                        counts=MeasurementCounts(), times=StageTimes(), hooks=self.hooks)
         if sc.sensing.mode == "vision":
             parts.vision = self.vision_factory(ls.truth_at)
+        h = self.hooks
+        self._job = None
+        self._pipe = bool(self.pipeline and parts.vision is not None
+                          and hasattr(parts.vision, "submit")
+                          and getattr(parts.vision, "due", None) is None
+                          and ls.schedule.latency_steps >= 1
+                          and not (h.sense or h.deliver or h.control))
         return ls
 
     # ------------------------------------------------------------------ stages
     def sense(self, ls: LoopState) -> None:
         """Capture at t (vision or motion capture); due after the latency."""
         p, ti = ls.parts, ls.target
+        if self._pipe:
+            self._sense_pipelined(ls)
+            return
         ls.counts.epochs += 1
         if p.vision is not None:
-            pred = None
-            if p.ekf.initialised:
-                pred = {ti: planar_to_T(np.asarray(p.ekf.relative_pose()))}
-            meas, info = p.vision(ls.t, pred)
-            ls.times.render += info.render_s
-            ls.times.detect += info.detect_s
-            ls.times.pnp += info.pnp_s
-            ls.detections = info.detections
-            ls.corner_sq.extend(info.corner_sq)
-            if self.snapshot_every and ls.epoch % self.snapshot_every == 0 \
-                    and info.images is not None:
-                ls.snapshots.append(Snapshot(ls.t, info.images, info.detection_corners or {}))
+            meas, info = p.vision(ls.t, self._prediction(ls))
+            self._book_vision(ls, info, ls.t, ls.epoch)
             ls.epoch += 1
         else:
             meas = [self.mocap_measurement(ls.t, ls.states)]
@@ -334,9 +362,64 @@ class ClosedLoopRunner:
         for hook in ls.hooks.sense:
             hook(ls, meas)
 
+    def _prediction(self, ls: LoopState) -> dict[int, np.ndarray] | None:
+        """The filter's predicted pose of the target (None before the track exists)."""
+        ekf = ls.parts.ekf
+        if ekf.initialised:
+            return {ls.target: planar_to_T(np.asarray(ekf.relative_pose()))}
+        return None
+
+    def _book_vision(self, ls: LoopState, info, t: float, epoch: int) -> None:
+        """An epoch's stage times, detections, corner errors and snapshot."""
+        ls.times.render += info.render_s
+        ls.times.detect += info.detect_s
+        ls.times.pnp += info.pnp_s
+        ls.detections = info.detections
+        ls.corner_sq.extend(info.corner_sq)
+        if self.snapshot_every and epoch % self.snapshot_every == 0 \
+                and info.images is not None:
+            ls.snapshots.append(Snapshot(t, info.images, info.detection_corners or {}))
+
+    def _sense_pipelined(self, ls: LoopState) -> None:
+        """Render this epoch while the previous one is processed, then hand it to the
+        sensor's worker with the filter's prediction (see ``pipeline``)."""
+        ls.counts.epochs += 1
+        fs, render_s = ls.parts.vision.capture(ls.t)
+        self._settle(ls)                  # the previous epoch, into the filter if due
+        if self._job is not None:         # (not due yet: a latency beyond one epoch)
+            self._resolve(ls)
+        fut = ls.parts.vision.submit(fs, self._prediction(ls), render_s)
+        self._job = _VisionJob(fut, ls.k, ls.t, ls.epoch, [])
+        ls.epoch += 1
+
+    def _resolve(self, ls: LoopState) -> None:
+        """Wait for the epoch in process; book it as :meth:`sense` would have."""
+        job, self._job = self._job, None
+        meas, info = job.future.result()
+        self._book_vision(ls, info, job.t, job.epoch)
+        for row in job.rows:
+            row.update(info.detections)
+        meas = [mm for mm in meas if mm.target == ls.target]
+        if meas:
+            ls.counts.measured += 1
+        ls.pending.extend((job.k + ls.schedule.latency_steps, mm) for mm in meas)
+
+    def _settle(self, ls: LoopState) -> None:
+        """Before the filter is used: the epoch in process, if its measurements are due
+        by now, is waited for and they are delivered (as at their due step: no filter
+        call came between)."""
+        job = self._job
+        if job is not None and job.k + ls.schedule.latency_steps <= ls.k:
+            self._resolve(ls)
+            self._deliver_due(ls)
+
     def deliver(self, ls: LoopState) -> None:
         """Hand the measurements whose processing is done to the EKF (a no-op while
-        none is due)."""
+        none is due; pipelined, an epoch still in process is delivered at the filter's
+        next use, :meth:`_settle`)."""
+        self._deliver_due(ls)
+
+    def _deliver_due(self, ls: LoopState) -> None:
         ekf, k = ls.parts.ekf, ls.k
         due = [mm for (kk, mm) in ls.pending if kk <= k]
         if not due:
@@ -390,6 +473,8 @@ class ClosedLoopRunner:
         """EKF prediction, thrust command latched into the PWM, one log row."""
         ci, ti, t = ls.chaser, ls.target, ls.t
         bank = ls.banks[ci]
+        if self._pipe:
+            self._settle(ls)
         t0 = time.perf_counter()
         z_true = relative_state(ls.states[ci], ls.states[ti])
         known = ls.parts.known_thrust(bank, ls.commands[ci])
@@ -420,7 +505,16 @@ class ClosedLoopRunner:
                       thrust=mean_T, valve_frac=frac,
                       valve=np.asarray(bank.valve_open).reshape(-1).copy(),
                       goal_standoff_m=float(ls.parts.standoff_of_t(t)),
-                      goal_rel_psi=ls.parts.goal_rel_psi, detections=dict(ls.detections))
+                      goal_rel_psi=ls.parts.goal_rel_psi, detections=self._row_detections(ls))
+
+    def _row_detections(self, ls: LoopState) -> dict[str, int]:
+        """The row's copy of the last epoch's detections (pipelined, while that epoch
+        is in process: a dict filled in when it is done)."""
+        if self._job is None:
+            return dict(ls.detections)
+        row: dict[str, int] = {}
+        self._job.rows.append(row)
+        return row
 
     def advance(self, ls: LoopState) -> None:
         """Thrusters and rigid bodies from t to t + dt (loop-driven banks, then motions)."""
@@ -444,7 +538,7 @@ class ClosedLoopRunner:
                         else _on_grid(ls.k, sch.every_sense)):
             self.sense(ls)
         if sensing and ls.pending:
-            self.deliver(ls)
+            self.deliver(ls)          # (pipelined: the resolved epochs only)
         if _on_grid(ls.k, sch.every_control):
             self.control(ls)
         if ls.k < sch.n_steps:
@@ -476,6 +570,11 @@ class ClosedLoopRunner:
         finally:
             if bar is not None:
                 bar.close()
+            if self._job is not None:     # the last epoch: booked, never delivered
+                self._resolve(ls)
+            close = getattr(ls.parts.vision, "close", None)
+            if close is not None:
+                close()
         wall = time.perf_counter() - wall0
         sim_t = ls.log[-1].t if ls.log else 0.0
         ekf = ls.parts.ekf

@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
-from tpods_vision.vision.frames import FrameSource
+from tpods_vision.vision.frames import FrameSet, FrameSource
 from tpods_vision.vision.measurement import PoseMeasurement
 from tpods_vision.vision.pose import PoseEstimator
 
@@ -65,6 +66,11 @@ class VisionSensor:
         Index of the observing (chaser) module.
     keep_images : bool
         Return the observer's images in the info (for the frame plots).
+
+    The runner may split an epoch: :meth:`capture` (render) on its own thread, then
+    :meth:`submit` (detection and PnP on a worker thread) so that the next epoch's
+    frames are drawn while this one's are processed
+    (:class:`~tpods_vision.closedloop.runner.ClosedLoopRunner`, ``pipeline``).
     """
 
     def __init__(self, source: FrameSource, estimator: PoseEstimator, observer: int,
@@ -73,12 +79,24 @@ class VisionSensor:
         self.estimator = estimator
         self.observer = observer
         self.keep_images = keep_images
+        self._worker: ThreadPoolExecutor | None = None
 
     def __call__(self, t: float, predicted: Mapping[int, np.ndarray] | None = None
                  ) -> tuple[list[PoseMeasurement], VisionInfo]:
+        fs, render_s = self.capture(t)
+        return self.process(fs, predicted, render_s)
+
+    def capture(self, t: float) -> tuple[FrameSet, float]:
+        """The frame set at ``t`` and the wall time it took [s] (the frame source's
+        thread: a GL renderer stays on the thread that owns its context)."""
         t0 = time.perf_counter()
         fs = self.source.frames_at(t)
-        t1 = time.perf_counter()
+        return fs, time.perf_counter() - t0
+
+    def process(self, fs: FrameSet, predicted: Mapping[int, np.ndarray] | None = None,
+                render_s: float = 0.0) -> tuple[list[PoseMeasurement], VisionInfo]:
+        """Detection and PnP of a captured frame set (any one thread at a time: the
+        estimator keeps its tracking state between epochs)."""
         meas = self.estimator.estimate(fs, self.observer, predicted or None)
         timing = self.estimator.last_timing
         dets = self.estimator.last_detections
@@ -88,11 +106,27 @@ class VisionSensor:
             images = {f.camera: f.image for f in fs.for_module(self.observer)}
             corners = {cam: [(d.tag_id, np.asarray(d.corners_px)) for d in ds]
                        for cam, ds in dets.items()}
-        return meas, VisionInfo(render_s=t1 - t0, detect_s=timing.detection_s,
+        return meas, VisionInfo(render_s=render_s, detect_s=timing.detection_s,
                                 pnp_s=timing.pnp_s,
                                 detections={cam: len(d) for cam, d in dets.items()},
                                 images=images, detection_corners=corners,
                                 corner_sq=corner_sq)
+
+    def submit(self, fs: FrameSet, predicted: Mapping[int, np.ndarray] | None = None,
+               render_s: float = 0.0) -> Future:
+        """:meth:`process` on this sensor's worker thread (one: epochs in order); the
+        future's result is ``(measurements, VisionInfo)``, the same bits as
+        :meth:`process` here (detection and PnP see the same frames and prediction)."""
+        if self._worker is None:
+            self._worker = ThreadPoolExecutor(max_workers=1,
+                                              thread_name_prefix="tpods-vision")
+        return self._worker.submit(self.process, fs, predicted, render_s)
+
+    def close(self) -> None:
+        """Stop the worker thread (idempotent; :meth:`submit` starts a new one)."""
+        if self._worker is not None:
+            self._worker.shutdown(wait=True)
+            self._worker = None
 
 
 def _corner_sq(fs, dets) -> tuple[float, ...]:
