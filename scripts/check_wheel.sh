@@ -3,7 +3,8 @@
 # into a fresh virtual environment outside the checkout, and runs the tool from there:
 # `tpods analyze --json`, a short `tpods eval`, `tpods dataset generate / verify / info`.
 # Then installs Hugging Face `datasets` into the same environment and shows that both
-# work: `datasets.load_dataset` exists and the `tpods dataset` commands still run.
+# work: `datasets.load_dataset` exists, the `tpods dataset` commands still run, and
+# `datasets.load_dataset(DIR)` loads a generated dataset's truth (the card's one-liner).
 # Also checks that tpods_vision is the only top-level name the wheel installs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -49,4 +50,18 @@ recipe=$("$V/python" -c "from tpods_vision.resources import config_path; print(c
 "$V/tpods" dataset info "$work/ds" --json > info.json
 "$V/python" -c "import json; json.load(open('info.json'))"
 "$V/tpods" eval --dataset "$work/ds" > /dev/null
+# the dataset card's one-liner: the folder is a Hugging Face Parquet dataset (its
+# README.md front matter names truth/*.parquet); HF's cache stays in the temp folder
+HF_HOME="$work/hf" HF_HUB_OFFLINE=1 "$V/python" - "$work/ds" <<'PYEOF'
+import json, sys
+import datasets
+d = sys.argv[1]
+truth = datasets.load_dataset(d, split="train")
+n = json.load(open(f"{d}/manifest.json"))["counts"]["images"]
+assert truth.num_rows == n, (truth.num_rows, n)
+from tpods_vision.datasets.hf import load_truth
+row = load_truth(d, images=True)[0]
+assert row["image"].size[0] > 0 and len(row["T_w_c"]) == 16
+print(f"huggingface load_dataset(DIR): {truth.num_rows} rows, columns {truth.column_names}")
+PYEOF
 echo "wheel check passed: tpods analyze / eval / dataset run from a wheel install, beside Hugging Face datasets"
