@@ -102,9 +102,11 @@ def _build_profile_vision(sc: Scenario, profile, mcfg, rcfg, pcfg, scene) -> Vis
 
 
 def build_runner(sc: Scenario, progress: bool = True,
-                 hooks: Hooks | None = None) -> ClosedLoopRunner:
+                 hooks: Hooks | None = None, pipeline: bool = True) -> ClosedLoopRunner:
     """The runner of a scenario: plant (with the scenario's thrust limit), controllers
-    (with the allocator the failed thrusters need), EKF, vision sensor, noise streams."""
+    (with the allocator the failed thrusters need), EKF, vision sensor, noise streams.
+    ``pipeline``: overlap detection with the next epoch's rendering where it gives the
+    same bits (:class:`~tpods_vision.closedloop.runner.ClosedLoopRunner`)."""
     from tpods_vision.config import from_dict
     from tpods_vision.control.allocation import Allocator, LeastSquaresAllocator
     from tpods_vision.control.config import ControllerConfig
@@ -150,16 +152,18 @@ def build_runner(sc: Scenario, progress: bool = True,
     return ClosedLoopRunner(sc, plant, mcfg.actuators, controller_factory,
                             lambda: make_filter(ecfg, plant), vision=vision,
                             dt_s=mcfg.sim.dt_s, rng=np.random.default_rng(seeds[0]),
-                            progress=progress, hooks=hooks)
+                            progress=progress, hooks=hooks, pipeline=pipeline)
 
 
 def execute(sc: Scenario, out: Path | None, progress: bool = True,
-            plots: bool = True, hooks: Hooks | None = None) -> RunOutcome:
-    """Run a scenario (and write its directory when ``out`` is given)."""
+            plots: bool = True, hooks: Hooks | None = None,
+            pipeline: bool = True) -> RunOutcome:
+    """Run a scenario (and write its directory when ``out`` is given); ``pipeline``:
+    see :func:`build_runner` (the same bits either way)."""
     from tpods_vision.closedloop.output import write_run, write_run_header
     from tpods_vision.io import to_jsonable
 
-    runner = build_runner(sc, progress=progress, hooks=hooks)
+    runner = build_runner(sc, progress=progress, hooks=hooks, pipeline=pipeline)
     sc_dict = to_jsonable(dataclasses.asdict(sc))
     if out is not None:
         write_run_header(out, sc_dict, sc.seed)
