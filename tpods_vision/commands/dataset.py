@@ -2,7 +2,7 @@
 
     tpods dataset generate RECIPE --out DIR [--workers N] [--scheduler ADDRESS]
     tpods dataset verify DIR [--repair [--workers N]]
-    tpods dataset info DIR [--sheet PNG]
+    tpods dataset info DIR [--sheet PNG] [--json]   (the dataset card: DIR/README.md)
     tpods dataset export-bop DIR --out BOP_DIR [--no-undistort] [--no-depth-masks]
                              [--untextured-models] [--depth-scale MM]
     tpods dataset verify BOP_DIR          (a BOP export: hashes and BOP consistency)
@@ -44,12 +44,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     v.add_argument("--workers", type=number(int, 1, 1024), default=1,
                    help="local worker processes for --repair (default 1)")
     v.add_argument("--json", action="store_true")
-    i = sub.add_parser("info", help="counts, ranges and a contact sheet PNG")
+    i = sub.add_parser("info", help="the dataset card: recipe, seeds, counts, statistics "
+                       "(ranges, view angles, tag pixel sizes, visibility)")
     i.add_argument("dir")
     i.add_argument("--sheet", default=None,
-                   help="contact-sheet PNG path (default: DIR.contact.png beside DIR)")
-    i.add_argument("--samples", type=number(int, 1, 64), default=8,
-                   help="images on the contact sheet (1..64)")
+                   help="also write a contact-sheet PNG there (the card's own is "
+                   "DIR/contact_sheet.png)")
+    i.add_argument("--samples", type=number(int, 1, 64), default=16,
+                   help="frames on the --sheet contact sheet (1..64, default 16)")
     i.add_argument("--json", action="store_true")
     b = sub.add_parser("export-bop", help="export to the BOP 6D-pose layout")
     b.add_argument("dir")
@@ -164,80 +166,44 @@ def summarize(ds) -> dict:
     }
 
 
-def contact_sheet(ds, path: str | Path, samples: int = 8) -> Path:
-    """Write a PNG grid of sample images with their ground-truth tag corners drawn.
-
-    Visible tags: green outline, corner 0 (top-left) marked, id printed; projected but
-    not visible (occluded, back-facing or outside): red dashed outline.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from tpods_vision.io import atomic_path
-
-    # the image with the most visible tags of each frame, then the best frames first
-    best: dict[int, tuple[int, int]] = {}
-    for i, s in enumerate(ds):
-        n = len(s.visible_tags)
-        if s.frame not in best or n > best[s.frame][0]:
-            best[s.frame] = (n, i)
-    ranked = sorted(best.values(), key=lambda ni: (-ni[0], ni[1]))
-    pick = sorted(i for _, i in ranked[: max(1, samples)])
-    n = len(pick)
-    cols = min(4, n)
-    rows = (n + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), squeeze=False)
-    for ax in axes.ravel():
-        ax.set_visible(False)
-    for ax, i in zip(axes.ravel(), pick, strict=False):
-        s = ds[i]
-        img = s.image
-        ax.set_visible(True)
-        ax.imshow(img, cmap="gray", vmin=0, vmax=255, interpolation="nearest")
-        for t in s.tags:
-            c = np.vstack([t.corners_px, t.corners_px[:1]])
-            if t.visible:
-                ax.plot(c[:, 0], c[:, 1], "-", color="lime", lw=1.0)
-                ax.plot(*t.corners_px[0], "o", color="yellow", ms=2.5)
-                ax.text(*t.corners_px.mean(axis=0), str(t.id), color="yellow", fontsize=7,
-                        ha="center", va="center")
-            else:
-                ax.plot(c[:, 0], c[:, 1], "--", color="red", lw=0.8)
-        h, w = img.shape[:2]
-        ax.set_xlim(-0.5, w - 0.5)
-        ax.set_ylim(h - 0.5, -0.5)
-        ax.set_title(f"frame {s.frame} {s.camera}  t={s.t:.2f} s", fontsize=8)
-        ax.set_xlabel("u [px]", fontsize=7)
-        ax.set_ylabel("v [px]", fontsize=7)
-        ax.tick_params(labelsize=6)
-    fig.suptitle(f"{ds.manifest.get('name')}: ground-truth tag corners (green visible, "
-                 "red dashed not visible)", fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return path
-
-
 def _info(args: argparse.Namespace) -> int:
+    """The dataset card (what ``generate`` writes as DIR/README.md) as a table / JSON."""
     from tpods_vision import datasets
+    from tpods_vision.datasets.card import (
+        DIST_FIELDS,
+        STAT_DOC,
+        card_rows,
+        compute_card,
+        contact_sheet_png,
+    )
+    from tpods_vision.io import write_bytes
 
     ds = datasets.open(args.dir)
-    sheet = Path(args.sheet) if args.sheet else Path(str(Path(args.dir).resolve()) +
-                                                     ".contact.png")
-    check_output_file(sheet, what="--sheet")
+    sheet = Path(args.sheet) if args.sheet else None
+    if sheet is not None:
+        check_output_file(sheet, what="--sheet")
     for s in ds:
         s.check_image()  # every image's header against its camera model (cheap)
+    card = compute_card(ds.root, ds.manifest)
     info = summarize(ds)
-    info["contact_sheet"] = str(contact_sheet(ds, sheet, args.samples))
+    info["card"] = card.to_dict()
+    own = Path(args.dir) / card.contact_sheet
+    info["contact_sheet"] = str(own) if own.is_file() else None
+    if sheet is not None:
+        level = int(ds.manifest["recipe"]["dataset"].get("png_compression", 3))
+        write_bytes(sheet, contact_sheet_png(ds.root, ds.manifest, level, args.samples))
+        info["contact_sheet"] = str(sheet)
     if args.json:
         emit_json(info)
     else:
-        print(table(["quantity", "value"], [[k, v] for k, v in info.items()],
-                    title=f"dataset {args.dir}"))
+        rows = [r for r in card_rows(card) if r[0] != "statistics"]
+        rows[-1] = ["files", "contact_sheet", info["contact_sheet"]]
+        print(table(["section", "quantity", "value"], rows,
+                    title=f"dataset {args.dir} (the card: {Path(args.dir) / 'README.md'})"))
+        print()
+        print(table(["statistic", *DIST_FIELDS, "meaning"],
+                    [[k, *(getattr(d, f) for f in DIST_FIELDS), STAT_DOC[k]]
+                     for k, d in card.statistics.items()]))
     return 0
 
 
