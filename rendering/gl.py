@@ -86,7 +86,8 @@ def gl_mat3(M: np.ndarray) -> bytes:
 
 
 # Pass 1: the scene through a pinhole camera. Radiance of a Lambertian surface:
-# albedo * texture * (ambient + directional * max(0, n . l)).
+# albedo * texture * (ambient + directional * max(0, n . l)) * light colour; a negative
+# albedo marks an emitter (an LED) of radiance -albedo.
 SCENE_VS = """
 #version 330
 uniform mat4 mvp;        // P * T_c_w * T_w_b (clip from body)
@@ -104,12 +105,14 @@ SCENE_FS = """
 uniform sampler2DArray tags;
 uniform vec3 light_dir;  // unit, towards the light, world frame
 uniform float ambient; uniform float directional;
+uniform vec3 light_rgb;  // light colour, (1, 1, 1) white
 uniform int gray;        // 1: write BT.601 luma to every channel (read back as R only)
 in vec3 v_nrm; in vec2 v_uv; flat in float v_layer; in float v_albedo;
 out vec4 frag;
 void main() {
     float shade = ambient + directional * max(dot(normalize(v_nrm), light_dir), 0.0);
-    vec3 c = texture(tags, vec3(v_uv, v_layer)).rgb * v_albedo * shade;
+    vec3 c = texture(tags, vec3(v_uv, v_layer)).rgb * v_albedo * shade * light_rgb;
+    if (v_albedo < 0.0) c = vec3(-v_albedo);  // emissive (an LED): radiance -albedo
     if (gray == 1) c = vec3(dot(c, vec3(0.299, 0.587, 0.114)));
     frag = vec4(c, 1.0);
 }
@@ -137,11 +140,12 @@ void main() {
 PLANE_FS = """
 #version 330
 uniform sampler2D tex;
+uniform vec3 light_rgb;  // light colour, (1, 1, 1) white
 uniform int gray;
 flat in float v_shade; in vec2 v_uv;
 out vec4 frag;
 void main() {
-    vec3 c = texture(tex, v_uv).rgb * v_shade;
+    vec3 c = texture(tex, v_uv).rgb * v_shade * light_rgb;
     if (gray == 1) c = vec3(dot(c, vec3(0.299, 0.587, 0.114)));
     frag = vec4(c, 1.0);
 }

@@ -53,18 +53,56 @@ def tag_quad_vertices(tag: TagSpec, layer: int, quiet_cells: int = 1) -> np.ndar
 
 
 def module_vertices(tags: list[TagSpec], layers: list[int], edge_m: float, body_albedo: float,
-                    quiet_cells: int = 1) -> tuple[np.ndarray, int]:
-    """Vertices of one module: the cube then its tag quads.
+                    quiet_cells: int = 1, leds=()) -> tuple[np.ndarray, int]:
+    """Vertices of one module: the cube, its tag quads, then its LED quads (if any).
 
     Returns
     -------
-    vertices : (36 + 6 n, 10) float32
+    vertices : (36 + 6 n + 6 n_led, 10) float32
     n_cube : int
-        Number of cube vertices (the tags follow; they are drawn with a depth offset).
+        Number of cube vertices (tags and LEDs follow; they are drawn with a depth offset).
     """
     cube = cube_vertices(edge_m, body_albedo)
     quads = [tag_quad_vertices(t, la, quiet_cells) for t, la in zip(tags, layers, strict=True)]
+    quads += [led_quad_vertices(led, edge_m) for led in leds]
     return np.concatenate([cube, *quads]), len(cube)
+
+
+_FACE_YAW = {"+x": 0.0, "+y": 0.5 * np.pi, "-x": np.pi, "-y": 1.5 * np.pi}
+
+
+def led_quad_vertices(led, edge_m: float) -> np.ndarray:
+    """Two triangles (6, 10) of an LED (``rendering.scene.LedSpec``) on a side face.
+
+    Emissive: its albedo slot holds ``-radiance`` (the scene shader writes ``radiance``
+    for a negative albedo, unshaded). Face frame: x_l along the face (the body y axis
+    turned with the face), y_l up, z_l the outward normal.
+    """
+    a = _FACE_YAW[led.face]
+    c, s = np.cos(a), np.sin(a)
+    n = np.array([c, s, 0.0])
+    h = np.array([-s, c, 0.0])
+    up = np.array([0.0, 0.0, 1.0])
+    centre = n * edge_m / 2.0 + h * led.y_m + up * led.z_m
+    r = led.size_m / 2.0
+    corners = np.array([centre + r * (-h + up), centre + r * (h + up), centre + r * (h - up),
+                        centre + r * (-h - up)])
+    idx = [0, 3, 2, 0, 2, 1]
+    return _pack(corners[idx], np.repeat(n[None, :], 6, axis=0), np.full((6, 2), 0.5), 0,
+                 -float(led.radiance))
+
+
+def distractor_vertices(d) -> np.ndarray:
+    """Flat-shaded mesh (N, 10) float32 of a ``rendering.scene.Distractor`` in its own frame
+    (footprint centre at the origin, z up from 0 to its height); white layer x albedo."""
+    sx, sy, sz = (float(v) for v in d.size_m)
+    if d.shape == "box":
+        mesh = trimesh.creation.box(extents=(sx, sy, sz))
+    else:
+        mesh = trimesh.creation.cylinder(radius=sx / 2.0, height=sz, sections=24)
+    tri = mesh.vertices[mesh.faces].reshape(-1, 3) + np.array([0.0, 0.0, sz / 2.0])
+    nrm = np.repeat(mesh.face_normals, 3, axis=0)
+    return _pack(tri, nrm, np.full((len(tri), 2), 0.5), 0, float(d.albedo))
 
 
 def tag_layers(tag_ids: list[int], px_per_cell: int = 32, quiet_cells: int = 1) -> np.ndarray:

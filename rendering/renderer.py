@@ -316,7 +316,8 @@ class Renderer:
                 tags = module_tags(k, self.module.rig, self.module.edge_m)
                 verts, n_cube = meshes.module_vertices(
                     tags, [self._tag_layer[t.tag_id] for t in tags], self.module.edge_m,
-                    body_albedo, self.cfg.quiet_zone_cells)
+                    body_albedo, self.cfg.quiet_zone_cells,
+                    leds=getattr(self.module, "leds", ()))
                 vbo = ctx.buffer(verts.tobytes())
                 vao = ctx.vertex_array(self.prog_scene, [(vbo, "3f 3f 2f 1f 1f", "in_pos",
                                                           "in_nrm", "in_uv", "in_layer",
@@ -456,11 +457,30 @@ class Renderer:
                    * (1.0 + x_edge**2))
 
     # ----------------------------------------------------------------- drawing
-    def _set_light(self, prog, light: tuple[np.ndarray, float, float]) -> None:
-        direction, ambient, directional = light
+    def _set_light(self, prog, light: tuple) -> None:
+        """Light uniforms: (direction, ambient, directional[, RGB colour: white])."""
+        direction, ambient, directional = light[:3]
         prog["light_dir"].value = tuple(float(v) for v in direction)
         prog["ambient"].value = float(ambient)
         prog["directional"].value = float(directional)
+        rgb = light[3] if len(light) > 3 else (1.0, 1.0, 1.0)
+        prog["light_rgb"].value = tuple(float(v) for v in rgb)
+
+    def _ensure_distractors(self, distractors: tuple) -> None:
+        """Vertex arrays of the scene's distractor objects (rebuilt when they change)."""
+        if getattr(self, "_distractor_key", ()) == distractors:
+            return
+        for vao, vbo, _ in getattr(self, "_distractors", []):
+            vao.release()
+            vbo.release()
+        self._distractors = []
+        for d in distractors:
+            vbo = self.ctx.buffer(meshes.distractor_vertices(d).tobytes())
+            vao = self.ctx.vertex_array(self.prog_scene, [(vbo, "3f 3f 2f 1f 1f", "in_pos",
+                                                           "in_nrm", "in_uv", "in_layer",
+                                                           "in_albedo")])
+            self._distractors.append((vao, vbo, d.T_w_d()))
+        self._distractor_key = distractors
 
     def _draw_scene(self, P: np.ndarray, T_c_w: np.ndarray, T_w_bs: np.ndarray,
                     skip_module: int, scene: SceneConfig) -> None:
@@ -506,6 +526,10 @@ class Renderer:
             self.ctx.polygon_offset = (-1.0, -4.0)
             mvao.render(mgl.TRIANGLES, vertices=n_tot - n_cube, first=n_cube)
         self.ctx.polygon_offset = (0.0, 0.0)
+        for dvao, _, T_w_d in getattr(self, "_distractors", ()):   # objects on the table
+            self.prog_scene["mvp"].write(gl.gl_mat4(PV @ T_w_d))
+            self.prog_scene["R_w_b"].write(gl.gl_mat3(T_w_d[:3, :3]))
+            dvao.render(mgl.TRIANGLES)
 
     def _form(self, n_cams: int, blur_n: int, draw, intr: CameraIntrinsics,
               sensor: SensorConfig, rngs: list, background: float,
@@ -675,6 +699,7 @@ class Renderer:
         K = len(states)
         self._ensure_modules(K, scene.body_albedo)
         self._ensure_table(scene.table)
+        self._ensure_distractors(getattr(scene, "distractors", ()))
         edge = self.module.edge_m
         cams = self.cameras(scene)
         T_w_b = np.array([module_pose(s, edge) for s in states])
@@ -707,7 +732,8 @@ class Renderer:
             rngs = [np.random.default_rng(s) for s in seq.spawn(len(cams))]
         else:
             rngs = rng.spawn(len(cams))
-        light = (scene.light.direction_w(), scene.light.ambient, scene.light.directional)
+        light = (scene.light.direction_w(), scene.light.ambient, scene.light.directional,
+                 getattr(scene.light, "color", (1.0, 1.0, 1.0)))
         futures = self._form(len(cams), n_blur, draw, self.intrinsics, self.cfg.sensor, rngs,
                              scene.background, light, weights, slots)
         if slots is not None:

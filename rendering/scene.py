@@ -129,7 +129,7 @@ class LightConfig:
     """Ambient plus one directional light (``[light]``).
 
     The radiance of a Lambertian surface of albedo rho and unit normal n is
-    ``rho * (ambient + directional * max(0, n . l))`` where l is the unit vector
+    ``rho * (ambient + directional * max(0, n . l)) * color`` where l is the unit vector
     towards the light (azimuth from world x, elevation above the table).
     """
 
@@ -137,11 +137,62 @@ class LightConfig:
     directional: float = field(default=0.55, metadata=bounds(0.0, 2.0))
     azimuth_deg: float = 30.0
     elevation_deg: float = field(default=50.0, metadata=bounds(-90.0, 90.0))
+    #: RGB colour of both light terms (multiplies the shaded radiance per channel; a
+    #: gray camera sees its BT.601 luma); white (1, 1, 1) changes nothing
+    color: tuple[float, float, float] = field(default=(1.0, 1.0, 1.0),
+                                              metadata=bounds(0.0, 2.0))
 
     def direction_w(self) -> np.ndarray:
         """Unit vector towards the light in the world frame (3,)."""
         az, el = np.deg2rad(self.azimuth_deg), np.deg2rad(self.elevation_deg)
         return np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+
+
+@dataclass(frozen=True)
+class Distractor:
+    """A plain object standing on the table (a distractor for detectors and segmenters).
+
+    Attributes
+    ----------
+    shape : str
+        ``box`` (edges ``size_m``) or ``cylinder`` (diameter ``size_m[0]``, height
+        ``size_m[2]``; 24 facets).
+    x_m, y_m : float
+        Centre of its footprint in the world (table) frame [m].
+    yaw_deg : float
+        Rotation about world z [deg].
+    size_m : (float, float, float)
+        Extents along its x, y, z [m]; it spans z = 0 .. size_m[2].
+    albedo : float
+        Lambertian reflectance (white texture layer x albedo).
+    """
+
+    shape: str = field(default="box", metadata=choices("box", "cylinder"))
+    x_m: float = 0.0
+    y_m: float = 0.0
+    yaw_deg: float = 0.0
+    size_m: tuple[float, float, float] = field(default=(0.05, 0.05, 0.005),
+                                               metadata=bounds(1e-4, 10.0))
+    albedo: float = field(default=0.5, metadata=bounds(0.0, 1.0))
+
+    def T_w_d(self) -> np.ndarray:
+        """Pose (4, 4) of the distractor frame (footprint centre, z up) in the world."""
+        return planar_transform(self.x_m, self.y_m, np.deg2rad(self.yaw_deg), z=0.0)
+
+
+@dataclass(frozen=True)
+class LedSpec:
+    """An LED on a module's side face (the paper's modules have "cavities on each face
+    for led lights"; position, size and radiance here are assumptions): a square
+    emitter of edge ``size_m`` on face ``face`` at (``y_m``, ``z_m``) in the face's
+    plane (y along the face, horizontal, as the body y axis turned with the face; z up,
+    from the face centre), radiance ``radiance`` (self-luminous: no shading)."""
+
+    face: str = field(default="+x", metadata=choices("+x", "+y", "-x", "-y"))
+    y_m: float = 0.0
+    z_m: float = 0.0
+    size_m: float = field(default=0.005, metadata=bounds(1e-4, 0.1))
+    radiance: float = field(default=1.0, metadata=bounds(0.0, 10.0))
 
 
 @dataclass(frozen=True)
@@ -169,6 +220,8 @@ class SceneConfig:
     light: LightConfig = LightConfig()
     background: float = field(default=0.25, metadata=bounds(0.0, 1.0))
     body_albedo: float = field(default=0.35, metadata=bounds(0.0, 1.0))
+    #: objects on the table besides the modules (none by default)
+    distractors: tuple[Distractor, ...] = ()
 
     def states(self) -> np.ndarray:
         """(K, 6) SI states of all modules."""
@@ -182,7 +235,7 @@ class SceneConfig:
 
 @dataclass(frozen=True)
 class ModuleGeometry:
-    """What the renderer needs of a module: its size and its rig (cameras and tags).
+    """What the renderer needs of a module: its size, its rig (cameras and tags), LEDs.
 
     The renderer builds it from a ``tpods_vision.module_config.ModuleConfig``
     (``[module]`` and ``[rig]`` of ``configs/module.toml``); the defaults are the core's
@@ -191,6 +244,8 @@ class ModuleGeometry:
 
     params: ModuleParams = ModuleParams()
     rig: RigConfig = RigConfig()
+    #: LEDs on the side faces of every module (none by default)
+    leds: tuple[LedSpec, ...] = ()
 
     @property
     def edge_m(self) -> float:
