@@ -52,6 +52,12 @@ pixels with a non-zero depth; ``visib_fract = px_count_visib / px_count_all`` (0
 the silhouette is empty). ``test_targets_bop19.json`` lists, per image and object, the
 instances with ``visib_fract >= 0.1`` (BOP 2019's rule).
 
+Domain-randomised datasets (``random/seq_NNNNNN.parquet``): each image is undistorted
+with, and its ``cam_K`` and depth / masks use, that camera's drawn lens; a randomised
+tag size has no textured BOP model (one mesh and texture per obj_id): the export then
+needs ``textured_models=False``; the texture's albedo is the nominal one (the drawn
+albedo and lighting are in the records, not in the model).
+
 Does not map (left out): lens distortion coefficients (the images are undistorted);
 the AprilTag ids, corners and visibility flags; time stamps and module velocities
 (depth and masks are at the frame time, the images average the exposure); the
@@ -71,6 +77,7 @@ from tpods_vision.datasets.loader import Dataset
 
 from tpods_vision.geometry import invert
 from tpods_vision.io import write_bytes
+from tpods_vision.vision.camera import CameraIntrinsics
 
 #: name of the export's own manifest (written last)
 BOP_MANIFEST = "tpods_bop.json"
@@ -115,6 +122,44 @@ def _bbox(mask: np.ndarray) -> list[int]:
     return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())]
 
 
+def _randomised_lenses(ds: Dataset) -> dict[tuple[int, int, str], CameraIntrinsics]:
+    """(sequence, index, camera) -> the camera's true intrinsics in a lens-randomised
+    dataset (``random/seq_NNNNNN.parquet``, :mod:`tpods_vision.datasets.randomise`);
+    empty when the dataset has no randomisation records."""
+    from tpods_vision.datasets.manifest import safe_path
+
+    files = ds.manifest.get("files", {})
+    out: dict[tuple[int, int, str], CameraIntrinsics] = {}
+    for seq in ds.sequences:
+        rel = f"random/seq_{seq:06d}.parquet"
+        if rel not in files:
+            continue
+        from tpods_vision.datasets.randomise import read_records
+
+        for r in read_records(safe_path(ds.root, rel)):
+            out[(int(r["sequence"]), int(r["index"]), r["camera"])] = CameraIntrinsics(
+                width=int(r["width"]), height=int(r["height"]), fx=float(r["fx"]),
+                fy=float(r["fy"]), cx=float(r["cx"]), cy=float(r["cy"]),
+                dist=tuple(float(v) for v in r["dist"]))
+    return out
+
+
+def _tag_edges(ds: Dataset) -> set[float]:
+    """Printed tag edges [m] of a tag-randomised dataset (its records), else empty."""
+    from tpods_vision.datasets.manifest import safe_path
+
+    edges: set[float] = set()
+    for seq in ds.sequences:
+        rel = f"random/seq_{seq:06d}.parquet"
+        if rel in ds.manifest.get("files", {}):
+            from tpods_vision.datasets.randomise import read_records
+
+            rows = read_records(safe_path(ds.root, rel))
+            if any("tag" in r["randomised"] for r in rows):
+                edges |= {round(float(r["tag_edge_m"]), 9) for r in rows}
+    return edges
+
+
 def _recipe_value(manifest: dict, section: str, key: str, default):
     v = (manifest.get("recipe") or {}).get(section, {}).get(key, default)
     return default if v is None else v
@@ -156,6 +201,13 @@ def export_bop(ds: Dataset, out: str | Path, split: str = "train_pbr",
         raise ValueError("export_bop: depth and masks are pinhole images; they need the "
                          "images undistorted (drop --no-undistort, or add --no-depth-masks)")
     out = Path(out)
+    lenses = _randomised_lenses(ds)
+    nominal_edges = {round(float(t["edge_m"]), 9) for v in ds.manifest["tags"].values()
+                     for t in v}
+    if textured_models and not _tag_edges(ds) <= nominal_edges:
+        raise ValueError("export_bop: the dataset randomises the tag size per sequence, "
+                         "but a BOP model is one fixed mesh and texture per obj_id; export "
+                         "with --untextured-models (textured_models=False)")
     files: dict[str, dict] = {}
 
     def put(rel: str, data: bytes) -> None:
@@ -203,10 +255,12 @@ def export_bop(ds: Dataset, out: str | Path, split: str = "train_pbr",
             for index in sorted(by_index):
                 group = by_index[index]
                 images = []
-                for s in group:
+                intr = [lenses.get((s.sequence, s.index, s.camera), s.intrinsics)
+                        for s in group]
+                for s, ci in zip(group, intr, strict=True):
                     img = s.image
                     if undistort:
-                        img = cv2.undistort(img, s.intrinsics.K, s.intrinsics.D)
+                        img = cv2.undistort(img, ci.K, ci.D)
                     if img.ndim == 2:
                         img = np.repeat(img[:, :, None], 3, axis=2)
                     images.append(img)
@@ -219,14 +273,15 @@ def export_bop(ds: Dataset, out: str | Path, split: str = "train_pbr",
                     if mods != list(range(len(mods))):
                         raise ValueError(f"sequence {seq}: module indices {mods} are not "
                                          "0..M-1")
-                    pcs = [PassCamera(s.intrinsics.K, s.T_w_c, s.module,
-                                      tuple(m for m in mods if m != s.module)) for s in group]
+                    pcs = [PassCamera(ci.K, s.T_w_c, s.module,
+                                      tuple(m for m in mods if m != s.module))
+                           for s, ci in zip(group, intr, strict=True)]
                     frames = gpass.render(pcs, T_w_b, silhouettes=masks)
                 for j, (s, img) in enumerate(zip(group, images, strict=True)):
                     im_id = bop_image_id(s.index, cams.index(s.camera), len(cams))
                     put(f"{rel}/rgb/{im_id:06d}.png", encode_png(img, png_compression))
                     R_w2c, t_w2c = _rt_mm(invert(s.T_w_c))
-                    scene_cam[str(im_id)] = {"cam_K": s.intrinsics.K.reshape(-1).tolist(),
+                    scene_cam[str(im_id)] = {"cam_K": intr[j].K.reshape(-1).tolist(),
                                              "depth_scale": float(depth_scale),
                                              "cam_R_w2c": R_w2c, "cam_t_w2c": t_w2c}
                     objs = [k for k in sorted(s.T_c_b) if k != s.module]

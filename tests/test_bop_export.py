@@ -416,3 +416,58 @@ def test_no_undistort_with_depth_is_a_one_line_error(ds, tmp_path):
                         "--no-depth-masks", "--json"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert not (tmp_path / "c" / "train_pbr" / "000000" / "mask").exists()
+
+
+RANDOMISED = {"dataset": {"name": "bop-rand", "seed": 5, "sequences": 1,
+                          "frames_per_sequence": 1},
+              "scene": {"range_m": [0.3, 0.6], "bearing_deg": [-20.0, 20.0]},
+              "camera": {"resolution": "QVGA", "supersample": 1, "table_texture_px": 64},
+              "randomise": {"lens": {"enabled": True, "focal_rel_std": 0.05,
+                                     "principal_px_std": 4.0},
+                            "tag": {"enabled": True, "edge_mm": [44.0, 50.0]}}}
+
+
+def test_randomised_lens_and_tag_size(tmp_path):
+    """Lens-randomised: cam_K, the undistortion and the masks use each camera's drawn
+    lens (masks against the hull projected with cam_K); a randomised tag size refuses
+    textured models."""
+    from matplotlib.path import Path as MPath
+    from tpods_vision.datasets.loader import open_dataset
+    from tpods_vision.datasets.randomise import read_records
+
+    from tpods_vision.vision.camera import CameraConfig
+
+    generate(recipe_from_dict(RANDOMISED), tmp_path / "ds", workers=1, progress=False)
+    ds = open_dataset(tmp_path / "ds")
+    with pytest.raises(ValueError, match="untextured-models"):
+        datasets.export_bop(ds, tmp_path / "t")
+    datasets.export_bop(ds, tmp_path / "b", textured_models=False)
+    rec = {r["camera"]: r for r in read_records(tmp_path / "ds" / "random" /
+                                                "seq_000000.parquet")}
+    sc = json.loads((tmp_path / "b" / "train_pbr" / "000000" / "scene_camera.json")
+                    .read_text())
+    cams = list(ds.manifest["cameras"])
+    nominal = CameraConfig(resolution="QVGA").intrinsics()
+    n = 0
+    for cam in cams:
+        K = np.reshape(sc[str(cams.index(cam))]["cam_K"], (3, 3))
+        r = rec[cam]
+        np.testing.assert_allclose([K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
+                                   [r["fx"], r["fy"], r["cx"], r["cy"]])
+        assert abs(K[0, 0] - nominal.fx) > 1e-6      # really drawn
+    bop = read_bop(tmp_path / "b")
+    for im in bop["scenes"][0].values():
+        H, W = im["depth"].shape
+        vv, uu = np.mgrid[0:H, 0:W]
+        for g, mask in zip(im["gt"], im["mask"], strict=True):
+            pts = model_points(bop["models"][g["obj_id"]])
+            p_c = pts @ np.reshape(g["cam_R_m2c"], (3, 3)).T + np.asarray(g["cam_t_m2c"])
+            if np.any(p_c[:, 2] <= 20.0):
+                continue
+            uv = p_c[:, :2] / p_c[:, 2:] @ im["K"][:2, :2].T + im["K"][:2, 2]
+            hull = cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2).astype(float)
+            ref = MPath(hull).contains_points(np.c_[uu.ravel(), vv.ravel()]).reshape(H, W)
+            if ref.sum() >= 300:
+                assert (mask & ref).sum() / (mask | ref).sum() >= 0.98
+                n += 1
+    assert n >= 1
