@@ -13,6 +13,10 @@
 ``tpods calibrate report``
     Pose error of the pose stage on the same rendered frames with the true, the
     estimated and the nominal (datasheet) calibration.
+``tpods calibrate export --format ros|kalibr (--intrinsics FILE.yaml [--extrinsics
+FILE.json] | --dataset DIR) [--module K] [--imu [IMU.toml]] --out PATH``
+    The module's cameras for other tools: ROS camera_info YAML (one file per camera in
+    the --out folder) or a Kalibr camchain (``calibration/export.py``).
 
 Randomness: one ``numpy.random.SeedSequence(seed)`` per run, spawned into the
 intrinsics, extrinsics and report parts, so each part's images do not depend on
@@ -80,6 +84,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=number(int, 1, 100000), default=40, metavar="N",
                    help="rendered test frames (default 40)")
     p.add_argument("--plot", metavar="FILE.png", help="error distribution plot")
+
+    p = sub.add_parser("export", help="write a calibration for ROS (camera_info YAML per "
+                       "camera) or Kalibr (camchain YAML)")
+    p.add_argument("--format", required=True, choices=("ros", "kalibr"),
+                   help="ros: one camera_info YAML per camera in the --out folder; kalibr: "
+                   "one camchain YAML (cam0..cam3 with T_cn_cnm1)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--intrinsics", metavar="FILE.yaml", help="OpenCV YAML of tpods "
+                     "calibrate intrinsics (used for every camera of the module)")
+    src.add_argument("--dataset", metavar="DIR", help="a dataset: each camera's intrinsics "
+                     "and T_b_c from its manifest")
+    p.add_argument("--extrinsics", metavar="FILE.json", help="with --intrinsics: T_b_c per "
+                   "camera from tpods calibrate extrinsics --out (default: the nominal rig)")
+    p.add_argument("--module", type=number(int, 0, 15), default=0,
+                   help="module whose cameras to export (default 0)")
+    p.add_argument("--imu", nargs="?", const="", default=None, metavar="IMU.toml",
+                   help="kalibr: also T_cam_imu from the IMU config's [mount] (default "
+                   "configs/imu.toml)")
+    p.add_argument("--out", required=True, metavar="PATH",
+                   help="ros: output folder; kalibr: output camchain YAML file")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def _rng(cfg, args, part: str) -> np.random.Generator:
@@ -257,10 +282,56 @@ def _run_report(args, cfg) -> int:
     return 0
 
 
+def _run_export(args) -> int:
+    from tpods_vision.calibration import export as ex
+    from tpods_vision.io import check_output_dir, check_output_file
+
+    if args.extrinsics and not args.intrinsics:
+        raise ValueError("--extrinsics goes with --intrinsics (a dataset has its own T_b_c)")
+    if args.imu is not None and args.format != "kalibr":
+        raise ValueError("--imu is for --format kalibr (ROS camera_info has no extrinsics)")
+    if args.format == "ros":
+        check_output_dir(args.out, "--out")
+    else:
+        check_output_file(args.out, "--out")
+    if args.dataset:
+        cams = ex.cameras_from_dataset(args.dataset, args.module)
+    else:
+        cams = ex.cameras_from_files(args.intrinsics, args.extrinsics, args.module)
+    if args.format == "ros":
+        files = [str(p) for p in ex.write_ros(cams, args.out)]
+    else:
+        T_b_s = None if args.imu is None else ex.imu_mount(args.imu or None)
+        files = [str(ex.write_kalibr(cams, args.out, T_b_s))] * len(cams)
+    rows = [{"camera": c.name, "kalibr": f"cam{i}" if args.format == "kalibr" else None,
+             "file": f, "width": c.intrinsics.width, "height": c.intrinsics.height,
+             "fx": c.intrinsics.fx, "fy": c.intrinsics.fy, "cx": c.intrinsics.cx,
+             "cy": c.intrinsics.cy, "dist": list(c.intrinsics.dist)}
+            for i, (c, f) in enumerate(zip(cams, files, strict=True))]
+    if args.json:
+        emit_json({"format": args.format, "out": str(args.out), "module": args.module,
+                   "source": args.dataset or args.intrinsics,
+                   "extrinsics": args.extrinsics or ("dataset" if args.dataset else "nominal"),
+                   "imu": args.imu is not None, "cameras": rows})
+        return 0
+    print(table(["camera", "as", "file", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3"],
+                [[r["camera"], r["kalibr"] or "camera_info", r["file"], r["fx"], r["fy"],
+                  r["cx"], r["cy"], *r["dist"]] for r in rows],
+                title=f"calibration export ({args.format}) of module {args.module} -> "
+                      f"{args.out}"))
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from tpods_vision.calibration.config import load_calibration_config
     from tpods_vision.io import check_output_dir, check_output_file
 
+    if args.action == "export":  # no calibration config involved
+        try:
+            return _run_export(args)
+        except ValueError as e:
+            print(f"tpods calibrate export: {e}", file=sys.stderr)
+            return 2
     cfg = load_calibration_config(args.config)
     # every output location is checked before the calibration runs (not after it)
     if getattr(args, "out", None):
