@@ -69,3 +69,20 @@ def test_pipeline_off_with_stage_hooks():
     assert [k for k, _ in seen] == [0, 100, 200, 300, 400, 500, 600]
     _, b = _run(sc, pipeline=True)
     _assert_same(a, b)
+
+
+def test_snapshots_keep_images_of_the_first_three_and_the_latest():
+    """A long run's memory does not grow with its camera images: the first three
+    snapshots (the frame plot's) and the latest keep theirs; the others keep their
+    time and corners."""
+    sc = _short("static-0.5m", 1.0)
+    runner = build_runner(sc, progress=False)
+    runner.snapshot_every = 2
+    out = runner.run()
+    snaps = out.snapshots
+    assert [round(s.t, 6) for s in snaps] == [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
+    with_images = [i for i, s in enumerate(snaps) if s.images]
+    assert with_images == [0, 1, 2, 5]
+    assert all(len(s.images) == 4 and s.images.keys() == s.detections.keys()
+               for s in snaps if s.images)
+    assert all(s.detections for s in snaps)          # corners kept for every one

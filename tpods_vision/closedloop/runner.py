@@ -200,7 +200,12 @@ class ClosedLoopRunner:
     progress : bool
         Show a tqdm progress bar with the real-time factor.
     snapshot_every : int
-        Keep the images of every n-th vision epoch (for plots).
+        Keep a snapshot of every n-th vision epoch (for plots).
+    snapshot_images : int
+        Snapshots that keep their images: the first ``snapshot_images`` and the
+        latest (older ones keep their time and corners, not the images, so a long
+        run's memory does not grow with its images: the frame plot shows the first
+        three).
     hooks : Hooks, optional
         Callables run after each stage (:class:`~tpods_vision.closedloop.state.Hooks`).
     pipeline : bool
@@ -221,7 +226,7 @@ class ClosedLoopRunner:
                  ekf_factory, vision: VisionFactory | None = None, dt_s: float = 1e-3,
                  rng: np.random.Generator | None = None, progress: bool = True,
                  snapshot_every: int = 50, hooks: Hooks | None = None,
-                 pipeline: bool = True):
+                 pipeline: bool = True, snapshot_images: int = 3):
         if scenario.sensing.mode == "vision" and vision is None:
             raise ValueError("scenario sensing.mode = 'vision' needs a vision sensor")
         self.sc = scenario
@@ -234,6 +239,7 @@ class ClosedLoopRunner:
         self.rng = rng if rng is not None else np.random.default_rng(scenario.seed)
         self.progress = progress
         self.snapshot_every = snapshot_every
+        self.snapshot_images = int(snapshot_images)
         self.hooks = hooks if hooks is not None else Hooks()
         self.pipeline = bool(pipeline)
         self._pipe = False              # this run pipelines its vision epochs
@@ -378,7 +384,10 @@ class ClosedLoopRunner:
         ls.corner_sq.extend(info.corner_sq)
         if self.snapshot_every and epoch % self.snapshot_every == 0 \
                 and info.images is not None:
-            ls.snapshots.append(Snapshot(t, info.images, info.detection_corners or {}))
+            snaps = ls.snapshots
+            if len(snaps) > self.snapshot_images:     # the latest so far: images dropped
+                snaps[-1] = Snapshot(snaps[-1].t, {}, snaps[-1].detections)
+            snaps.append(Snapshot(t, info.images, info.detection_corners or {}))
 
     def _sense_pipelined(self, ls: LoopState) -> None:
         """Render this epoch while the previous one is processed, then hand it to the
