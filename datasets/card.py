@@ -287,25 +287,37 @@ def compute_card(root: str | Path, manifest: dict[str, Any]) -> DatasetCard:
 
 def _sheet_rows(root: Path, manifest: dict[str, Any],
                 samples: int) -> list[tuple[int, str, str, list]]:
-    """(frame, camera, image path, tags) of the sheet's images."""
-    best: dict[int, tuple[int, int, str, str, list]] = {}
+    """(frame, camera, image path, tags) of the sheet's images: ``samples`` frames spread
+    evenly, per frame the camera with the most visible tags (first in manifest order on a
+    tie)."""
     order = {c: i for i, c in enumerate(manifest["cameras"])}
-    for rel in manifest["truth"]:
+    frame_l, nvis_l, cam_l, where = [], [], [], []
+    tables = []
+    for k, rel in enumerate(manifest["truth"]):
         t = read_truth(safe_path(root, rel, "truth table")).select(
-            ["frame", "camera", "image", "tags"]).to_pylist()
-        for r in t:
-            nv = sum(1 for g in r["tags"] if g["visible"])
-            key = (-nv, order[r["camera"]])
-            f = int(r["frame"])
-            if f not in best or key < best[f][:2]:
-                best[f] = (key[0], key[1], r["camera"], r["image"], r["tags"])
-    frames = sorted(best)
-    if not frames:
+            ["frame", "camera", "image", "tags"])
+        tables.append(t)
+        tags = t.column("tags").combine_chunks()
+        vis = np.asarray(pc.list_flatten(tags).field("visible").to_numpy(zero_copy_only=False),
+                         dtype=bool)
+        parent = np.asarray(pc.list_parent_indices(tags).to_numpy(), dtype=np.int64)
+        frame_l.append(np.asarray(t.column("frame").to_numpy(), dtype=np.int64))
+        nvis_l.append(np.bincount(parent[vis], minlength=t.num_rows))
+        cam_l.append(np.asarray([order[c] for c in t.column("camera").to_pylist()], np.int64))
+        where += [(k, r) for r in range(t.num_rows)]
+    if not where:
         return []
-    k = min(samples, len(frames))
-    pick = np.unique(np.round(np.linspace(0, len(frames) - 1, k)).astype(int))
-    return [(frames[i], best[frames[i]][2], best[frames[i]][3], best[frames[i]][4])
-            for i in pick]
+    frame, nvis, cam = (np.concatenate(x) for x in (frame_l, nvis_l, cam_l))
+    rank = np.lexsort((cam, -nvis, frame))          # per frame: most visible, then camera
+    first = rank[np.r_[True, frame[rank][1:] != frame[rank][:-1]]]
+    k = min(samples, first.size)
+    pick = first[np.unique(np.round(np.linspace(0, first.size - 1, k)).astype(int))]
+    out = []
+    for i in pick:
+        tk, r = where[int(i)]
+        row = tables[tk].slice(r, 1).to_pylist()[0]
+        out.append((int(row["frame"]), row["camera"], row["image"], row["tags"]))
+    return out
 
 
 def _pts(corners: list[float], s: float) -> np.ndarray:
