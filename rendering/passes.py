@@ -4,9 +4,10 @@ What the BOP format (bop.felk.cvut.cz, ``docs/bop_datasets_format.md`` of the BO
 toolkit) needs besides the images: a depth image (the camera-frame Z of the surface seen
 at each pixel), the full silhouette of every object instance (``mask/``, occlusion
 ignored) and its visible part (``mask_visib/``). They come from one extra pass over the
-same scene geometry the image pass draws (the table plane and every module cube but the
-observing one), with the same GL context (:func:`rendering.gl.get_context`, the one the
-:class:`rendering.renderer.Renderer` uses), near / far planes and camera poses, and
+same scene geometry the image pass draws (the table plane, every module cube but the
+observing one, and the scene's distractor objects), with the same GL context
+(:func:`rendering.gl.get_context`, the one the :class:`rendering.renderer.Renderer`
+uses), near / far planes and camera poses, and
 none of the image pass's work (no textures, lighting, supersampling, exposure
 sub-instants, distortion, noise): a trivial shader writes (Z, instance) per fragment.
 
@@ -220,7 +221,7 @@ class GeometryPass:
 
     # ----------------------------------------------------------------- drawing
     def render(self, cameras: Sequence[PassCamera], T_w_b: np.ndarray,
-               silhouettes: bool = True) -> list[GeometryFrame]:
+               silhouettes: bool = True, occluders: Sequence = ()) -> list[GeometryFrame]:
         """Depth, instance map and silhouettes of every camera (one call, two read-backs).
 
         Parameters
@@ -231,6 +232,9 @@ class GeometryPass:
         silhouettes : bool
             Also draw each object's full silhouette (``mask/``); False: depth and
             instance map only.
+        occluders : sequence of rendering.scene.Distractor
+            Other objects on the table (in the depth and hiding the modules; instance
+            -1, no silhouette), as the image pass draws them.
         """
         mgl, ctx = self._mgl, self.ctx
         T_w_b = np.asarray(T_w_b, dtype=np.float64).reshape(-1, 4, 4)
@@ -247,6 +251,7 @@ class GeometryPass:
                                  f"objects {bad} out of range 0..{M - 1} or non-finite T_w_c")
         T_c_w = [invert(np.asarray(c.T_w_c, dtype=np.float64)) for c in cameras]
         prev_offset = ctx.polygon_offset
+        occ = [(self._occluder(d), d.T_w_d()) for d in occluders]
         # visible tiles: table and modules, depth-tested
         fbo, origins, size = self._atlas(len(cameras), W, H, "visib")
         fbo.use()
@@ -259,6 +264,8 @@ class GeometryPass:
             P = self._proj(cam.K, W, H, 0.0, 0.0)
             if self._table is not None:
                 self._draw(self._table, self.prog, P, T_c_w[i], 0.0)
+            for vao, T_w_d in occ:
+                self._draw(vao, self.prog, P, T_c_w[i] @ T_w_d, 0.0)
             for m in range(M):
                 if m != cam.module:
                     self._draw(self._cube, self.prog, P, T_c_w[i] @ T_w_b[m], m + 1.0)
@@ -305,6 +312,21 @@ class GeometryPass:
             out.append(GeometryFrame(depth, inst, sils, boxes))
         return out
 
+    def _occluder(self, d):
+        """Vertex array of a distractor's mesh (``rendering.meshes.distractor_vertices``,
+        the image pass's), built once per distinct distractor."""
+        cache = self.__dict__.setdefault("_occ", {})
+        if d not in cache:
+            if len(cache) > 64:
+                for vao, vbo in cache.values():
+                    vao.release()
+                    vbo.release()
+                cache.clear()
+            pos = np.ascontiguousarray(meshes.distractor_vertices(d)[:, :3])
+            vbo = self.ctx.buffer(pos.tobytes())
+            cache[d] = (self.ctx.vertex_array(self.prog, [(vbo, "3f", "in_pos")]), vbo)
+        return cache[d][0]
+
     def _may_show(self, K: np.ndarray, T_c_b: np.ndarray) -> bool:
         """False when the cube surely draws nothing in the enlarged (3W x 3H) view: all
         its vertices behind the near plane, or all in front and projected beyond one
@@ -342,13 +364,17 @@ class GeometryPass:
         K = renderer.intrinsics.K
         cams = [PassCamera(K, T_w_b[c.module] @ c.T_b_c_true, c.module)
                 for c in renderer.cameras(scene)]
-        return self.render(cams, T_w_b, silhouettes)
+        return self.render(cams, T_w_b, silhouettes,
+                           occluders=tuple(getattr(scene, "distractors", ())))
 
     def release(self) -> None:
         """Free the GL objects of this pass (the context stays)."""
         for fbo, *_ in self._fbos.values():
             fbo.release()
         self._fbos = {}
+        for vao, vbo in self.__dict__.pop("_occ", {}).values():
+            vao.release()
+            vbo.release()
         for r in (self._cube, self._cube_mask, self._cube_vbo, self.prog, self.prog_mask):
             r.release()
         if self._table is not None:

@@ -208,3 +208,21 @@ def test_bad_input_names_the_argument(gp, bad):
         objects = (7,)
     with pytest.raises(ValueError, match="GeometryPass"):
         gp.render([PassCamera(Kb, T(R_FWD, [0.0, 0.0, 0.05]), 0, objects)], T_w_b)
+
+
+def test_distractor_hides_a_module_and_has_its_depth(gp):
+    """A box standing between the camera and a module: in the depth (its face at the
+    closed-form distance), hiding the module's visible part, not in the silhouette."""
+    from tpods_vision.rendering.passes import PassCamera
+    from tpods_vision.rendering.scene import Distractor
+
+    box = Distractor(shape="box", x_m=0.25, y_m=0.0, size_m=(0.02, 0.03, 0.2))
+    cam = PassCamera(K, T(R_FWD, [0.0, 0.0, EDGE / 2]), module=0)
+    T_w_b = np.array([cube(-2.0, 0.0), cube(0.6, 0.0)])
+    fr, = gp.render([cam], T_w_b, occluders=[box])
+    plain, = gp.render([cam], T_w_b)
+    hidden = plain.visible(1) & ~fr.visible(1)
+    assert hidden.any() and fr.visible(1).any()
+    assert np.array_equal(fr.silhouettes[1], plain.silhouettes[1])
+    np.testing.assert_allclose(fr.depth_m[hidden], 0.25 - 0.01, rtol=1e-6)
+    assert np.all(fr.instance[hidden] == -1)
