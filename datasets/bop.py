@@ -55,7 +55,9 @@ instances with ``visib_fract >= 0.1`` (BOP 2019's rule).
 Domain-randomised datasets (``random/seq_NNNNNN.parquet``): each image is undistorted
 with, and its ``cam_K`` and depth / masks use, that camera's drawn lens; a randomised
 tag size has no textured BOP model (one mesh and texture per obj_id): the export then
-needs ``textured_models=False``; the texture's albedo is the nominal one (the drawn
+needs ``textured_models=False``; distractor objects are re-drawn from the recipe with
+the generator's seeded draw and are in the depth and hide the modules in
+``mask_visib/`` (they are not BOP objects); the texture's albedo is the nominal one (the drawn
 albedo and lighting are in the records, not in the model).
 
 Does not map (left out): lens distortion coefficients (the images are undistorted);
@@ -160,6 +162,30 @@ def _tag_edges(ds: Dataset) -> set[float]:
     return edges
 
 
+def _distractors(ds: Dataset) -> dict[int, tuple]:
+    """sequence -> its distractor objects (``rendering.scene.Distractor``) in a dataset
+    whose recipe randomises them: re-drawn from the recipe with the generator's own
+    seeded draw (``datasets.randomise.draw_distractors``, the sequence's
+    ``(seq, RAND_KEY, "distractors")`` stream and recorded tag edge), so the same
+    objects the images show; empty otherwise."""
+    rec = (ds.manifest.get("recipe") or {}).get("randomise") or {}
+    if not (rec.get("distractors") or {}).get("enabled"):
+        return {}
+    from tpods_vision.datasets import randomise as rz
+    from tpods_vision.datasets.manifest import safe_path
+    from tpods_vision.datasets.plan import plan_sequence
+    from tpods_vision.datasets.recipe import recipe_from_dict
+
+    recipe = recipe_from_dict(ds.manifest["recipe"], source="manifest.json recipe")
+    out = {}
+    for seq in ds.sequences:
+        rows = rz.read_records(safe_path(ds.root, f"random/seq_{seq:06d}.parquet"))
+        plan = plan_sequence(recipe, seq)
+        out[seq] = rz.draw_distractors(recipe, plan, float(rows[0]["tag_edge_m"]),
+                                       rz._rng(recipe.dataset.seed, seq, "distractors"))
+    return out
+
+
 def _recipe_value(manifest: dict, section: str, key: str, default):
     v = (manifest.get("recipe") or {}).get(section, {}).get(key, default)
     return default if v is None else v
@@ -202,6 +228,7 @@ def export_bop(ds: Dataset, out: str | Path, split: str = "train_pbr",
                          "images undistorted (drop --no-undistort, or add --no-depth-masks)")
     out = Path(out)
     lenses = _randomised_lenses(ds)
+    distractors = _distractors(ds) if (depth or masks) else {}
     nominal_edges = {round(float(t["edge_m"]), 9) for v in ds.manifest["tags"].values()
                      for t in v}
     if textured_models and not _tag_edges(ds) <= nominal_edges:
@@ -276,7 +303,8 @@ def export_bop(ds: Dataset, out: str | Path, split: str = "train_pbr",
                     pcs = [PassCamera(ci.K, s.T_w_c, s.module,
                                       tuple(m for m in mods if m != s.module))
                            for s, ci in zip(group, intr, strict=True)]
-                    frames = gpass.render(pcs, T_w_b, silhouettes=masks)
+                    frames = gpass.render(pcs, T_w_b, silhouettes=masks,
+                                          occluders=distractors.get(seq, ()))
                 for j, (s, img) in enumerate(zip(group, images, strict=True)):
                     im_id = bop_image_id(s.index, cams.index(s.camera), len(cams))
                     put(f"{rel}/rgb/{im_id:06d}.png", encode_png(img, png_compression))

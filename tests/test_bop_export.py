@@ -424,13 +424,16 @@ RANDOMISED = {"dataset": {"name": "bop-rand", "seed": 5, "sequences": 1,
               "camera": {"resolution": "QVGA", "supersample": 1, "table_texture_px": 64},
               "randomise": {"lens": {"enabled": True, "focal_rel_std": 0.05,
                                      "principal_px_std": 4.0},
-                            "tag": {"enabled": True, "edge_mm": [44.0, 50.0]}}}
+                            "tag": {"enabled": True, "edge_mm": [44.0, 50.0]},
+                            "distractors": {"enabled": True, "count": [4, 4],
+                                            "size_mm": [40.0, 80.0], "height_mm": [4.0, 8.0],
+                                            "range_m": [0.15, 0.5]}}}
 
 
-def test_randomised_lens_and_tag_size(tmp_path):
+def test_randomised_lens_tag_size_and_distractors(tmp_path):
     """Lens-randomised: cam_K, the undistortion and the masks use each camera's drawn
     lens (masks against the hull projected with cam_K); a randomised tag size refuses
-    textured models."""
+    textured models; distractors are the generator's and are in the depth."""
     from matplotlib.path import Path as MPath
     from tpods_vision.datasets.loader import open_dataset
     from tpods_vision.datasets.randomise import read_records
@@ -471,3 +474,24 @@ def test_randomised_lens_and_tag_size(tmp_path):
                 assert (mask & ref).sum() / (mask | ref).sum() >= 0.98
                 n += 1
     assert n >= 1
+    # distractors: the generator's own draw, in the depth above the table, no BOP object
+    from tpods_vision.datasets.bop import _distractors
+    from tpods_vision.datasets.plan import plan_sequence
+    from tpods_vision.datasets.render import DatasetRenderer
+
+    recipe = recipe_from_dict(RANDOMISED)
+    drawn = DatasetRenderer(recipe).draws(plan_sequence(recipe, 0))[0].distractors
+    assert len(drawn) >= 1 and _distractors(ds)[0] == drawn
+    top = max(d.size_m[2] for d in drawn) * 1000.0
+    n_dis = 0
+    for im in bop["scenes"][0].values():
+        H, W = im["depth"].shape
+        z = im["depth"].astype(np.float64) * im["depth_scale"]
+        vv, uu = np.mgrid[0:H, 0:W]
+        rays = np.stack([uu, vv, np.ones_like(uu)], -1) @ np.linalg.inv(im["K"]).T
+        other = (z > 0) & ~np.any(im["mask_visib"], axis=0)
+        p_w = (rays[other] * z[other][:, None] - im["t_w2c"]) @ im["R_w2c"]
+        above = p_w[:, 2] > 0.5
+        assert np.all(p_w[above, 2] <= top + 0.3)      # nothing but the table and them
+        n_dis += int(above.sum())
+    assert n_dis > 20
