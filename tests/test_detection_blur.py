@@ -207,29 +207,36 @@ def test_range_unbiased_on_rendered_blur(renderers, sigma: float) -> None:
     assert abs(np.median(sig) - sigma) < 0.1
 
 
-def test_model_fit_failure_dropped_on_request() -> None:
+@pytest.mark.parametrize("start", ["edge", "apriltag"])
+def test_model_fit_failure_dropped_on_request(start: str) -> None:
     """The default whole-tag fit hands back its input when it cannot fit (here: a cut
-    corner pulls the edge fit 1.5-2 px off and the fit may not move that far): with
-    model_failure = "keep" (default) those corners come back silently, with "drop" the
-    tag does not."""
+    corner pulls the start corners 1.5-2 px off and the fit may not move that far): with
+    model_failure = "keep" (default) the edge-fit corners come back silently, with
+    "drop" the tag does not. ``model_start`` picks the fit's start corners (the edge
+    fit's, or AprilTag's)."""
     from tpods_vision.vision.detection.refine import fit_tag_model
 
-    keep = make_detector(DetectorConfig())
-    drop = make_detector(DetectorConfig(model_failure="drop"))
+    keep = make_detector(DetectorConfig(model_start=start))
+    drop = make_detector(DetectorConfig(model_failure="drop", model_start=start))
+    first = EDGE_DET if start == "edge" else make_detector(
+        DetectorConfig(model_refine=False, edge_refine=False))
     rng = np.random.default_rng(7)
     failures = 0
     for k in range(8):
         T = tag_pose(rng.choice([0.3, 0.5]), rng.uniform(-40, 40), *rng.uniform(-0.2, 0.2, 2))
         tc = true_corners(T)
         img = synth(T, 0.0, seed=k, occluder=corner_occluder(tc, k % 4, 0.25))
-        edge = [x for x in EDGE_DET.detect(img) if x.tag_id == TAG]
-        if not edge:
+        c0 = [x for x in first.detect(img) if x.tag_id == TAG]
+        if not c0:
             continue
-        failed = np.array_equal(fit_tag_model(img, edge[0].corners_px, TAG),
-                                edge[0].corners_px)
+        failed = np.array_equal(fit_tag_model(img, c0[0].corners_px, TAG),
+                                c0[0].corners_px)
         failures += failed
-        k_ids = [x.tag_id for x in keep.detect(img)]
+        kept = [x for x in keep.detect(img) if x.tag_id == TAG]
         d_ids = [x.tag_id for x in drop.detect(img)]
-        assert TAG in k_ids
+        assert kept
+        if failed:      # the edge fit's corners come back
+            edge = [x for x in EDGE_DET.detect(img) if x.tag_id == TAG]
+            np.testing.assert_array_equal(kept[0].corners_px, edge[0].corners_px)
         assert (TAG in d_ids) == (not failed)
     assert failures >= 1

@@ -86,9 +86,24 @@ class _RoiDetector:
                         continue
                     dets.append(Detection(d.tag_id, c, d.decision_margin, camera, d.hamming))
         dets = [d for d in dets if d.min_side_px >= self.cfg.min_side_px]
+        direct = (self.cfg.model_refine and not self.cfg.model_psf
+                  and self.cfg.model_start == "apriltag")
+        if direct:
+            # the whole-tag fit starts from AprilTag's corners (it converges to the same
+            # corners, within 1e-3 px, tests/test_detect_speed.py); the edge fit runs
+            # only for the tags it does not fit: big ones and failures
+            big = [d for d in dets if _max_side_px(d) > self.cfg.model_max_side_px]
+            dets = [d for d in dets if _max_side_px(d) <= self.cfg.model_max_side_px]
+            out = []
+            for d in dets:
+                c = _safe_model_fit(gray, d, intrinsics)
+                if not np.array_equal(c, d.corners_px):
+                    out.append(replace(d, corners_px=c))
+                elif self.cfg.model_failure == "keep":
+                    out.append(self._edge(gray, d, intrinsics))
+            return _dedupe(out + [self._edge(gray, d, intrinsics) for d in big])
         if self.cfg.edge_refine:
-            dets = [replace(d, corners_px=refine_corners(gray, d.corners_px, intrinsics))
-                    for d in dets]
+            dets = [self._edge(gray, d, intrinsics) for d in dets]
         # bounded work per tag: big tags keep their edge-fit corners (model_max_side_px)
         big = [d for d in dets if _max_side_px(d) > self.cfg.model_max_side_px]
         dets = [d for d in dets if _max_side_px(d) <= self.cfg.model_max_side_px]
@@ -102,6 +117,13 @@ class _RoiDetector:
                     if self.cfg.model_failure == "keep"
                     or not np.array_equal(c, d.corners_px)]
         return _dedupe(dets + big)
+
+    def _edge(self, gray: np.ndarray, d: Detection,
+              intrinsics: CameraIntrinsics | None) -> Detection:
+        """``d`` with :func:`refine_corners` corners if ``edge_refine`` is on."""
+        if not self.cfg.edge_refine:
+            return d
+        return replace(d, corners_px=refine_corners(gray, d.corners_px, intrinsics))
 
 
 def _max_side_px(d: Detection) -> float:

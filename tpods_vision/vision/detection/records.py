@@ -68,6 +68,12 @@ class DetectorConfig:
         (0.02-0.1 px at 45 deg on rendered QVGA tags, to 0.002-0.015 px). On by
         default: it makes the multi-tag solve 2.4x better than single tags on rendered
         frames (without it the biases cancel the gain).
+    model_start : str
+        Where ``fit_tag_model`` starts: "apriltag" (AprilTag's corners; the edge fit
+        runs only for tags the whole-tag fit does not take: bigger than
+        ``model_max_side_px``, or failed) or "edge" (the edge fit's corners, as before).
+        Both converge to the same corners within 1e-3 px on rendered QVGA tags; the
+        first skips an edge fit per tag (~1 ms).
     model_failure : str
         What a detection becomes when ``fit_tag_model`` cannot fit it (too small, at
         the image border, diverged, moved too far): "keep" its edge-fit corners (the
@@ -114,6 +120,7 @@ class DetectorConfig:
     min_side_px: float = field(default=6.0, metadata=bounds(0.0, None))
     edge_refine: bool = True
     model_refine: bool = True
+    model_start: str = field(default="apriltag", metadata=choices("apriltag", "edge"))
     model_failure: str = field(default="keep", metadata=choices("keep", "drop"))
     model_psf: bool = False
     occluded: str = field(default="drop", metadata=choices("drop", "keep"))

@@ -9,6 +9,11 @@ import cv2
 import numpy as np
 from scipy.optimize import nnls
 
+try:
+    from tpods_vision.vision.detection import _kernels
+except ImportError:  # pragma: no cover - numba missing: the NumPy path
+    _kernels = None
+
 from tpods_vision.vision.camera import CameraIntrinsics
 from tpods_vision.vision.detection.records import UNDISTORT_CRITERIA
 from tpods_vision.vision.tagfamily import tag_image
@@ -29,6 +34,50 @@ def _distort(uv: np.ndarray, intr: CameraIntrinsics | None) -> np.ndarray:
     x = np.column_stack([(uv[:, 0] - intr.cx) / intr.fx, (uv[:, 1] - intr.cy) / intr.fy,
                          np.ones(len(uv))])
     return intr.project(x)
+
+
+#: lazily filled maps of undistorted sub-sample coordinates, (intrinsics, N) -> array
+#: (height, width, N * N, 2) float64 (NaN = not computed yet); bounded in entries and size
+_UGRID: dict[tuple, np.ndarray] = {}
+_UGRID_MAX_ENTRIES = 8
+_UGRID_MAX_POINTS = 1_400_000          # per map (QVGA up to N = 4: 22 MB)
+
+
+def _subsample_offsets(n: int) -> np.ndarray:
+    """(N * N, 2) offsets of an N x N sub-sample grid in a pixel (x fastest)."""
+    o = (np.arange(n) + 0.5) / n - 0.5
+    ox, oy = np.meshgrid(o, o)
+    return np.column_stack([ox.ravel(), oy.ravel()])
+
+
+def _undistorted_block(intr: CameraIntrinsics | None, n: int, x0: int, y0: int, x1: int,
+                       y1: int) -> np.ndarray:
+    """Ideal (undistorted) coordinates of the N x N sub-samples of every pixel in the
+    block [x0, x1] x [y0, y1]: (y1 - y0 + 1, x1 - x0 + 1, N * N, 2), sub-samples in
+    the order of :func:`_subsample_offsets`.
+
+    The same numbers as ``_normalised`` of those points (``cv2.undistortPoints`` works
+    point by point), computed once per camera model and remembered: the iterative
+    undistortion of every sub-sample was 40 % of the whole-tag fit's time.
+    """
+    off = _subsample_offsets(n)
+    ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
+    if intr is None or not np.any(intr.D) or intr.width * intr.height * n * n \
+            > _UGRID_MAX_POINTS:
+        pts = np.stack([xs, ys], axis=-1).astype(np.float64)[:, :, None, :] + off
+        return _normalised(pts.reshape(-1, 2), intr).reshape(pts.shape)
+    key = (intr, n)
+    grid = _UGRID.get(key)
+    if grid is None:
+        if len(_UGRID) >= _UGRID_MAX_ENTRIES:
+            _UGRID.pop(next(iter(_UGRID)))
+        grid = _UGRID[key] = np.full((intr.height, intr.width, n * n, 2), np.nan)
+    blk = grid[y0:y1 + 1, x0:x1 + 1]
+    miss = np.isnan(blk[:, :, 0, 0])
+    if miss.any():
+        pts = np.stack([xs[miss], ys[miss]], axis=-1).astype(np.float64)[:, None, :] + off
+        blk[miss] = _normalised(pts.reshape(-1, 2), intr).reshape(pts.shape)
+    return blk
 
 
 def refine_corners(gray: np.ndarray, corners_px: np.ndarray,
@@ -115,6 +164,9 @@ MODEL_QUIET_CELLS = 1         # white quiet zone around the black square [cells]
 _MODEL_PAD_CELLS = 1
 _MODEL_PLANES: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
 _MODEL_PLANES_MAX = 32        # tag ids cached (5 MB each)
+_MODEL_TEX: dict[int, np.ndarray] = {}
+#: the compiled step (:mod:`._kernels`); False: the NumPy / cv2.remap reference
+_FAST_MODEL = True
 # Black square corners TL, TR, BR, BL in model coordinates: cells, x right, y down,
 # origin at the outer corner of the quiet zone (row 0 = top of the printed tag).
 _Q_BLACK = np.array([[1.0, 1.0], [9.0, 1.0], [9.0, 9.0], [1.0, 9.0]]) \
@@ -150,10 +202,22 @@ def _model_planes(tag_id: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]
     return _MODEL_PLANES[tag_id]
 
 
+def _model_texture(tag_id: int) -> np.ndarray:
+    """The planes of :func:`_model_planes` interleaved per texel (H, W, 3 K) float32:
+    value, d/dx, d/dy of each blur level (the compiled kernel's layout)."""
+    if tag_id not in _MODEL_TEX:
+        if len(_MODEL_TEX) >= _MODEL_PLANES_MAX:
+            _MODEL_TEX.pop(next(iter(_MODEL_TEX)))
+        _MODEL_TEX[tag_id] = np.ascontiguousarray(
+            np.stack([a for p in _model_planes(tag_id) for a in p], axis=-1), np.float32)
+    return _MODEL_TEX[tag_id]
+
+
 def fit_tag_model(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
                   intrinsics: CameraIntrinsics | None = None, iterations: int = 5,
                   margin_px: float = 0.75, min_side_px: float = 8.0,
-                  max_move_px: float = 0.75, subsamples: int | None = None) -> np.ndarray:
+                  max_move_px: float = 0.75, subsamples: int | None = None,
+                  tol_px: float | None = None) -> np.ndarray:
     """Corners (4, 2) from a least-squares fit of the whole tag's image model.
 
     The image inside the quiet zone is modelled as ``a + sum_k b_k M_k(p)``: M_k is
@@ -178,6 +242,15 @@ def fit_tag_model(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
     rasteriser draws that border as a polygon edge, not a filtered texture edge.
     Tags with a side below ``min_side_px``, failed fits and moves over ``max_move_px``
     keep their input corners (which must already be within a few tenths of a pixel).
+    The iteration stops when no corner moves more than ``tol_px`` (default 1e-3 px,
+    1e-4 on the reference path: the Gauss-Newton steps shrink about 5x per step, so
+    the corners are within ~3e-4 px of convergence, 1 % of their 0.026 px error).
+    Speed (``_FAST_MODEL``, default): each step is one compiled pass over the
+    sub-samples (:mod:`._kernels`), the sub-samples' undistortion is remembered per
+    camera model (:func:`_undistorted_block`), the linear weights are an exact
+    3-variable NNLS of the normal equations and the step solves the 8 x 8 normal
+    equations; the reference path (``_FAST_MODEL = False``: cv2.remap, scipy's nnls,
+    lstsq) gives the same corners within 1e-6 px per step (tests/test_detect_speed.py).
     """
     c = np.asarray(corners_px, dtype=np.float64)
     sides = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)
@@ -204,7 +277,7 @@ def fit_tag_model(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
         return c
     xs, ys = np.meshgrid(np.arange(x0, x1 + 1), np.arange(y0, y1 + 1))
     pix = np.column_stack([xs.ravel(), ys.ravel()]).astype(np.float64)
-    pu = _normalised(pix, intrinsics)
+    pu = _undistorted_block(intrinsics, 1, x0, y0, x1, y1).reshape(-1, 2)
     inside = np.ones(len(pix), dtype=bool)
     mid = op.mean(axis=0)
     for i in range(4):
@@ -219,13 +292,11 @@ def fit_tag_model(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
     if npix < 64:
         return c
     img = gray[pix[:, 1].astype(int), pix[:, 0].astype(int)].astype(np.float64)
-    o = (np.arange(N) + 0.5) / N - 0.5
-    ox, oy = np.meshgrid(o, o)
-    sub = (pix[:, None, :] + np.column_stack([ox.ravel(), oy.ravel()])[None]).reshape(-1, 2)
+    sub_u = _undistorted_block(intrinsics, N, x0, y0, x1, y1).reshape(-1, N * N, 2)[inside]
     # Sub-sample coordinates normalised about the tag (conditioning of the 8 unknowns).
     c0, s0 = cu.mean(axis=0), 0.5 * float(sides.mean())
     Tn = np.array([[1.0 / s0, 0.0, -c0[0] / s0], [0.0, 1.0 / s0, -c0[1] / s0], [0, 0, 1.0]])
-    sx, sy = ((_normalised(sub, intrinsics) - c0) / s0).T
+    sx, sy = ((sub_u.reshape(-1, 2) - c0) / s0).T
     shape = (npix, N * N)
     G = np.linalg.inv(Tn @ H_img_q)   # normalised image -> model cells
     G = G / G[2, 2]
@@ -250,24 +321,55 @@ def fit_tag_model(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
                                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                                for i in range(0, mx.shape[0], step)], axis=0)
 
+    fast = _FAST_MODEL and _kernels is not None
+    if fast:
+        tex = _model_texture(int(tag_id))
+        sxc, syc = np.ascontiguousarray(sx), np.ascontiguousarray(sy)
+        m_buf = np.empty((npix, len(planes)))
+        j_buf = np.empty((npix, len(planes), 8))
     for _ in range(iterations):
-        den, qx, qy, mx, my = sample(G)
-        M = np.column_stack([remap(p[0], mx, my).mean(axis=1, dtype=np.float64)
-                             for p in planes])
+        if fast:
+            den = None
+            gv = np.ascontiguousarray(G, dtype=np.float64).ravel()
+            _kernels.model_accumulate(tex, gv, sxc, syc, N * N, float(R), float(off),
+                                      m_buf, j_buf)
+            M = m_buf
+        else:
+            den, qx, qy, mx, my = sample(G)
+            M = np.column_stack([remap(p[0], mx, my).mean(axis=1, dtype=np.float64)
+                                 for p in planes])
         # black level free, blur weights >= 0 (a mixture of blurs: unconstrained
         # weights of the near-collinear planes blow up and make the fit diverge)
         Mm, im = M.mean(axis=0), img.mean()
-        b = nnls(M - Mm, img - im)[0]
+        if fast:
+            Mc = M - Mm
+            b = _kernels.nnls_gram(Mc.T @ Mc, Mc.T @ (img - im))
+        else:
+            b = nnls(M - Mm, img - im)[0]
         th = np.r_[im - Mm @ b, b]
         r = img - th[0] - M @ b
-        # d(model)/d(q) [per cell], the b_k-weighted texture gradients
-        gx = sum(th[k + 1] * remap(p[1], mx, my) for k, p in enumerate(planes)).ravel() * R
-        gy = sum(th[k + 1] * remap(p[2], mx, my) for k, p in enumerate(planes)).ravel() * R
-        ex, ey = gx / den, gy / den
-        J = np.column_stack([ex * sx, ex * sy, ex, ey * sx, ey * sy, ey,
-                             -(ex * qx + ey * qy) * sx, -(ex * qx + ey * qy) * sy])
-        J = J.reshape(npix, N * N, 8).mean(axis=1)
-        step = np.linalg.lstsq(J, r, rcond=None)[0]
+        if fast:
+            # the footprint-mean Jacobian rows of each plane, mixed by its weight
+            J = np.einsum("ikc,k->ic", j_buf, th[1:])
+        else:
+            # d(model)/d(q) [per cell], the b_k-weighted texture gradients
+            gx = sum(th[k + 1] * remap(p[1], mx, my)
+                     for k, p in enumerate(planes)).ravel() * R
+            gy = sum(th[k + 1] * remap(p[2], mx, my)
+                     for k, p in enumerate(planes)).ravel() * R
+            ex, ey = gx / den, gy / den
+            J = np.column_stack([ex * sx, ex * sy, ex, ey * sx, ey * sy, ey,
+                                 -(ex * qx + ey * qy) * sx, -(ex * qx + ey * qy) * sy])
+            J = J.reshape(npix, N * N, 8).mean(axis=1)
+        if fast:
+            # normal equations: 8 x 8 (LAPACK's least squares on the pixels x 8 matrix
+            # calls threaded BLAS, ms per step on a loaded machine)
+            try:
+                step = np.linalg.solve(J.T @ J, J.T @ r)
+            except np.linalg.LinAlgError:
+                return c
+        else:
+            step = np.linalg.lstsq(J, r, rcond=None)[0]
         if not np.all(np.isfinite(step)):
             return c
         try:
@@ -280,7 +382,7 @@ def fit_tag_model(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
             return c
         G = G_new
         p = p_new
-        if moved < 1e-4:
+        if moved < (tol_px if tol_px is not None else 1e-3 if fast else 1e-4):
             break
     out = _distort(p, intrinsics)
     if not np.all(np.isfinite(out)) or np.max(np.linalg.norm(out - c, axis=1)) > max_move_px:

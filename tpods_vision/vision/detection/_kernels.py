@@ -1,0 +1,136 @@
+"""Compiled (numba) inner loops of the whole-tag model fit
+(:func:`~tpods_vision.vision.detection.refine.fit_tag_model`).
+
+Why: the NumPy form of one Gauss-Newton step samples every model plane and both of its
+derivatives with ``cv2.remap`` into (pixels x sub-samples) arrays, then averages them
+over each pixel's footprint and builds an (N^2 x pixels) x 8 Jacobian: nine full-size
+temporaries per plane and step (about 6 ms a tag at 0.5 m, QVGA). Here one pass per
+step over the sub-samples samples the interleaved planes bilinearly and accumulates,
+per pixel, the footprint means of the model planes and of each plane's 8 Jacobian
+columns; the caller mixes those with the linear blur weights (the Jacobian is linear
+in them, so mixing after averaging is the same sum in another order).
+
+Bilinear sampling: texel centres at integers, border texels replicated (as
+``cv2.remap(..., INTER_LINEAR, BORDER_REPLICATE)``, but with exact weights instead of
+OpenCV's 1/32-texel fixed-point table: model values differ by < 1e-3 of the contrast
+across one texel, corners by < 1e-4 px, tests/test_detect_speed.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def model_accumulate(tex, g, sx, sy, nsub, scale, off, m_out, j_out):  # pragma: no cover
+    """One pass of the tag model over all sub-samples (compiled).
+
+    Parameters
+    ----------
+    tex : float32 (H, W, 3 * K)
+        Per plane k: value, d/dx, d/dy per texel (channels 3k, 3k+1, 3k+2).
+    g : float64 (9,)
+        Normalised image -> model cells homography, row-major, g[8] = 1.
+    sx, sy : float64 (P * nsub,)
+        Normalised (undistorted) sub-sample coordinates, pixel-major.
+    nsub : int
+        Sub-samples per pixel (N^2).
+    scale : float
+        Texels per cell (R).
+    off : float
+        Model cells -> texture cells offset.
+    m_out : float64 (P, K)
+        Footprint mean of each plane.
+    j_out : float64 (P, K, 8)
+        Footprint mean of each plane's Jacobian row against the 8 homography
+        parameters (derivative per cell, i.e. texel gradient x R).
+    """
+    h, w = tex.shape[0], tex.shape[1]
+    kk = m_out.shape[1]
+    npix = m_out.shape[0]
+    inv = 1.0 / nsub
+    acc = np.empty(9 * kk)          # per plane: mean value, 8 Jacobian columns
+    val = np.empty(3 * kk)
+    for i in range(npix):
+        acc[:] = 0.0
+        for j in range(nsub):
+            s = i * nsub + j
+            x = sx[s]
+            y = sy[s]
+            den = g[6] * x + g[7] * y + 1.0
+            qx = (g[0] * x + g[1] * y + g[2]) / den
+            qy = (g[3] * x + g[4] * y + g[5]) / den
+            mx = (qx + off) * scale - 0.5
+            my = (qy + off) * scale - 0.5
+            fx0 = np.floor(mx)
+            fy0 = np.floor(my)
+            ax = mx - fx0
+            ay = my - fy0
+            ix = int(fx0)
+            iy = int(fy0)
+            ix0 = min(max(ix, 0), w - 1)
+            ix1 = min(max(ix + 1, 0), w - 1)
+            iy0 = min(max(iy, 0), h - 1)
+            iy1 = min(max(iy + 1, 0), h - 1)
+            w00 = (1.0 - ax) * (1.0 - ay)
+            w01 = ax * (1.0 - ay)
+            w10 = (1.0 - ax) * ay
+            w11 = ax * ay
+            for c in range(3 * kk):
+                val[c] = (w00 * tex[iy0, ix0, c] + w01 * tex[iy0, ix1, c]
+                          + w10 * tex[iy1, ix0, c] + w11 * tex[iy1, ix1, c])
+            rden = scale / den
+            for k in range(kk):
+                ex = val[3 * k + 1] * rden
+                ey = val[3 * k + 2] * rden
+                qq = -(ex * qx + ey * qy)
+                b = 9 * k
+                acc[b] += val[3 * k]
+                acc[b + 1] += ex * x
+                acc[b + 2] += ex * y
+                acc[b + 3] += ex
+                acc[b + 4] += ey * x
+                acc[b + 5] += ey * y
+                acc[b + 6] += ey
+                acc[b + 7] += qq * x
+                acc[b + 8] += qq * y
+        for k in range(kk):
+            m_out[i, k] = acc[9 * k] * inv
+            for c in range(8):
+                j_out[i, k, c] = acc[9 * k + 1 + c] * inv
+
+
+@njit(cache=True, nogil=True)
+def nnls_gram(q, c):  # pragma: no cover
+    """argmin_{x >= 0} x^T Q x / 2 - c^T x for a small positive-definite Q (K <= 8):
+    the least-squares problem min |A x - y| with x >= 0 given its normal equations
+    (Q = A^T A, c = A^T y). Every active set is tried and the one meeting the KKT
+    conditions (x_S > = 0 solves the free block, gradient >= 0 on the rest) is returned;
+    for positive-definite Q it is unique, i.e. the NNLS solution. Falls back to the
+    feasible candidate of least objective if rounding leaves no exact KKT point."""
+    k = q.shape[0]
+    best = np.zeros(k)
+    best_f = 0.0                 # x = 0
+    tol = 1e-12 * (np.abs(c).max() + 1e-300)
+    for mask in range(1, 1 << k):
+        idx = np.array([j for j in range(k) if (mask >> j) & 1])
+        qs = q[idx][:, idx]
+        cs = c[idx]
+        xs = np.linalg.solve(qs, cs)
+        if xs.min() < 0.0:
+            continue
+        x = np.zeros(k)
+        x[idx] = xs
+        f = 0.5 * (x @ (q @ x)) - c @ x
+        grad = q @ x - c
+        kkt = True
+        for j in range(k):
+            if not (mask >> j) & 1 and grad[j] < -tol:
+                kkt = False
+        if kkt:
+            return x
+        if f < best_f:
+            best, best_f = x, f
+    return best
+
