@@ -63,7 +63,8 @@ Pair = tuple[float, float]
 #: spawn-key element of the randomisation streams (beyond any frame index: the plan's
 #: children of a sequence are (k, 0 .. frames_per_sequence))
 RAND_KEY = 2**32 - 1
-QUANTITIES = ("light", "exposure", "table", "albedo", "tag", "lens", "sensing")
+QUANTITIES = ("light", "exposure", "table", "albedo", "tag", "lens", "sensing", "leds",
+              "distractors")
 _Q = {q: i for i, q in enumerate(QUANTITIES)}
 TAG_FAMILIES = ("tag36h11",)
 TEXTURES = ("granite", "checker")
@@ -78,6 +79,7 @@ class LightRandom:
     elevation_deg: Pair = field(default=(20.0, 85.0), metadata=bounds(0.0, 90.0))
     directional: Pair = field(default=(0.2, 1.2), metadata=bounds(0.0, 2.0))
     ambient: Pair = field(default=(0.15, 0.7), metadata=bounds(0.0, 2.0))
+    color: Pair = field(default=(0.8, 1.0), metadata=bounds(0.0, 2.0))
 
 
 @dataclass(frozen=True)
@@ -139,6 +141,46 @@ class SensingRandom:
 
 
 @dataclass(frozen=True)
+class LedsRandom:
+    """``[randomise.leds]``: LEDs on every side face of every module (per sequence).
+
+    The paper's modules have "cavities on each face for led lights"; their layout here
+    is an assumption: two square emitters per side face at (+-``spacing_mm`` / 2,
+    ``height_mm``) from the face centre (along the face, up), clear of the tag and its
+    quiet zone with the default rig. Each sequence switches them on with probability
+    ``on_probability`` with a radiance drawn from ``radiance``.
+    """
+
+    enabled: bool = False
+    on_probability: float = field(default=0.5, metadata=bounds(0.0, 1.0))
+    radiance: Pair = field(default=(0.5, 1.0), metadata=bounds(0.0, 10.0))
+    size_mm: Pair = field(default=(3.0, 8.0), metadata=bounds(0.5, 20.0))
+    spacing_mm: float = field(default=80.0, metadata=bounds(0.0, 90.0))
+    height_mm: float = field(default=40.0, metadata=bounds(-45.0, 45.0))
+
+
+@dataclass(frozen=True)
+class DistractorsRandom:
+    """``[randomise.distractors]``: objects on the table (per sequence).
+
+    ``count`` objects (uniform integer in [lo, hi]), each a box or a cylinder with a
+    footprint edge / diameter from ``size_mm``, a height from ``height_mm`` capped 2 mm
+    below every tag's lowest corner (a straight sight line from a camera, higher than
+    every tag, to a tag point never dips below that point, so a distractor never hides
+    a tag and the truth's visibility flags stay exact), placed at ``range_m`` from the
+    observer's centre at any bearing and clear of every module at every frame.
+    """
+
+    enabled: bool = False
+    count: tuple[int, int] = field(default=(1, 4), metadata=bounds(0, 32))
+    shapes: tuple[str, ...] = ("box", "cylinder")
+    size_mm: Pair = field(default=(20.0, 80.0), metadata=bounds(1.0, 500.0))
+    height_mm: Pair = field(default=(1.0, 8.0), metadata=bounds(0.1, 500.0))
+    albedo: Pair = field(default=(0.05, 0.95), metadata=bounds(0.0, 1.0))
+    range_m: Pair = field(default=(0.15, 1.2), metadata=bounds(0.0, 10.0))
+
+
+@dataclass(frozen=True)
 class RandomiseSection:
     """``[randomise]``: one sub-table per quantity (module docstring)."""
 
@@ -149,6 +191,8 @@ class RandomiseSection:
     tag: TagRandom = field(default_factory=TagRandom)
     lens: LensRandom = field(default_factory=LensRandom)
     sensing: SensingRandom = field(default_factory=SensingRandom)
+    leds: LedsRandom = field(default_factory=LedsRandom)
+    distractors: DistractorsRandom = field(default_factory=DistractorsRandom)
 
     @property
     def enabled(self) -> tuple[str, ...]:
@@ -161,9 +205,10 @@ class RandomiseSection:
         return bool(self.enabled)
 
 
-_PAIRS = {"light": ("azimuth_deg", "elevation_deg", "directional", "ambient"),
+_PAIRS = {"light": ("azimuth_deg", "elevation_deg", "directional", "ambient", "color"),
           "exposure": ("exposure_ms", "gain"), "table": ("albedo", "contrast", "background"),
-          "albedo": ("body",), "tag": ("edge_mm",)}
+          "albedo": ("body",), "tag": ("edge_mm",), "leds": ("radiance", "size_mm"),
+          "distractors": ("count", "size_mm", "height_mm", "albedo", "range_m")}
 
 
 def validate_section(sec: RandomiseSection, source: str) -> None:
@@ -181,6 +226,10 @@ def validate_section(sec: RandomiseSection, source: str) -> None:
         raise ConfigError(source, "randomise.tag.families",
                           f"a non-empty array of {list(TAG_FAMILIES)} (the only family the "
                           "renderer and detectors implement)", list(sec.tag.families))
+    if not sec.distractors.shapes or any(x not in ("box", "cylinder")
+                                         for x in sec.distractors.shapes):
+        raise ConfigError(source, "randomise.distractors.shapes",
+                          "a non-empty array of 'box' / 'cylinder'", list(sec.distractors.shapes))
     from tpods_vision.vision.sensing.profile import PROFILES
 
     if not sec.sensing.profiles or any(p not in PROFILES for p in sec.sensing.profiles):
@@ -239,6 +288,14 @@ class FrameRandomisation:
         Sensing profile name (``ideal`` when not randomised).
     lenses : dict camera -> LensDraw
         True intrinsics of each camera.
+    light_rgb : (float, float, float)
+        Light colour (multiplies both light terms per channel; white when not drawn).
+    led_radiance, led_size_m : float
+        LEDs of every side face (0 radiance: off, none drawn), emitter edge [m].
+    led_spacing_m, led_height_m : float
+        LED layout on a face: two emitters at (+-spacing / 2, height) from its centre.
+    distractors : tuple of rendering.scene.Distractor
+        Objects on the table.
     """
 
     randomised: tuple[str, ...]
@@ -261,6 +318,24 @@ class FrameRandomisation:
     tag_family: str
     sensing_profile: str
     lenses: dict[str, LensDraw]
+    light_rgb: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    led_radiance: float = 0.0
+    led_size_m: float = 0.0
+    led_spacing_m: float = 0.0
+    led_height_m: float = 0.0
+    distractors: tuple = ()
+
+    def led_specs(self) -> tuple:
+        """The LEDs as ``rendering.scene.LedSpec`` (two per side face; none when off)."""
+        if self.led_radiance <= 0.0 or self.led_size_m <= 0.0:
+            return ()
+        from tpods_vision.rendering.scene import LedSpec
+
+        from tpods_vision.vision.rig import SIDE_FACES
+
+        h = self.led_spacing_m / 2.0
+        return tuple(LedSpec(face=f, y_m=y, z_m=self.led_height_m, size_m=self.led_size_m,
+                             radiance=self.led_radiance) for f in SIDE_FACES for y in (-h, h))
 
 
 def _rng(seed: int, sequence: int, q: str, frame: int | None = None) -> np.random.Generator:
@@ -319,6 +394,16 @@ def draw_sequence(recipe, plan, nominal, sensor0, cameras: tuple[str, ...]
         g = _rng(seed, k, "sensing")
         profile = rz.sensing.profiles[int(g.integers(len(rz.sensing.profiles)))]
     sensor = sequence_sensor(recipe, plan, sensor0, profile)
+    led = (0.0, 0.0, rz.leds.spacing_mm / 1000.0, rz.leds.height_mm / 1000.0)
+    if rz.leds.enabled:
+        g = _rng(seed, k, "leds")
+        on = bool(g.random() < rz.leds.on_probability)
+        rad, size = _u(g, rz.leds.radiance), _u(g, rz.leds.size_mm) / 1000.0
+        if on:
+            led = (rad, size, led[2], led[3])
+    distractors = ()
+    if rz.distractors.enabled:
+        distractors = draw_distractors(recipe, plan, edge_m, _rng(seed, k, "distractors"))
     if rz.lens.enabled:
         g = _rng(seed, k, "lens")
         lenses = {c: draw_lens(nominal, rz.lens, g) for c in cameras}
@@ -330,10 +415,12 @@ def draw_sequence(recipe, plan, nominal, sensor0, cameras: tuple[str, ...]
     out = []
     for i in range(len(plan.times)):
         az, el, dirl, amb = az0, el0, plan.light_intensity, base_light.ambient
+        rgb = (1.0, 1.0, 1.0)
         if rz.light.enabled:
             g = _rng(seed, k, "light", i)
             az, el = _u(g, rz.light.azimuth_deg), _u(g, rz.light.elevation_deg)
             dirl, amb = _u(g, rz.light.directional), _u(g, rz.light.ambient)
+            rgb = (_u(g, rz.light.color), _u(g, rz.light.color), _u(g, rz.light.color))
         exp_s, gain, s_gain = sensor.exposure_s, 1.0, sensor.gain
         if rz.exposure.enabled:
             g = _rng(seed, k, "exposure", i)
@@ -353,8 +440,67 @@ def draw_sequence(recipe, plan, nominal, sensor0, cameras: tuple[str, ...]
             full_well_e=float(sensor.full_well_e), table_texture=texture,
             table_texture_seed=tex_seed, table_albedo=t_alb, table_contrast=t_con,
             background=bg, body_albedo=body, tag_edge_m=edge_m, tag_family=family,
-            sensing_profile=profile, lenses=lenses))
+            sensing_profile=profile, lenses=lenses, light_rgb=rgb, led_radiance=led[0],
+            led_size_m=led[1], led_spacing_m=led[2], led_height_m=led[3],
+            distractors=distractors))
     return out
+
+
+#: half the cube's footprint diagonal [m] (10 cm modules) and the clearance kept to it
+_CUBE_RADIUS_M, _CLEARANCE_M = 0.10 * math.sqrt(2.0) / 2.0, 0.01
+
+
+def distractor_height_cap_m(recipe, edge_m: float) -> float:
+    """Tallest distractor that can hide no tag [m]: 2 mm below the lowest tag corner and
+    camera of the rig (with tag edge ``edge_m``) on a module resting on the table."""
+    from dataclasses import replace
+
+    from tpods_vision.vision.rig import camera_extrinsics, module_tags, tag_corners_t
+
+    rig = replace(recipe.rig, tag_edge_mm=edge_m * 1000.0)
+    cube = 0.10
+    zs = [cube / 2.0 + float(np.min((tag_corners_t(t.edge_m) @ t.T_b_t[:3, :3].T
+                                     + t.T_b_t[:3, 3])[:, 2]))
+          for t in module_tags(0, rig, cube)]
+    zs += [cube / 2.0 + float(camera_extrinsics(f, rig, cube)[2, 3])
+           for f in ("+x", "+y", "-x", "-y")]
+    return min(zs) - 0.002
+
+
+def draw_distractors(recipe, plan, edge_m: float, rng: np.random.Generator) -> tuple:
+    """Distractor objects of one sequence (``rendering.scene.Distractor``); see
+    :class:`DistractorsRandom`. A placement touching a module's clearance at any frame is
+    redrawn (up to 100 times; then that object is left out)."""
+    from tpods_vision.rendering.scene import Distractor
+
+    dz = recipe.randomise.distractors
+    cap = distractor_height_cap_m(recipe, edge_m)
+    lo, hi = dz.count
+    n = int(lo) if lo == hi else int(rng.integers(int(lo), int(hi) + 1))
+    centre = plan.states[0, 0, :2]
+    xy = plan.states[:, :, :2].reshape(-1, 2)
+    out = []
+    for _ in range(n):
+        shape = dz.shapes[int(rng.integers(len(dz.shapes)))]
+        sx = _u(rng, dz.size_mm) / 1000.0
+        sy = sx if shape == "cylinder" else _u(rng, dz.size_mm) / 1000.0
+        h_lo, h_hi = dz.height_mm[0] / 1000.0, min(dz.height_mm[1] / 1000.0, cap)
+        sz = h_hi if h_lo >= h_hi else float(rng.uniform(h_lo, h_hi))
+        albedo = _u(rng, dz.albedo)
+        yaw = float(rng.uniform(0.0, 360.0))
+        radius = (math.hypot(sx, sy) if shape == "box" else sx) / 2.0
+        for _attempt in range(100):
+            r, b = _u(rng, dz.range_m), float(rng.uniform(0.0, 2.0 * math.pi))
+            p = centre + r * np.array([math.cos(b), math.sin(b)])
+            if np.all(np.hypot(*(xy - p).T) > radius + _CUBE_RADIUS_M + _CLEARANCE_M):
+                break
+        else:
+            continue
+        if sz <= 0.0:
+            continue
+        out.append(Distractor(shape=shape, x_m=float(p[0]), y_m=float(p[1]), yaw_deg=yaw,
+                              size_m=(sx, sy, sz), albedo=albedo))
+    return tuple(out)
 
 
 def sequence_sensor(recipe, plan, sensor0, profile: str):
@@ -406,6 +552,13 @@ RANDOM_SCHEMA = pa.schema([
     ("width", pa.int32()), ("height", pa.int32()),
     ("fx", pa.float64()), ("fy", pa.float64()), ("cx", pa.float64()), ("cy", pa.float64()),
     ("dist", pa.list_(pa.float64(), 5)),
+    ("light_rgb", pa.list_(pa.float64(), 3)),
+    ("led_radiance", pa.float64()), ("led_size_m", pa.float64()),
+    ("led_spacing_m", pa.float64()), ("led_height_m", pa.float64()),
+    ("distractors", pa.list_(pa.struct([
+        ("shape", pa.string()), ("x_m", pa.float64()), ("y_m", pa.float64()),
+        ("yaw_deg", pa.float64()), ("size_m", pa.list_(pa.float64(), 3)),
+        ("albedo", pa.float64())]))),
 ])
 
 
@@ -420,13 +573,17 @@ def record_rows(recipe, sequence: int, frames: list[FrameRandomisation], width: 
     F = recipe.dataset.frames_per_sequence
     rows = []
     scalar = [f.name for f in dataclasses.fields(FrameRandomisation)
-              if f.name not in ("randomised", "lenses")]
+              if f.name not in ("randomised", "lenses", "light_rgb", "distractors")]
     for i, fr in enumerate(frames):
         for cam in recipe.cameras:
             ln = fr.lenses[cam]
             row = {"frame": sequence * F + i, "sequence": sequence, "index": i, "camera": cam,
                    "randomised": list(fr.randomised), "width": width, "height": height,
-                   "fx": ln.fx, "fy": ln.fy, "cx": ln.cx, "cy": ln.cy, "dist": list(ln.dist)}
+                   "fx": ln.fx, "fy": ln.fy, "cx": ln.cx, "cy": ln.cy, "dist": list(ln.dist),
+                   "light_rgb": list(fr.light_rgb),
+                   "distractors": [{"shape": d.shape, "x_m": d.x_m, "y_m": d.y_m,
+                                    "yaw_deg": d.yaw_deg, "size_m": list(d.size_m),
+                                    "albedo": d.albedo} for d in fr.distractors]}
             row.update({n: getattr(fr, n) for n in scalar})
             rows.append(row)
     return rows
@@ -463,6 +620,9 @@ def read_records(path) -> list[dict[str, Any]]:
     for j, r in enumerate(rows):
         for name, v in r.items():
             vals = v if isinstance(v, list) else [v]
+            if name == "distractors":
+                vals = [x for d in v for x in (d["x_m"], d["y_m"], d["yaw_deg"], d["albedo"],
+                                               *d["size_m"])]
             if any(isinstance(x, float) and not math.isfinite(x) for x in vals):
                 raise DatasetError(f"{path}: row {j} column {name}: not finite ({v!r})")
         for name in ("fx", "fy", "sensor_gain", "tag_edge_m", "full_well_e"):

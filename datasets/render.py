@@ -158,8 +158,10 @@ class DatasetRenderer:
         rig = self.recipe.rig
         if "tag" in d.randomised:
             rig = replace(rig, tag_edge_mm=d.tag_edge_m * 1000.0)
-        if rig != self.geometry.rig:   # tag size of the sequence: meshes and corners
-            self.geometry = ModuleGeometry(params=self.geometry.params, rig=rig)
+        leds = d.led_specs()
+        if rig != self.geometry.rig or leds != self.geometry.leds:
+            # tag size and LEDs of the sequence: meshes and corners
+            self.geometry = ModuleGeometry(params=self.geometry.params, rig=rig, leds=leds)
             r.use_module_geometry(self.geometry)
             self._tag_pts = self._tag_points(self.geometry)
         sensor = replace(sequence_sensor(self.recipe, plan, self._sensor0, d.sensing_profile),
@@ -167,13 +169,13 @@ class DatasetRenderer:
         r.cfg = replace(r.cfg, sensor=sensor, optics=profile_optics(d.sensing_profile))
         light = self._Light(ambient=d.light_ambient, directional=d.light_directional,
                             azimuth_deg=d.light_azimuth_deg,
-                            elevation_deg=d.light_elevation_deg)
+                            elevation_deg=d.light_elevation_deg, color=d.light_rgb)
         table = self._Table(texture=d.table_texture, texture_px=self.recipe.camera.table_texture_px,
                             albedo=d.table_albedo, contrast=d.table_contrast,
                             texture_seed=d.table_texture_seed)
         scene = self._Scene(seed=self.recipe.dataset.seed, light=light, table=table,
-                            background=d.background,
-                            body_albedo=d.body_albedo).with_states(plan.states[i])
+                            background=d.background, body_albedo=d.body_albedo,
+                            distractors=d.distractors).with_states(plan.states[i])
         t = float(plan.times[i])
         nominal = self._intrinsics0
         lenses = {c: CameraIntrinsics(width=nominal.width, height=nominal.height, fx=ln.fx,

@@ -170,4 +170,4 @@ def test_cli_bad_recipe_is_one_line_exit_2(tmp_path):
 def test_shipped_randomised_recipe_loads():
     rec = load_recipe(config_path("datasets", "randomised.toml"))
     assert rec.randomise.enabled == QUANTITIES
-    assert len(RANDOM_SCHEMA) == 30
+    assert len(RANDOM_SCHEMA) == 36

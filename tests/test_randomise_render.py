@@ -42,13 +42,19 @@ def light_dir(az_deg: float, el_deg: float) -> np.ndarray:
     return np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
 
 
+def luma(rgb) -> float:
+    """BT.601 luma, the gray camera's response to an RGB radiance."""
+    return 0.299 * rgb[0] + 0.587 * rgb[1] + 0.114 * rgb[2]
+
+
 def q8(x: float) -> float:
     """An 8-bit render target's value of x in [0, 1] (round to nearest)."""
     return np.round(np.clip(x, 0.0, 1.0) * 255.0) / 255.0
 
 
-LIGHT = {"light": {"enabled": True, "directional": [0.2, 0.8], "ambient": [0.15, 0.5]},
-         "exposure": {"enabled": True, "exposure_ms": [4.0, 10.0], "gain": [0.5, 1.0],
+LIGHT = {"light": {"enabled": True, "directional": [0.2, 0.6], "ambient": [0.3, 0.5],
+                   "color": [0.6, 1.0]},
+         "exposure": {"enabled": True, "exposure_ms": [6.0, 10.0], "gain": [0.7, 1.0],
                       "reference_exposure_ms": 10.0},
          "albedo": {"enabled": True, "body": [0.2, 0.6]},
          "table": {"enabled": True, "albedo": [0.3, 0.6], "contrast": [0.0, 0.03],
@@ -72,22 +78,22 @@ def lit():
 
 
 def test_light_exposure_gain_albedo_on_the_cube(lit):
-    """Cube face DN = 255 clip(g q8(rho (ambient + directional max(0, n.l)))) with
+    """Cube face DN = 255 clip(g q8(rho (ambient + directional max(0, n.l)) Y(rgb))) with
     g = gain * exposure / reference, n the target's +x face normal, l from the recorded
-    azimuth / elevation."""
+    azimuth / elevation, Y(rgb) the BT.601 luma of the recorded light colour."""
     rec, frames = lit
     ref = rec.randomise.exposure.reference_exposure_ms / 1000.0
     seen = set()
     for d, images, half, truth, _ in frames:
         a, b = images["m0/+x"].astype(int), half["m0/+x"].astype(int)
-        mask = cv2.erode((np.abs(a - b) > 3).astype(np.uint8), np.ones((3, 3), np.uint8))
+        mask = cv2.erode((np.abs(a - b) > 1).astype(np.uint8), np.ones((3, 3), np.uint8))
         assert mask.sum() > 20
         T_w_b1 = np.asarray(truth["modules"][1]["T_w_b"])
         n = T_w_b1[:3, 0]
         g = d.gain * d.exposure_s / ref
         shade = d.light_ambient + d.light_directional * max(
             0.0, float(n @ light_dir(d.light_azimuth_deg, d.light_elevation_deg)))
-        pred = 255.0 * min(1.0, g * q8(d.body_albedo * shade))
+        pred = 255.0 * min(1.0, g * q8(d.body_albedo * shade * luma(d.light_rgb)))
         meas = float(np.median(a[mask > 0]))
         assert abs(meas - pred) <= 1.5, (meas, pred, d)
         seen.add(round(d.body_albedo, 6))
@@ -98,8 +104,9 @@ def test_light_exposure_gain_albedo_on_the_cube(lit):
 def test_background_and_table_albedo(lit):
     """Above the horizon of the observer's -x camera: the background radiance exactly,
     DN = 255 clip(g q8(background)); the table in its bottom rows: mean DN / (255 g
-    (ambient + directional sin el)) = the table albedo (x the texture's tint luma:
-    granite (1, 0.97, 0.92) -> 0.973, checker 1) within the low contrast drawn."""
+    (ambient + directional sin el)) = the table albedo (x the luma of the light colour
+    times the texture's tint: granite (1, 0.97, 0.92), checker white) within the low
+    contrast drawn."""
     rec, frames = lit
     ref = rec.randomise.exposure.reference_exposure_ms / 1000.0
     for d, images, _, _, _ in frames:
@@ -108,7 +115,8 @@ def test_background_and_table_albedo(lit):
         top = img[:40]
         assert np.all(np.abs(top - 255.0 * min(1.0, g * q8(d.background))) <= 1.0), d
         shade = d.light_ambient + d.light_directional * np.sin(np.deg2rad(d.light_elevation_deg))
-        tint = 0.299 + 0.587 * 0.97 + 0.114 * 0.92 if d.table_texture == "granite" else 1.0
+        tint = (0.97, 0.92) if d.table_texture == "granite" else (1.0, 1.0)
+        tint = luma((d.light_rgb[0], d.light_rgb[1] * tint[0], d.light_rgb[2] * tint[1]))
         est = img[-25:].mean() / (255.0 * g * shade) / tint
         assert abs(est / d.table_albedo - 1.0) < 0.05, (est, d.table_albedo, d.table_texture)
 
