@@ -278,3 +278,126 @@ def test_sensing_profile_noise_in_the_image(profile):
     e = d.sensor_gain * q8(0.25) * d.full_well_e     # background 0.25 (not randomised)
     var = 2.0 * ((255.0 / d.full_well_e) ** 2 * (e + d.read_noise_e**2) + 1.0 / 12.0)
     assert abs(diff.var() / var - 1.0) < 0.1, (diff.var(), var)
+
+
+def test_light_colour_per_channel_rgb565():
+    """RGB565 camera: each channel of the cube face is 255 clip(g q8(rho shade rgb_c)),
+    then 5/6/5-bit quantised (bit replication: within 8 / 4 / 8 DN)."""
+    rec, dr = make(LIGHT, camera={"color": "rgb565"}, frames=3, sequences=1)
+    ref = rec.randomise.exposure.reference_exposure_ms / 1000.0
+    plan = plan_sequence(rec, 0)
+    for i, d in enumerate(dr.draws(plan)):
+        images, truth = dr.render_instant(plan, i, d)
+        half, _ = dr.render_instant(plan, i, replace(d, body_albedo=d.body_albedo / 2))
+        a, b = images["m0/+x"].astype(int), half["m0/+x"].astype(int)
+        mask = cv2.erode((np.abs(a - b).max(axis=2) > 8).astype(np.uint8),
+                         np.ones((3, 3), np.uint8))
+        assert mask.sum() > 20
+        n = np.asarray(truth["modules"][1]["T_w_b"])[:3, 0]
+        g = d.gain * d.exposure_s / ref
+        shade = d.light_ambient + d.light_directional * max(
+            0.0, float(n @ light_dir(d.light_azimuth_deg, d.light_elevation_deg)))
+        for c, tol in zip(range(3), (8.5, 4.5, 8.5), strict=True):
+            pred = 255.0 * min(1.0, g * q8(d.body_albedo * shade * d.light_rgb[c]))
+            meas = float(np.median(a[..., c][mask > 0]))
+            assert abs(meas - pred) <= tol, (c, meas, pred, d.light_rgb)
+
+
+def test_leds_on_the_faces():
+    """An LED (emissive) at its recorded place on the target's +x face: the pixel at the
+    independently projected LED centre is 255 clip(g q8(radiance)); sequences with the
+    LEDs off show the darker cube surface there."""
+    rec, dr = make({"leds": {"enabled": True, "on_probability": 0.5, "radiance": [0.6, 0.9],
+                             "size_mm": [10.0, 10.0]}},
+                   camera={"resolution": "QVGA"}, frames=1, sequences=6)
+    nom = openmv_h7("QVGA")
+    states = set()
+    for s in range(6):
+        plan = plan_sequence(rec, s)
+        d = dr.draws(plan)[0]
+        images, truth = dr.render_instant(plan, 0, d)
+        img = images["m0/+x"].astype(float)
+        _, T_c_b = _target_view(truth)
+        h = d.led_spacing_m / 2.0 if d.led_radiance > 0 else 0.04
+        z = d.led_height_m if d.led_radiance > 0 else 0.04
+        for y in (-h, h):
+            p_c = (T_c_b @ np.array([0.05, y, z, 1.0]))[:3]
+            uv, _ = cv2.projectPoints(p_c[None], np.zeros(3), np.zeros(3), nom.K, nom.D)
+            u, v = np.round(uv.reshape(2)).astype(int)
+            if d.led_radiance > 0:
+                pred = 255.0 * min(1.0, d.sensor_gain * q8(d.led_radiance))
+                assert abs(img[v, u] - pred) <= 1.5, (s, img[v, u], pred)
+            else:
+                # the cube surface there: albedo 0.35 x at most (ambient + directional)
+                assert img[v, u] <= 255.0 * 0.35 * (d.light_ambient + d.light_directional) + 2
+        states.add(d.led_radiance > 0)
+    assert states == {True, False}
+
+
+def _distractor_outline(d, n: int = 24) -> np.ndarray:
+    """Points on the edges of a distractor's surface in the world frame (independent of
+    the renderer's mesh): box edges sampled, or the cylinder's top and bottom circles."""
+    sx, sy, sz = d.size_m
+    if d.shape == "box":
+        c = np.array([[-sx, -sy], [sx, -sy], [sx, sy], [-sx, sy]]) / 2.0
+        ring = np.concatenate([c[k] + np.linspace(0, 1, n)[:, None] * (c[(k + 1) % 4] - c[k])
+                               for k in range(4)])
+    else:
+        a = np.linspace(0, 2 * np.pi, 4 * n, endpoint=False)
+        ring = sx / 2.0 * np.column_stack([np.cos(a), np.sin(a)])
+    pts = np.concatenate([np.column_stack([ring, np.full(len(ring), z)]) for z in (0.0, sz)])
+    yaw = np.deg2rad(d.yaw_deg)
+    R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    return pts @ R.T + np.array([d.x_m, d.y_m, 0.0])
+
+
+def test_distractors_where_recorded_and_never_hiding_a_tag():
+    """The pixels a distractor changes lie inside its recorded footprint and height
+    projected (any camera), and fill it (IoU >= 0.8 in the observer's cameras, where no
+    module can stand in front of them); with and without the distractors the truth's
+    visibility flags agree and the detector finds the same tags at the same corners."""
+    rec, dr = make({"distractors": {"enabled": True, "count": [3, 3], "size_mm": [40.0, 80.0],
+                                    "height_mm": [4.0, 8.0], "range_m": [0.15, 0.3]}},
+                   camera={"resolution": "QVGA"}, frames=1, sequences=3)
+    nom = openmv_h7("QVGA")
+    views = 0
+    for s in range(3):
+        plan = plan_sequence(rec, s)
+        d = dr.draws(plan)[0]
+        assert len(d.distractors) == 3
+        with_d, truth = dr.render_instant(plan, 0, d)
+        without, truth0 = dr.render_instant(plan, 0, replace(d, distractors=()))
+        for cam, c in truth["cameras"].items():
+            assert [t["visible"] for t in c["tags"]] == \
+                [t["visible"] for t in truth0["cameras"][cam]["tags"]]
+            T_c_w = np.linalg.inv(np.asarray(c["T_w_c"]))
+            a, b = with_d[cam].astype(int), without[cam].astype(int)
+            changed = np.abs(a - b) > 1
+            hull = np.zeros(a.shape, np.uint8)
+            ok = True
+            for dd in d.distractors:
+                p = _distractor_outline(dd) @ T_c_w[:3, :3].T + T_c_w[:3, 3]
+                if np.any(p[:, 2] < 0.05):
+                    ok = p[:, 2].max() < 0.0  # wholly behind: invisible; else skip the view
+                    if not ok:
+                        break
+                    continue
+                uv, _ = cv2.projectPoints(p, np.zeros(3), np.zeros(3), nom.K, nom.D)
+                cv2.fillConvexPoly(hull, cv2.convexHull(uv.reshape(-1, 2).astype(np.float32)
+                                                        ).astype(np.int32).reshape(-1, 2), 1)
+            if not ok or hull.sum() < 30:
+                continue
+            inside = cv2.dilate(hull, np.ones((3, 3), np.uint8)) > 0
+            # every changed pixel is inside the projected outline (1 px of filtering)
+            assert np.sum(changed & ~inside) <= 0.02 * max(1, changed.sum()), (s, cam)
+            if c["module"] == 0:  # the observer's cameras: nothing hides the distractors
+                # (its own cube is not drawn; the target stands beyond them)
+                inter = np.sum(changed & (hull > 0))
+                union = np.sum(changed | (hull > 0))
+                assert inter / union >= 0.8, (s, cam, inter / union)
+                views += 1
+        for cam in ("m0/+x",):
+            fa, fb = _detect(with_d[cam]), _detect(without[cam])
+            assert sorted(fa) == sorted(fb) and fa
+            assert all(np.max(np.abs(fa[k] - fb[k])) < 0.05 for k in fa)
+    assert views >= 3
