@@ -684,3 +684,30 @@ def from_recipe_dict(data: dict[str, Any], source: str = "<recipe>") -> Randomis
     sec = from_dict(RandomiseSection, data, source=source, prefix="randomise")
     validate_section(sec, source)
     return sec
+
+
+def load_frames(path) -> list[FrameRandomisation]:
+    """Typed records of one ``random/seq_NNNNNN.parquet``: one :class:`FrameRandomisation`
+    per frame (the per-camera rows folded into ``lenses``), in frame order; the inverse
+    of :func:`record_rows` (``draws == load_frames(path)`` for what generate wrote)."""
+    from tpods_vision.rendering.scene import Distractor
+
+    rows = read_records(path)
+    frames: dict[int, list[dict[str, Any]]] = {}
+    for r in rows:
+        frames.setdefault(r["frame"], []).append(r)
+    scalar = [f.name for f in dataclasses.fields(FrameRandomisation)
+              if f.name not in ("randomised", "lenses", "light_rgb", "distractors")]
+    out = []
+    for f in sorted(frames):
+        rs = frames[f]
+        r0 = rs[0]
+        lenses = {r["camera"]: LensDraw(r["fx"], r["fy"], r["cx"], r["cy"], tuple(r["dist"]))
+                  for r in rs}
+        dis = tuple(Distractor(shape=d["shape"], x_m=d["x_m"], y_m=d["y_m"],
+                               yaw_deg=d["yaw_deg"], size_m=tuple(d["size_m"]),
+                               albedo=d["albedo"]) for d in r0["distractors"])
+        out.append(FrameRandomisation(randomised=tuple(r0["randomised"]), lenses=lenses,
+                                      light_rgb=tuple(r0["light_rgb"]), distractors=dis,
+                                      **{n: r0[n] for n in scalar}))
+    return out

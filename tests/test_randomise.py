@@ -171,3 +171,17 @@ def test_shipped_randomised_recipe_loads():
     rec = load_recipe(config_path("datasets", "randomised.toml"))
     assert rec.randomise.enabled == QUANTITIES
     assert len(RANDOM_SCHEMA) == 36
+
+
+def test_typed_records_round_trip(one_worker):
+    """load_frames gives back exactly the draws generate rendered with (typed)."""
+    from tpods_vision.datasets.plan import plan_sequence
+    from tpods_vision.datasets.randomise import draw_sequence, load_frames
+    from tpods_vision.datasets.render import DatasetRenderer
+
+    rec = recipe_from_dict(TINY)
+    dr = DatasetRenderer(rec)
+    for s in range(2):
+        draws = draw_sequence(rec, plan_sequence(rec, s), dr._intrinsics0, dr._sensor0,
+                              rec.cameras)
+        assert load_frames(one_worker / random_path(s)) == draws
