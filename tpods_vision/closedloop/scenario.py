@@ -238,6 +238,10 @@ def check_modules(mods: tuple[ModuleSpec, ...], source: str) -> None:
 
 def scenario_from_dict(data: dict, source: str = "<scenario>") -> Scenario:
     """Validate a parsed scenario table (see :class:`Scenario`)."""
+    if isinstance(data, dict) and data.get("format") == "swarm":
+        raise ConfigError(source, "format", "a two-module scenario here (a multi-module "
+                          "'swarm' scenario runs with `tpods run --scenario`, "
+                          "tpods_vision.swarm)", "swarm")
     data = dict(data)
     modules = _parse_modules(data.pop("modules"), source) if "modules" in data else None
     sc = from_dict(Scenario, data, source=source)

@@ -46,7 +46,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rerun", metavar="FILE.rrd", help="write a Rerun recording as it runs")
 
 
+def swarm_path(arg: str | None) -> Path | None:
+    """The scenario file of ``--scenario`` when it is a multi-module (``format =
+    "swarm"``) scenario, else None (the two-module runner)."""
+    if arg is None:
+        return None
+    from tpods_vision.closedloop.scenario import shipped_scenario
+    from tpods_vision.config import read_toml
+    from tpods_vision.swarm.scenario import is_swarm
+
+    p = Path(arg)
+    path = p if p.suffix == ".toml" or p.exists() else shipped_scenario(arg)
+    return path if is_swarm(read_toml(path)) else None
+
+
 def run(args: argparse.Namespace) -> int:
+    path = swarm_path(args.scenario)
+    if path is not None:
+        return run_swarm(args, path)
     sc = resolve_scenario(args.scenario)
     if args.mode:
         sc = dataclasses.replace(sc, sensing=dataclasses.replace(sc.sensing, mode=args.mode))
@@ -72,4 +89,62 @@ def run(args: argparse.Namespace) -> int:
         print(table(SUMMARY_HEADERS, [summary_rows(sc.name, outcome.summary)],
                     title=f"closed-loop run -> {out}" + ("" if outcome.complete
                                                          else "  (INCOMPLETE)")))
+    return 0 if outcome.complete else 130
+
+
+SWARM_HEADERS = ["track", "est pos RMSE mm", "est yaw RMSE deg", "tracked", "inits", "lost",
+                 "cameras"]
+
+
+def swarm_json(out: Path, outcome) -> dict:
+    """The one JSON object of a multi-module run: ``complete``, ``contacts`` (count),
+    ``formation_rms_mm`` (formation scenarios), per-track estimation RMSE, the summary."""
+    s = outcome.summary
+    obj = {"out": str(out), "complete": outcome.complete, "contacts": s["contacts"],
+           "unplanned_contacts": s["unplanned_contacts"], "off_table": s["off_table"]}
+    if "formation_rms_mm" in s:
+        obj["formation_rms_mm"] = s["formation_rms_mm"]
+    obj["tracks"] = {k: {"est_rmse_pos_mm": v["est_rmse_pos_mm"],
+                         "est_rmse_yaw_deg": v["est_rmse_yaw_deg"]}
+                     for k, v in s["tracks"].items()}
+    obj["summary"] = s
+    return obj
+
+
+def run_swarm(args: argparse.Namespace, path: Path) -> int:
+    """``tpods run`` of a multi-module scenario (tpods_vision.swarm)."""
+    from tpods_vision.closedloop.output import prepare_run_dir
+    from tpods_vision.config import InputError
+    from tpods_vision.swarm.assemble import execute as execute_swarm
+    from tpods_vision.swarm.scenario import check_swarm, load_swarm
+
+    for flag in ("telemetry", "rerun"):
+        if getattr(args, flag):
+            raise InputError(f"--{flag}: not available for multi-module scenarios "
+                             f"({path.name})")
+    sc = load_swarm(path)
+    if args.mode:
+        sc = dataclasses.replace(sc, sensing=dataclasses.replace(sc.sensing, mode=args.mode))
+    if args.duration is not None:
+        sc = dataclasses.replace(sc, duration_s=args.duration)
+    if args.seed is not None:
+        sc = dataclasses.replace(sc, seed=args.seed)
+    check_swarm(sc, "arguments")
+    out = args.out or Path("runs") / f"{sc.name}-{sc.sensing.mode}"
+    prepare_run_dir(out, force=args.force)
+    outcome = execute_swarm(sc, out, progress=True, plots=not args.no_plots)
+    s = outcome.summary
+    if args.json:
+        emit_json(swarm_json(out, outcome))
+    else:
+        rows = [[k, v["est_rmse_pos_mm"], v["est_rmse_yaw_deg"], v["tracked_frac"],
+                 v["inits"], v["lost"], " ".join(v["cameras"])] for k, v in s["tracks"].items()]
+        title = (f"multi-module run {sc.name} ({len(sc.modules)} modules, "
+                 f"{sc.sensing.mode}) -> {out}" + ("" if outcome.complete else " (INCOMPLETE)"))
+        print(table(SWARM_HEADERS, rows, title=title))
+        line = f"contacts {s['contacts']} (unplanned {s['unplanned_contacts']}), " \
+               f"off table {s['off_table']}"
+        if s.get("formation_rms_mm") is not None:
+            line += f", formation RMS {s['formation_rms_mm']:.3g} mm"
+        print(line + f", RTF {s['rtf']:.3g}")
     return 0 if outcome.complete else 130

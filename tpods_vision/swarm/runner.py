@@ -60,6 +60,8 @@ class Track:
     target: int
     ekf: object
     cameras: list[str] = field(default_factory=list)
+    last_accept_t: float | None = None
+    max_gap_s: float = 0.0       # longest time between accepted updates (capture times)
     rows: list[tuple] = field(default_factory=list)   # (t, z_true (3,), z_est (3,), var (3,))
 
 
@@ -193,6 +195,9 @@ class SwarmRunner:
         self.received: dict[tuple[int, int, int], tuple[float, np.ndarray, np.ndarray]] = {}
         self.link_counts = {"sent": 0, "lost": 0, "delivered": 0}
         self.tracks: dict[tuple[int, int], Track] = {}
+        # composed goal estimates (modules with a via): i -> [(t, z_true3, z_est3, P33)]
+        self.composed: dict[int, list[tuple]] = {i: [] for i in self.controllers
+                                                 if sc.modules[i].goal.via}
         self.pending: list[tuple[int, int, object]] = []
         self.monitor = ContactMonitor(self.edge_m, sc.contact.table_m, self._planned)
         self.module_rows: list[ModuleRow] = []
@@ -269,6 +274,9 @@ class SwarmRunner:
             tr = self._track(o, m.target)
             r = tr.ekf.update(m)
             if r.accepted:
+                if tr.last_accept_t is not None:
+                    tr.max_gap_s = max(tr.max_gap_s, m.t - tr.last_accept_t)
+                tr.last_accept_t = m.t
                 for c in m.cameras:
                     if not tr.cameras or tr.cameras[-1] != c:
                         tr.cameras.append(c)
@@ -377,6 +385,10 @@ class SwarmRunner:
         j = self.goal_frame.get(i)
         if i in self.controllers:
             est = self._table_estimate(i) if j == -1 else self._estimate(i, j)
+            if i in self.composed and j is not None and j >= 0:
+                zt = relative_state(self.states[i], self.states[j])[:3]
+                self.composed[i].append((self.t, zt, None if est is None else est[0][:3].copy(),
+                                         None if est is None else est[1][:3, :3].copy()))
             if est is not None and np.all(np.isfinite(est[0])):
                 has = True
                 z = est[0]
@@ -385,8 +397,8 @@ class SwarmRunner:
                 obstacles = []
                 g = self.sc.modules[i].goal
                 for k in range(self.n):
-                    if k in (i, j):
-                        continue
+                    if k in (i, j) or self._planned(i, k, self.t):
+                        continue            # a docking partner is no obstacle
                     zk = self._own(i, k)
                     if zk is not None:
                         obstacles.append(goal_frame_position(z, zk[0]))
@@ -496,7 +508,8 @@ def summarize(r: SwarmRunner, wall: float, complete: bool) -> dict:
         d = {"inits": int(tr.ekf.stats.get("init", 0)), "lost": int(tr.ekf.stats.get("lost", 0)),
              "accepted": int(tr.ekf.counters.get("accepted", 0)),
              "gated": int(tr.ekf.counters.get("gated", 0)), "cameras": list(tr.cameras),
-             "tracked_frac": float(ok.mean()) if ok.size else 0.0}
+             "tracked_frac": float(ok.mean()) if ok.size else 0.0,
+             "max_gap_s": tr.max_gap_s}
         if ok.any():
             e = ze[ok] - zt[ok]
             e[:, 2] = wrap_angle(e[:, 2])
@@ -506,6 +519,22 @@ def summarize(r: SwarmRunner, wall: float, complete: bool) -> dict:
             d["est_rmse_pos_mm"] = d["est_rmse_yaw_deg"] = None
         tracks[track_key(sc, o, tg)] = d
     out["tracks"] = tracks
+    comp = {}
+    for i, rows in r.composed.items():
+        g = sc.modules[i].goal
+        ok = [(zt, ze, P) for _, zt, ze, P in rows if ze is not None]
+        d = {"available_frac": len(ok) / max(len(rows), 1)}
+        if ok:
+            e = np.array([ze - zt for zt, ze, _ in ok])
+            e[:, 2] = wrap_angle(e[:, 2])
+            nees = [float(ei @ np.linalg.solve(P, ei)) for ei, (_, _, P) in zip(e, ok,
+                                                                                 strict=True)]
+            d.update(est_rmse_pos_mm=1000 * float(np.sqrt(np.mean(np.sum(e[:, :2] ** 2, 1)))),
+                     est_rmse_yaw_deg=float(np.degrees(np.sqrt(np.mean(e[:, 2] ** 2)))),
+                     nees_mean=float(np.mean(nees)))
+        comp[f"{names[i]}->{g.relative_to} via {g.via}"] = d
+    if comp:
+        out["composed"] = comp
     out["link"] = dict(r.link_counts)
     out["impulse_Ns"] = {names[i]: float(np.sum(r.banks[i].impulse_Ns)) for i in r.active}
     out["camera_images"] = r.camera_images

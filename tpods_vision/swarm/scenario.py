@@ -300,3 +300,32 @@ def load_swarm(path: str | Path) -> SwarmScenario:
     if sc.module_config and not Path(sc.module_config).is_absolute():
         sc = replace(sc, module_config=str((p.parent / sc.module_config).resolve()))
     return sc
+
+
+def convoy_scenario(n: int, mode: str = "vision", duration_s: float = 2.0, seed: int = 0,
+                    spacing_m: float = 0.35) -> SwarmScenario:
+    """A synthetic N-module scenario for cost studies: modules in rows of up to four along
+    +x, all facing +x, ``spacing_m`` apart; the front module of each row is passive, each
+    other one holds its initial pose relative to the module in front of it (its +x
+    camera sees that module's -x face)."""
+    if n < 2:
+        raise ValueError(f"n: expected at least 2 modules, got {n}")
+    per_row = 4 if n > 4 else n
+    mods = []
+    for k in range(n):
+        row, col = divmod(k, per_row)
+        x, y = col * spacing_m, row * spacing_m
+        front = col == per_row - 1 or k == n - 1
+        name = f"m{k}"
+        if front:
+            mods.append(SwarmModule(name=name, role="passive", state=(x, y, 0, 0, 0, 0),
+                                    observe=True))
+        else:
+            mods.append(SwarmModule(name=name, role="active", state=(x, y, 0, 0, 0, 0),
+                                    goal=ModuleGoal(relative_to=f"m{k + 1}",
+                                                    pose=(-spacing_m, 0.0, 0.0))))
+    sc = SwarmScenario(name=f"convoy-{n}", duration_s=duration_s, seed=seed, modules=tuple(mods),
+                       sensing=Sensing(mode=mode),
+                       estimator={"q_target_accel": 1e-5, "q_target_alpha": 1e-4})
+    check_swarm(sc, f"convoy_scenario({n})")
+    return sc
