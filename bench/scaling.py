@@ -1,0 +1,161 @@
+"""Cost against the number of modules: rendered vs corner-projection sensing (issue 14).
+
+For N = 2, 4, 8, 16 modules (four cameras each) the N-module runner
+(:mod:`tpods_vision.swarm`, ``convoy_scenario(N)``: rows of four modules along +x, each
+holding its place behind the next) flies ``--duration`` simulated seconds twice:
+
+* rendered: every observer's cameras rendered in one ``Renderer.render`` call per
+  10 Hz epoch (one atlas, one read-back), AprilTag detection per camera, PnP and EKF per
+  (observer, target) track;
+* projection: the corner-projection sensor
+  (:class:`tpods_vision.vision.sensing.projection.ProjectionSwarmSensor`: one vectorised
+  projection of every camera per epoch, corner noise, the same pose stage);
+
+and prints the cost per simulated second of each stage (the runner's timers: render
+(projection for the fast path), detect (noise for the fast path), pnp, ekf, control,
+dynamics (PWM / valves and ``Plant.step_batch`` at 1 ms), contact), the real-time factor
+(simulated / wall time) and the total cost per camera relative to N = 2 (1.0 = linear
+in cameras). A last table times the batched plant step alone
+(:class:`tpods_vision.model.batch.BatchDynamics`: one ``ThrusterBank(batch=(N,))`` and
+``step_batch`` per 1 ms step) against one bank and ``Plant.step`` per module.
+
+Goals (issue 14): rendered RTF >= 0.3 and projection RTF >= 20 at N = 16; cost no worse
+than linear in cameras. The machine is shared: figures are wall times under the load
+printed with the machine line.
+
+Usage::
+
+    .venv/bin/python bench/scaling.py                 # N = 2 4 8 16, 1 s simulated
+    .venv/bin/python bench/scaling.py --n 2 4 --duration 0.5 --paths projection
+    .venv/bin/python bench/scaling.py --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+from tpods_vision.report import emit_json, machine_info, table
+
+STAGES = ("render", "detect", "pnp", "ekf", "control", "dynamics", "contact")
+GOALS = {"rendered": 0.3, "projection": 20.0}
+
+
+def run_path(n: int, path: str, duration: float, seed: int = 0) -> dict:
+    """One swarm run of ``n`` modules with ``path`` sensing; its cost per stage."""
+    from tpods_vision.swarm.assemble import build_runner
+    from tpods_vision.swarm.scenario import convoy_scenario
+    from tpods_vision.vision.sensing.projection import build_projection_swarm
+
+    sc = convoy_scenario(n, mode="vision", duration_s=duration, seed=seed)
+    factory = build_projection_swarm(sc) if path == "projection" else None
+    runner = build_runner(sc, sensor_factory=factory)
+    t0 = time.perf_counter()
+    out = runner.run()
+    wall = time.perf_counter() - t0
+    per = {k: float(out.summary["s_per_sim_s"].get(k, 0.0)) for k in STAGES}
+    total = sum(per.values())
+    rmse = [v.get("est_rmse_pos_mm") for v in out.summary["tracks"].values()]
+    rmse = [r for r in rmse if r is not None and np.isfinite(r)]
+    return {"n": n, "cameras": 4 * n, "path": path, "stages_s_per_sim_s": per,
+            "total_s_per_sim_s": total, "rtf": float(out.summary["rtf"]),
+            "wall_s": wall, "tracks": len(out.summary["tracks"]),
+            "est_rmse_pos_mm_median": float(np.median(rmse)) if rmse else None}
+
+
+def dynamics_cost(n: int, steps: int = 1000) -> dict:
+    """Wall time per simulated second [s] of N modules' PWM chain + rigid body at 1 ms:
+    batched (one bank, ``step_batch``) and per module (N banks, ``Plant.step``)."""
+    from tpods_vision.model.actuators import ActuatorConfig, ThrusterBank
+    from tpods_vision.model.batch import BatchDynamics, BatchPlant
+    from tpods_vision.model.dynamics import Plant
+
+    p, cfg, dt = Plant(), ActuatorConfig(), 1e-3
+    rng = np.random.default_rng(0)
+    cmds = rng.uniform(0.0, p.params.thrust_max_N, size=(steps // 100 + 1, n, 4))
+    dyn = BatchDynamics(BatchPlant.of(p, n),
+                        ThrusterBank(cfg, 4, p.params.thrust_max_N, batch=(n,)),
+                        np.zeros((n, 6)))
+    t0 = time.perf_counter()
+    for k in range(steps):
+        if k % 100 == 0:
+            dyn.command(cmds[k // 100], k * dt)
+        dyn.step(dt)
+    batched = time.perf_counter() - t0
+    banks = [ThrusterBank(cfg, 4, p.params.thrust_max_N) for _ in range(n)]
+    s = np.zeros((n, 6))
+    t0 = time.perf_counter()
+    for k in range(steps):
+        if k % 100 == 0:
+            for i, b in enumerate(banks):
+                b.command(cmds[k // 100, i], k * dt)
+        s = np.array([p.step(s[i], banks[i].step(dt), dt) for i in range(n)])
+    separate = time.perf_counter() - t0
+    sim = steps * dt
+    return {"n": n, "batched_s_per_sim_s": batched / sim, "separate_s_per_sim_s": separate / sim,
+            "speedup": separate / batched if batched > 0 else None,
+            "max_state_diff": float(np.max(np.abs(dyn.states - s)))}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, nargs="+", default=[2, 4, 8, 16],
+                    help="module counts (default 2 4 8 16)")
+    ap.add_argument("--duration", type=float, default=1.0,
+                    help="simulated seconds per run (default 1)")
+    ap.add_argument("--paths", nargs="+", default=["rendered", "projection"],
+                    choices=["rendered", "projection"])
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    args = ap.parse_args(argv)
+    if any(n < 2 for n in args.n):
+        print("scaling: error: --n: every module count must be >= 2", file=sys.stderr)
+        return 2
+    if not (np.isfinite(args.duration) and args.duration > 0):
+        print(f"scaling: error: --duration: expected a positive number of seconds, got "
+              f"{args.duration}", file=sys.stderr)
+        return 2
+    info = machine_info()
+    info["load_1min"] = os.getloadavg()[0]
+    rows = []
+    for path in args.paths:
+        for n in args.n:
+            rows.append(run_path(n, path, args.duration))
+    dyn = [dynamics_cost(n) for n in args.n]
+    base = {}
+    for r in rows:
+        per_cam = r["total_s_per_sim_s"] / r["cameras"]
+        base.setdefault(r["path"], per_cam)
+        r["per_camera_vs_first"] = per_cam / base[r["path"]]
+        r["goal_rtf"] = GOALS[r["path"]] if r["n"] == 16 else None
+        r["goal_met"] = (r["rtf"] >= GOALS[r["path"]]) if r["n"] == 16 else None
+    info["load_1min_end"] = os.getloadavg()[0]
+    if args.json:
+        emit_json({"machine": info, "duration_s": args.duration, "runs": rows,
+                   "dynamics": dyn})
+        return 0
+    print(f"machine: {info}")
+    heads = ["path", "N", "cams"] + [f"{s} s/s" for s in STAGES] + \
+        ["total s/s", "RTF", "per cam vs N0", "goal", "tracks", "pos RMSE mm"]
+    body = []
+    for r in rows:
+        st = r["stages_s_per_sim_s"]
+        goal = "" if r["goal_met"] is None else \
+            (f">= {r['goal_rtf']:g}: " + ("met" if r["goal_met"] else "NOT met"))
+        body.append([r["path"], r["n"], r["cameras"]] + [st[s] for s in STAGES]
+                    + [r["total_s_per_sim_s"], r["rtf"], r["per_camera_vs_first"], goal,
+                       r["tracks"], r["est_rmse_pos_mm_median"]])
+    print(table(heads, body, title=f"tpods scaling: cost per simulated second by stage "
+                                   f"({args.duration:g} s simulated per run)"))
+    print(table(["N", "batched s/s", "per-module s/s", "speedup", "max |diff|"],
+                [[d["n"], d["batched_s_per_sim_s"], d["separate_s_per_sim_s"], d["speedup"],
+                  d["max_state_diff"]] for d in dyn],
+                title="PWM chain + rigid body at 1 ms: BatchDynamics vs per-module"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
