@@ -432,6 +432,15 @@ def card_rows(card: DatasetCard) -> list[list[Any]]:
             f"{f}={_fmt(getattr(d, f))}" for f in DIST_FIELDS)])
     rows += [["visibility", k, v] for k, v in asdict(card.visibility).items()]
     rows += [["generator", k, v] for k, v in card.generator.items()]
+
+    def flat(prefix: str, d: dict[str, Any]) -> None:
+        for k, v in d.items():
+            if isinstance(v, dict):
+                flat(f"{prefix}{k}.", v)
+            elif v is not None:
+                rows.append(["recipe", f"{prefix}{k}", _toml_value(v)])
+
+    flat("", card.recipe)
     rows.append(["files", "contact_sheet", card.contact_sheet])
     return rows
 

@@ -209,7 +209,7 @@ def test_info_prints_the_card(ds_dir, card, capsys, tmp_path):
     assert tpods(["dataset", "info", str(ds_dir)]) == 0
     out = capsys.readouterr().out
     for k in ("range_m", "view_angle_deg", "tag_edge_px", "images_with_visible_tag",
-              "visible_fraction", "seed"):
+              "visible_fraction", "seed", "scene.range_m", "[0.3, 0.8]"):
         assert k in out
     med = card.statistics["tag_edge_px"].median
     assert f"{med:.4g}" in out

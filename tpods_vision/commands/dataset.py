@@ -196,10 +196,11 @@ def _info(args: argparse.Namespace) -> int:
     if args.json:
         emit_json(info)
     else:
-        rows = [r for r in card_rows(card) if r[0] != "statistics"]
+        rows = [r for r in card_rows(card) if r[0] != "statistics" and r[:2] != ["seeds", "rule"]]
         rows[-1] = ["files", "contact_sheet", info["contact_sheet"]]
         print(table(["section", "quantity", "value"], rows,
                     title=f"dataset {args.dir} (the card: {Path(args.dir) / 'README.md'})"))
+        print(f"seeds: {card.seed_rule}")
         print()
         print(table(["statistic", *DIST_FIELDS, "meaning"],
                     [[k, *(getattr(d, f) for f in DIST_FIELDS), STAT_DOC[k]]
