@@ -1,0 +1,76 @@
+"""Reuse of a still camera's radiance (Renderer._still_cameras): the same bits as
+drawing it, and only where no other module can be in its view."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from tpods_vision.rendering.renderer import Renderer
+from tpods_vision.rendering.scene import ModuleState, SceneConfig, load_scene
+
+
+@pytest.fixture(scope="module")
+def pair() -> tuple[Renderer, Renderer]:
+    fresh = Renderer()
+    fresh.reuse_still = False        # draws every camera every time
+    return Renderer(), fresh
+
+
+def _sees_other_module(truth: dict, cam: str) -> bool:
+    c = next(c for c in truth["cameras"] if c["name"] == cam)
+    return any(t["in_image"] for t in c["tags"] if t["module"] != c["module"])
+
+
+def _same(a, b) -> None:
+    assert a.images.keys() == b.images.keys()
+    for name in a.images:
+        np.testing.assert_array_equal(a.images[name], b.images[name], err_msg=name)
+    assert a.truth == b.truth
+
+
+def test_still_cameras_give_the_same_bits(pair) -> None:
+    """Two static modules facing each other: from the second frame on the six cameras
+    that look away from the other module reuse their radiance (new noise each frame),
+    the two facing cameras are drawn; every image is the bits of a renderer that draws
+    all cameras."""
+    reuse, fresh = pair
+    scene = load_scene()
+    for i, t in enumerate((0.1, 0.2, 0.3)):
+        a, b = reuse.render(scene, t), fresh.render(scene, t)
+        _same(a, b)
+        assert fresh.last_still == ()
+        if i == 0:
+            continue
+        still = set(reuse.last_still)
+        facing = {n for n in a.images if _sees_other_module(a.truth, n)}
+        assert facing == {"m0/+x", "m1/+x"}
+        assert still == set(a.images) - facing
+    # the noise is new each frame: a reused camera's image changes between frames
+    c = reuse.render(scene, 0.4)
+    assert "m0/-x" in reuse.last_still
+    assert not np.array_equal(a.images["m0/-x"], c.images["m0/-x"])
+
+
+def test_module_entering_the_view_is_drawn(pair) -> None:
+    """m0/+x first sees no module (reused on the second frame); when m1 moves into its
+    view (m0 unchanged: the same camera pose) it is drawn again, and m1's own cameras,
+    which moved, are drawn too."""
+    reuse, fresh = pair
+    away = SceneConfig(seed=3, modules=(ModuleState(0.0, 0.0, 0.0),
+                                        ModuleState(-0.1, -1.5, 0.0)))
+    ahead = SceneConfig(seed=3, modules=(ModuleState(0.0, 0.0, 0.0),
+                                         ModuleState(0.5, 0.02, 180.0)))
+    a0 = reuse.render(away, 0.0)
+    assert not _sees_other_module(a0.truth, "m0/+x")
+    a1 = reuse.render(away, 0.1)
+    assert "m0/+x" in reuse.last_still
+    _same(a1, fresh.render(away, 0.1))
+    b = reuse.render(ahead, 0.2)
+    assert _sees_other_module(b.truth, "m0/+x")
+    assert "m0/+x" not in reuse.last_still
+    assert not any(n.startswith("m1/") for n in reuse.last_still)
+    _same(b, fresh.render(ahead, 0.2))
+    # a subset render (the on-camera loop's) reuses too, with the same bits
+    sub = reuse.render(ahead, 0.3, cameras=["m0/-x", "m0/+x"])
+    assert reuse.last_still == ("m0/-x",)
+    _same(sub, fresh.render(ahead, 0.3, cameras=["m0/-x", "m0/+x"]))
