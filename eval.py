@@ -2,8 +2,9 @@
 """Evaluate the estimator and the closed loop against ground truth.
 
 ``python eval.py`` runs the default scenario set (static target at 0.5 m and a
-target on the paper's sinusoid, each with vision and with motion-capture feedback)
-and prints one table; ``python eval.py --help`` lists the options (``--json``,
+target on the paper's sinusoid, each with vision and with motion-capture feedback,
+plus the multi-module ``formation-4`` with vision and with motion capture) and prints
+one table; ``python eval.py --help`` lists the options (``--json``,
 ``--dataset DIR``, ``--out DIR``). Same as ``tpods eval``.
 """
 

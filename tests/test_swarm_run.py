@@ -162,3 +162,20 @@ def test_handoff_keeps_one_track_through_the_camera_change():
     tr = s["tracks"]["obs->tgt"]
     assert tr["cameras"] == ["m0/+x", "m0/+y"]
     assert tr["inits"] == 1 and tr["lost"] == 0
+
+
+def test_eval_multi_module_rows(tmp_path):
+    """tpods eval's multi-module part: formation-4 run and tabled (mocap only, short)."""
+    import argparse
+
+    from tpods_vision.commands.eval import HEADERS, _formation_ratio, _multi_row, _run_multi
+
+    args = argparse.Namespace(only="mocap", duration_scale=0.02, out=tmp_path)
+    multi = _run_multi(args, ["ideal"])
+    assert [n for n, _, _ in multi] == ["formation-4-mocap"]
+    name, out, o = multi[0]
+    assert o.complete and (out / "run.json").is_file()
+    row = _multi_row(name, o.summary)
+    assert len(row) == len(HEADERS) and row[0] == name
+    assert row[9] == o.summary["formation_rms_mm"] and row[9] is not None
+    assert _formation_ratio(multi) == {}      # no vision twin

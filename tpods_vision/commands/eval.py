@@ -1,7 +1,8 @@
 """``tpods eval`` (and top-level ``python eval.py``): the default evaluation suite.
 
 Runs the default scenario set (a static target at 0.5 m and a target on the
-paper's 0.2 m / 30 s sinusoid, each with vision and with motion-capture feedback),
+paper's 0.2 m / 30 s sinusoid, each with vision and with motion-capture feedback;
+then the multi-module ``formation-4``, tpods_vision.swarm, with vision and mocap),
 prints one table (estimation error against ground truth by range bin, NEES/NIS,
 detection rate, closed-loop tracking error, fuel, per-stage time, real-time
 factor), writes every run and a ``report.md`` embedding the plots.
@@ -28,6 +29,13 @@ DEFAULT_SET = (
     ("sine", "vision", 0.1, 30.0, "ideal"),
     ("sine", "vision", 0.1, 30.0, "openmv-h7"),
     ("sine", "mocap", 0.02, 30.0, None),
+)
+
+#: multi-module runs (tpods_vision.swarm): (shipped swarm scenario, sensing mode); the
+#: vision run uses the ideal profile, its mocap twin gives the formation-error ratio
+MULTI_SET = (
+    ("formation-4", "vision"),
+    ("formation-4", "mocap"),
 )
 
 HEADERS = ["run", "pos RMSE mm", "yaw RMSE deg", "RMSE by range mm", "NEES", "NEES 95%",
@@ -100,9 +108,13 @@ def run(args: argparse.Namespace) -> int:
         prepare_run_dir(out, force=True)   # the suite's own folders: rerun replaces runs
         outcome = execute(sc, out, progress=True)
         results.append((sc.name, out, outcome))
+    multi = _run_multi(args, profiles)
     wall = time.perf_counter() - t0
     rows = [_row(n, o.summary) for n, _, o in results]
+    rows += [_multi_row(n, o.summary) for n, _, o in multi]
     ratio = _vision_vs_mocap(results)
+    ratio.update(_formation_ratio(multi))
+    results = results + multi
     text = table(HEADERS, rows, title="tpods eval: closed-loop vision vs motion capture "
                  "(errors against ground truth; times per controller step)")
     report = _report_md(results, text, ratio, wall)
@@ -158,8 +170,58 @@ def _report_md(results, text: str, ratio: dict, wall: float) -> str:
     lines += [f"- total wall time: {wall:.1f} s", ""]
     for name, out, o in results:
         lines += [f"## {name}", "", f"complete: {o.complete}; directory `{out.name}/`", ""]
-        for png in ("trajectory.png", "errors.png", "thrusts.png", "frames.png"):
+        for png in ("trajectory.png", "errors.png", "thrusts.png", "frames.png", "paths.png",
+                    "formation.png"):
             if (out / png).exists():
                 lines.append(f"![{name} {png}]({out.name}/{png})")
         lines.append("")
     return "\n".join(lines) + "\n"
+
+
+def _run_multi(args: argparse.Namespace, profiles: list[str]) -> list:
+    """The multi-module runs (:data:`MULTI_SET`), durations (and the settle time of the
+    formation error) scaled by ``--duration-scale``."""
+    from tpods_vision.closedloop.output import prepare_run_dir
+    from tpods_vision.closedloop.scenario import shipped_scenario
+    from tpods_vision.swarm.assemble import execute as execute_swarm
+    from tpods_vision.swarm.scenario import check_swarm, load_swarm
+
+    out_runs = []
+    for name, mode in MULTI_SET:
+        if (args.only and mode != args.only) or (mode == "vision" and "ideal" not in profiles):
+            continue
+        sc = load_swarm(shipped_scenario(name))
+        scale = args.duration_scale
+        sc = dataclasses.replace(
+            sc, name=f"{name}-{mode}", duration_s=min(3600.0, sc.duration_s * scale),
+            settle_s=sc.settle * scale, sensing=dataclasses.replace(sc.sensing, mode=mode))
+        check_swarm(sc, "--duration-scale")
+        out = args.out / sc.name
+        prepare_run_dir(out, force=True)
+        out_runs.append((sc.name, out, execute_swarm(sc, out, progress=True)))
+    return out_runs
+
+
+def _multi_row(name: str, s: dict) -> list:
+    """A multi-module run in the suite's table: estimation figures pooled over every
+    (observer, target) track; "track RMS" is the formation error (goal position error of
+    every active module over the settled window); fuel summed over the modules; times
+    per controller step of the whole loop."""
+    ms = s.get("ms_per_step", {})
+    return [name, s.get("est_rmse_pos_mm"), s.get("est_rmse_yaw_deg"),
+            f"{len(s.get('tracks', {}))} tracks", s.get("nees_mean"), None, None, None, None,
+            s.get("formation_rms_mm"), sum(s.get("impulse_Ns", {}).values()),
+            sum(s.get("valve_open_s", {}).values()), ms.get("render"), ms.get("detect"),
+            ms.get("pnp"), ms.get("ekf"), ms.get("control"), s.get("rtf")]
+
+
+def _formation_ratio(multi) -> dict:
+    """Formation RMS error of the vision run over its mocap twin (key ``<scenario>``)."""
+    by = {n: o.summary for n, _, o in multi}
+    out = {}
+    for n, s in by.items():
+        m = by.get(n.removesuffix("-vision") + "-mocap") if n.endswith("-vision") else None
+        if m and s.get("formation_rms_mm") is not None and m.get("formation_rms_mm"):
+            out[n.removesuffix("-vision") + " formation"] = \
+                s["formation_rms_mm"] / m["formation_rms_mm"]
+    return out

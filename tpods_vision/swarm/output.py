@@ -68,7 +68,7 @@ def track_columns(outcome: SwarmOutcome) -> dict:
                                              "true_psi", "est_px", "est_py", "est_psi",
                                              "var_px", "var_py", "var_psi")}
     for (o, tg), tr in sorted(outcome.tracks.items()):
-        for t, zt, ze, var in tr.rows:
+        for t, zt, ze, var, _ in tr.rows:
             cols["t"].append(t)
             cols["observer"].append(o)
             cols["target"].append(tg)

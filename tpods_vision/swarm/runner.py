@@ -62,7 +62,8 @@ class Track:
     cameras: list[str] = field(default_factory=list)
     last_accept_t: float | None = None
     max_gap_s: float = 0.0       # longest time between accepted updates (capture times)
-    rows: list[tuple] = field(default_factory=list)   # (t, z_true (3,), z_est (3,), var (3,))
+    # (t, z_true (3,), z_est (3,), var (3,), P (3, 3)) per controller step
+    rows: list[tuple] = field(default_factory=list)
 
 
 @dataclass
@@ -342,10 +343,10 @@ class SwarmRunner:
             zt = relative_state(self.states[o], self.states[tg])[:3]
             if tr.ekf.initialised:
                 ze = np.asarray(tr.ekf.x, dtype=float)[:3].reshape(-1)
-                var = np.diag(np.asarray(tr.ekf.P, dtype=float))[:3]
+                P3 = np.asarray(tr.ekf.P, dtype=float)[:3, :3].copy()
             else:
-                ze = var = np.full(3, np.nan)
-            tr.rows.append((t, zt, ze.copy(), var.copy()))
+                ze, P3 = np.full(3, np.nan), np.full((3, 3), np.nan)
+            tr.rows.append((t, zt, ze.copy(), np.diag(P3).copy(), P3))
 
     def _link_receive(self) -> None:
         keep = []
@@ -501,6 +502,7 @@ def summarize(r: SwarmRunner, wall: float, complete: bool) -> dict:
     if sc.formation:
         out["formation_rms_mm"] = 1000 * float(np.sqrt(np.mean(sq_all))) if sq_all else None
     tracks = {}
+    pooled: list[tuple[np.ndarray, list[float]]] = []
     for (o, tg), tr in sorted(r.tracks.items()):
         zt = np.array([row[1] for row in tr.rows]).reshape(-1, 3)
         ze = np.array([row[2] for row in tr.rows]).reshape(-1, 3)
@@ -515,10 +517,21 @@ def summarize(r: SwarmRunner, wall: float, complete: bool) -> dict:
             e[:, 2] = wrap_angle(e[:, 2])
             d["est_rmse_pos_mm"] = 1000 * float(np.sqrt(np.mean(np.sum(e[:, :2] ** 2, axis=1))))
             d["est_rmse_yaw_deg"] = float(np.degrees(np.sqrt(np.mean(e[:, 2] ** 2))))
+            P3 = [row[4] for row, good in zip(tr.rows, ok, strict=True) if good]
+            nees = [float(ei @ np.linalg.solve(P, ei)) for ei, P in zip(e, P3, strict=True)]
+            d["nees_mean"] = float(np.mean(nees))
+            pooled.append((e, nees))
         else:
             d["est_rmse_pos_mm"] = d["est_rmse_yaw_deg"] = None
         tracks[track_key(sc, o, tg)] = d
     out["tracks"] = tracks
+    if pooled:     # every track's samples together
+        e = np.concatenate([p[0] for p in pooled])
+        out["est_rmse_pos_mm"] = 1000 * float(np.sqrt(np.mean(np.sum(e[:, :2] ** 2, axis=1))))
+        out["est_rmse_yaw_deg"] = float(np.degrees(np.sqrt(np.mean(e[:, 2] ** 2))))
+        out["nees_mean"] = float(np.mean(np.concatenate([p[1] for p in pooled])))
+    else:
+        out["est_rmse_pos_mm"] = out["est_rmse_yaw_deg"] = out["nees_mean"] = None
     comp = {}
     for i, rows in r.composed.items():
         g = sc.modules[i].goal
@@ -537,6 +550,9 @@ def summarize(r: SwarmRunner, wall: float, complete: bool) -> dict:
         out["composed"] = comp
     out["link"] = dict(r.link_counts)
     out["impulse_Ns"] = {names[i]: float(np.sum(r.banks[i].impulse_Ns)) for i in r.active}
+    out["valve_open_s"] = {names[i]: float(np.sum(r.banks[i].valve_open_s)) for i in r.active}
+    n_ctrl = max(1, sum(row.module == 0 for row in r.module_rows))
+    out["ms_per_step"] = {k: 1000 * v / n_ctrl for k, v in r.times.items()}
     out["camera_images"] = r.camera_images
     out["s_per_sim_s"] = {k: v / max(sim_t, 1e-9) for k, v in r.times.items()}
     return out
