@@ -234,11 +234,27 @@ def segments_blocked_batch(origins_w: np.ndarray, points_w: np.ndarray,
     (S,) bool
     """
     S, M = len(points_w), len(boxes_T_b_w)
+    out = np.zeros(S, dtype=bool)
     if S == 0 or M == 0:
-        return np.zeros(S, dtype=bool)
-    R, tb = boxes_T_b_w[:, :3, :3], boxes_T_b_w[:, :3, 3]
-    o = np.einsum("mij,sj->smi", R, origins_w) + tb               # (S, M, 3)
-    q = np.einsum("mij,sj->smi", R, points_w) + tb
+        return out
+    o_w = np.asarray(origins_w, dtype=np.float64)
+    q_w = np.asarray(points_w, dtype=np.float64)
+    # broad phase: a box can block a segment only if the segment passes within the box's
+    # circumscribed sphere (radius sqrt(3) half) of its centre
+    centres = invert(boxes_T_b_w)[:, :3, 3]                        # (M, 3)
+    d_w = q_w - o_w
+    dd = np.maximum(np.einsum("si,si->s", d_w, d_w), 1e-300)
+    w = centres[None, :, :] - o_w[:, None, :]                       # (S, M, 3)
+    tt = np.clip((w @ d_w[:, :, None])[:, :, 0] / dd[:, None], 0.0, 1.0)
+    gap = w - tt[:, :, None] * d_w[:, None, :]
+    near = np.einsum("smi,smi->sm", gap, gap) <= 3.0 * half * half * (1.0 + 1e-9)
+    si, mi = np.nonzero(near & box_ok)
+    if len(si) == 0:
+        return out
+    # narrow phase: the slab test in each candidate box's frame
+    R, tb = boxes_T_b_w[mi, :3, :3], boxes_T_b_w[mi, :3, 3]
+    o = (R @ o_w[si, :, None])[:, :, 0] + tb
+    q = (R @ q_w[si, :, None])[:, :, 0] + tb
     d = q - o
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / d
@@ -249,9 +265,10 @@ def segments_blocked_batch(origins_w: np.ndarray, points_w: np.ndarray,
     inside = np.abs(o) <= half
     tn = np.where(par, np.where(inside, -np.inf, np.inf), tn)
     tf = np.where(par, np.where(inside, np.inf, -np.inf), tf)
-    t_in, t_out = tn.max(axis=2), tf.min(axis=2)
-    hit = (t_in <= t_out) & (t_out > eps) & (t_in < 1.0 - eps) & box_ok
-    return hit.any(axis=1)
+    t_in, t_out = tn.max(axis=1), tf.min(axis=1)
+    hit = (t_in <= t_out) & (t_out > eps) & (t_in < 1.0 - eps)
+    out[si[hit]] = True
+    return out
 
 
 @dataclass(frozen=True)
@@ -339,7 +356,7 @@ class CornerProjector:
         keep = cosang > max(0.0, math.cos(math.radians(cfg.max_view_angle_deg)) - 1e-15)
         ci, ti, dist, cosang = ci[keep], ti[keep], dist[keep], cosang[keep]
         T_c_g = T_c_w[ci] @ T_w_g[ti]                                 # (R, 4, 4)
-        p_c = np.einsum("rij,rkj->rki", T_c_g[:, :3, :], self._corners_g[ti])   # (R, 4, 3)
+        p_c = self._corners_g[ti] @ np.swapaxes(T_c_g[:, :3, :], 1, 2)        # (R, 4, 3)
         z = p_c[..., 2]
         front = np.all(z > cfg.near_m, axis=1)
         ci, ti, dist, cosang, p_c = ci[front], ti[front], dist[front], cosang[front], \
@@ -357,7 +374,7 @@ class CornerProjector:
         ci, ti, dist, cosang, uv, side = (a[ok] for a in (ci, ti, dist, cosang, uv, side))
         occluded = np.zeros(len(ci), dtype=bool)
         if cfg.occlusion and len(ci) and self.n > 1:
-            samples_w = np.einsum("rij,rkj->rki", T_w_g[ti, :3, :], self._samples_g[ti])
+            samples_w = self._samples_g[ti] @ np.swapaxes(T_w_g[ti, :3, :], 1, 2)
             origins = np.repeat(T_w_c[ci, :3, 3], 9, axis=0)
             # boxes: every module but the observer (whose cameras look away from it)
             box_ok = np.repeat(self.cam_module[cams][ci][:, None]
