@@ -12,6 +12,15 @@ Measured:
 - generation, 2 workers (forkserver processes, each creating its own EGL renderer):
   wall-clock speed-up over 1 worker, with and without the workers' start-up
   (start-up measured separately: a fresh pool of 2 ready to render).
+- depth and masks (issue 19): the geometry pass (``rendering.passes.GeometryPass``:
+  depth, instance map, per-instance silhouettes) over the same instants with the same
+  renderer and GL context, plus the PNG encodes of a BOP export's depth/ (16-bit) and
+  mask/ + mask_visib/ per instance; cost of "render + depth + masks" against rendering
+  alone (goal: at most 1.5x) and images per second per worker with them on, measured
+  interleaved per instant (render, then its depth and masks: both see the same load;
+  per instant the fastest of --repeat);
+- the BOP export of the 1-worker dataset (``export_bop``) with and without depth and
+  masks (images per second).
 The machine is shared: timings are pessimistic.
 """
 
@@ -88,6 +97,57 @@ def main() -> int:
                 last = rend.render_instant(p, i)
         render_s = min(render_s, time.perf_counter() - t0)
     imgs = last[0]
+    # depth and masks: one geometry pass per instant (same renderer, same GL context)
+    import numpy as np
+    from tpods_vision.datasets.bop import (
+        depth_to_png_units,
+        encode_mask,
+        encode_png16,
+        export_bop,
+    )
+    from tpods_vision.rendering.passes import GeometryPass
+    from tpods_vision.rendering.scene import TableConfig
+
+    gp = GeometryPass.for_renderer(rend.renderer, TableConfig().size_m)
+    items = [(p, i) for p in plans for i in range(len(p.times))]
+    gp.render_scene(rend.renderer, rend._scene(*items[0]))     # warm-up (framebuffers)
+
+    def depth_masks(sc) -> int:
+        """The pass and the PNG encodes of an export's depth/ and mask/, mask_visib/."""
+        frames = gp.render_scene(rend.renderer, sc)
+        n_m = 0
+        for fr in frames:
+            encode_png16(depth_to_png_units(fr.depth_m, 0.1), recipe.dataset.png_compression)
+            for k, sil in fr.silhouettes.items():
+                for m in (sil, fr.visible(k)):
+                    encode_mask(m, recipe.dataset.png_compression)
+                    n_m += 1
+        return n_m
+
+    # interleaved per instant (render, then its depth and masks), so that both see the
+    # same machine load; per instant the fastest of the repetitions
+    t_render = np.full(len(items), np.inf)
+    t_pass = np.full(len(items), np.inf)
+    t_dm = np.full(len(items), np.inf)
+    n_masks = 0
+    for _ in range(args.repeat):
+        for j, (p, i) in enumerate(items):
+            sc = rend._scene(p, i)
+            t0 = time.perf_counter()
+            rend.render_instant(p, i)
+            t1 = time.perf_counter()
+            gp.render_scene(rend.renderer, sc)
+            t2 = time.perf_counter()
+            n_masks = depth_masks(sc)
+            t3 = time.perf_counter()
+            t_render[j] = min(t_render[j], t1 - t0)
+            t_pass[j] = min(t_pass[j], t2 - t1)
+            t_dm[j] = min(t_dm[j], t3 - t2)
+    gp.release()
+    render_il_s, pass_s, dm_s = float(t_render.sum()), float(t_pass.sum()), float(t_dm.sum())
+    enc_s_per_image = max(dm_s - pass_s, 0.0) / (n * n_cam)
+    n_masks_per_image = n_masks / n_cam
+    n_img = n * n_cam
     t0 = time.perf_counter()
     reps = 20
     for _ in range(reps):
@@ -107,6 +167,17 @@ def main() -> int:
             gen2_s = min(gen2_s, time.perf_counter() - t0)
         same = all((tmp / "w1-0" / p.relative_to(tmp / "w2-0")).read_bytes() == p.read_bytes()
                    for p in (tmp / "w2-0").rglob("*") if p.is_file())
+        from tpods_vision import datasets
+
+        ds = datasets.open(tmp / "w1-0")
+        bop_s = bop0_s = float("inf")
+        for r in range(args.repeat):
+            t0 = time.perf_counter()
+            export_bop(ds, tmp / f"bop-{r}")
+            bop_s = min(bop_s, time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            export_bop(ds, tmp / f"bop0-{r}", depth=False, masks=False)
+            bop0_s = min(bop0_s, time.perf_counter() - t0)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     # start-up of the worker processes: imports + EGL context + renderer resources; each of
@@ -128,6 +199,16 @@ def main() -> int:
         "speedup_2_workers": gen1_s / gen2_s,
         "speedup_2_workers_excl_startup": gen1_s / gen2_steady,
         "bit_identical_1_vs_2": same,
+        "render_only_images_per_s": n_img / render_s,
+        "depth_masks_pass_ms_per_frame": pass_s / n * 1e3,
+        "depth_masks_png_ms_per_image": enc_s_per_image * 1e3,
+        "masks_per_image": n_masks_per_image,
+        "render_interleaved_images_per_s": n_img / render_il_s,
+        "render_plus_depth_masks_pass_cost_vs_render": (render_il_s + pass_s) / render_il_s,
+        "render_plus_depth_masks_encoded_cost_vs_render": (render_il_s + dm_s) / render_il_s,
+        "images_per_s_per_worker_with_depth_masks": n_img / (render_il_s + dm_s),
+        "export_bop_images_per_s_with_depth_masks": n_img / bop_s,
+        "export_bop_images_per_s_images_only": n_img / bop0_s,
     }
     if args.json:
         emit_json(out)
@@ -137,6 +218,9 @@ def main() -> int:
                     title=f"dataset generation, {n} frames x {n_cam} cameras "
                           f"({recipe.camera.resolution})"))
         print("machine:", json.dumps(out["machine"]))
+        print("goal (issue 19): render + depth + masks <= 1.5x rendering alone: "
+              f"{out['render_plus_depth_masks_encoded_cost_vs_render']:.2f}x "
+              "(interleaved per instant)")
         print("note: shared 2-core machine, timings pessimistic")
     return 0
 

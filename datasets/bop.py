@@ -78,7 +78,7 @@ from tpods_vision.datasets.format import canonical_json, encode_png, sha256_byte
 from tpods_vision.datasets.loader import Dataset
 
 from tpods_vision.geometry import invert
-from tpods_vision.io import write_bytes
+from tpods_vision.io import atomic_path, write_bytes
 from tpods_vision.vision.camera import CameraIntrinsics
 
 #: name of the export's own manifest (written last)
@@ -106,6 +106,20 @@ def encode_png16(image: np.ndarray, compression: int) -> bytes:
     if not ok:
         raise ValueError("PNG encoding of a depth image failed")
     return buf.tobytes()
+
+
+_EMPTY_MASKS: dict[tuple, bytes] = {}
+
+
+def encode_mask(mask: np.ndarray, compression: int) -> bytes:
+    """PNG bytes of a boolean mask (0 / 255, uint8); an empty mask's bytes are encoded
+    once per size and level (most instances are out of view of most cameras)."""
+    if not mask.any():
+        key = (mask.shape, int(compression))
+        if key not in _EMPTY_MASKS:
+            _EMPTY_MASKS[key] = encode_png(np.zeros(mask.shape, np.uint8), compression)
+        return _EMPTY_MASKS[key]
+    return encode_png(mask.astype(np.uint8) * 255, compression)
 
 
 def depth_to_png_units(depth_m: np.ndarray, depth_scale_mm: float) -> np.ndarray:
@@ -197,7 +211,9 @@ def export_bop(ds: Dataset, out: str | Path, split: str = "train_pbr",
                depth_scale: float = 0.1) -> dict[str, int]:
     """Write ``ds`` in BOP layout under ``out``; return counts (scenes, images, annotations).
 
-    Every file is written atomically, ``tpods_bop.json`` last. ``camera.json`` holds
+    Every file is written atomically (a temporary name renamed; the JSON files and
+    ``tpods_bop.json``, written last, are fsynced, the images not, for speed: a power
+    cut can tear an image, and ``tpods dataset verify`` then finds it). ``camera.json`` holds
     the first camera's intrinsics (BOP's per-dataset default); each image's own
     ``cam_K`` is exact.
 
@@ -238,7 +254,11 @@ def export_bop(ds: Dataset, out: str | Path, split: str = "train_pbr",
     files: dict[str, dict] = {}
 
     def put(rel: str, data: bytes) -> None:
-        write_bytes(out / rel, data)
+        if rel.endswith(".png"):       # images: atomic rename, no fsync (as generate's)
+            with atomic_path(out / rel) as tmp:
+                tmp.write_bytes(data)
+        else:
+            write_bytes(out / rel, data)
         files[rel] = {"bytes": len(data), "sha256": sha256_bytes(data)}
 
     man = ds.manifest
@@ -335,7 +355,7 @@ def export_bop(ds: Dataset, out: str | Path, split: str = "train_pbr",
                         vis = fr.visible(k)
                         for sub, m in (("mask", sil), ("mask_visib", vis)):
                             put(f"{rel}/{sub}/{im_id:06d}_{gt_id:06d}.png",
-                                encode_png(m.astype(np.uint8) * 255, png_compression))
+                                encode_mask(m, png_compression))
                         n_all, n_vis = int(sil.sum()), int(vis.sum())
                         box = fr.boxes_obj[k]
                         fract = n_vis / n_all if n_all > 0 else 0.0

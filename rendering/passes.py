@@ -17,14 +17,16 @@ image undistorted onto K (what the BOP export writes). A pixel belongs to a surf
 when its centre is inside the projected triangle (GL's rasterisation rule), so masks
 are the pixel-centre sampling of the exact projected silhouette.
 
-Per camera, two kinds of tiles in two atlases, each read back once:
+Per camera, two kinds of tiles in atlases, each atlas read back once:
 
 - visible tile (W x H, RG32F + 24-bit depth, depth-tested): R = Z [m] of the nearest
   surface (0 where only the background is seen), G = 1 + index of the module seen
   (0: table or background);
-- one silhouette tile per object instance, drawn alone (R8), enlarged by a margin of
-  W and H on each side (3W x 3H, as the BOP toolkit's ``calc_gt_info.py`` renders it)
-  so that the box of a silhouette that leaves the image is still known (``bbox_obj``).
+- one silhouette tile per object instance, drawn alone (R8): W x H when all the cube's
+  vertices project inside the image (so does its convex silhouette), else enlarged by
+  a margin of W and H on each side (3W x 3H, as the BOP toolkit's ``calc_gt_info.py``
+  renders it) so that the box of a silhouette that leaves the image is still known
+  (``bbox_obj``); none when the cube is behind the camera or beyond the enlarged view.
 
 Module poses are those at the frame time (mid-exposure): the motion blur of the image
 pass averages sub-instants, the depth and masks do not (a blurred edge is not a mask
@@ -204,10 +206,10 @@ class GeometryPass:
             size = (gx * w, gy * h)
             if kind == "visib":
                 col = self.ctx.renderbuffer(size, 2, dtype="f4")
-            else:
-                col = self.ctx.renderbuffer(size, 1)
-            depth = self.ctx.depth_renderbuffer(size)
-            fbo = self.ctx.framebuffer(color_attachments=[col], depth_attachment=depth)
+                depth = self.ctx.depth_renderbuffer(size)
+                fbo = self.ctx.framebuffer(color_attachments=[col], depth_attachment=depth)
+            else:       # one convex cube per tile: no depth test needed
+                fbo = self.ctx.framebuffer(color_attachments=[self.ctx.renderbuffer(size, 1)])
             origins = [((i % gx) * w, (i // gx) * h) for i in range(n)]
             self._fbos[key] = (fbo, origins, size)
         return self._fbos[key]
@@ -271,25 +273,32 @@ class GeometryPass:
                     self._draw(self._cube, self.prog, P, T_c_w[i] @ T_w_b[m], m + 1.0)
         raw = np.frombuffer(fbo.read(components=2, dtype="f4"), dtype=np.float32)
         raw = raw.reshape(size[1], size[0], 2)
-        # silhouette tiles: each object alone, enlarged by (W, H) on each side
-        sil_raw = None
-        jobs = [(i, m) for i, ob in enumerate(objs) for m in ob
-                if silhouettes and self._may_show(cameras[i].K, T_c_w[i] @ T_w_b[m])]
-        if jobs:
-            w3, h3 = 3 * W, 3 * H
-            sfbo, sorig, ssize = self._atlas(len(jobs), w3, h3, "mask")
+        # silhouette tiles: each object alone; W x H when its projection lies inside the
+        # image, else enlarged by (W, H) on each side (for bbox_obj)
+        where = {(i, m): self._extent(cameras[i].K, T_c_w[i] @ T_w_b[m])
+                 for i, ob in enumerate(objs) for m in ob} if silhouettes else {}
+        tiles = {}
+        for kind, (w_t, h_t, dx, dy) in (("inside", (W, H, 0, 0)),
+                                         ("enlarged", (3 * W, 3 * H, W, H))):
+            jobs = [job for job, e in where.items() if e == kind]
+            if not jobs:
+                continue
+            sfbo, sorig, ssize = self._atlas(len(jobs), w_t, h_t, "mask")
             sfbo.use()
-            ctx.enable_only(mgl.DEPTH_TEST)
+            ctx.disable(mgl.DEPTH_TEST)
             sfbo.viewport = (0, 0, ssize[0], ssize[1])
-            sfbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+            sfbo.clear(0.0, 0.0, 0.0, 0.0)
             for j, (i, m) in enumerate(jobs):
-                sfbo.viewport = (*sorig[j], w3, h3)
-                P = self._proj(cameras[i].K, w3, h3, float(W), float(H))
+                sfbo.viewport = (*sorig[j], w_t, h_t)
+                P = self._proj(cameras[i].K, w_t, h_t, float(dx), float(dy))
                 self._draw(self._cube_mask, self.prog_mask, P, T_c_w[i] @ T_w_b[m], None)
-            sil_raw = np.frombuffer(sfbo.read(components=1), dtype=np.uint8)
-            sil_raw = sil_raw.reshape(ssize[1], ssize[0])
+            buf = np.frombuffer(sfbo.read(components=1), dtype=np.uint8)
+            buf = buf.reshape(ssize[1], ssize[0])
+            for j, job in enumerate(jobs):
+                sx, sy = sorig[j]
+                tiles[job] = (buf[sy: sy + h_t, sx: sx + w_t], dx, dy)
+        ctx.enable(mgl.DEPTH_TEST)
         ctx.polygon_offset = prev_offset
-        slot = {job: j for j, job in enumerate(jobs)}
         out = []
         for i, ob in enumerate(objs):
             x0, y0 = origins[i]
@@ -299,16 +308,15 @@ class GeometryPass:
             sils: dict[int, np.ndarray] = {}
             boxes: dict[int, tuple[int, int, int, int] | None] = {}
             for m in ob if silhouettes else ():
-                j = slot.get((i, m))
-                if j is None:       # behind the camera or outside the enlarged view
+                t = tiles.get((i, m))
+                if t is None:       # behind the camera or outside the enlarged view
                     sils[m] = np.zeros((H, W), dtype=bool)
                     boxes[m] = None
                     continue
-                sx, sy = sorig[j]
-                big = sil_raw[sy: sy + 3 * H, sx: sx + 3 * W]
-                sils[m] = big[H: 2 * H, W: 2 * W] > 127
+                big, dx, dy = t
+                sils[m] = big[dy: dy + H, dx: dx + W] > 127
                 x, y, w, h = cv2.boundingRect(big)
-                boxes[m] = (x - W, y - H, w - 1, h - 1) if w > 0 else None
+                boxes[m] = (x - dx, y - dy, w - 1, h - 1) if w > 0 else None
             out.append(GeometryFrame(depth, inst, sils, boxes))
         return out
 
@@ -327,22 +335,28 @@ class GeometryPass:
             cache[d] = (self.ctx.vertex_array(self.prog, [(vbo, "3f", "in_pos")]), vbo)
         return cache[d][0]
 
-    def _may_show(self, K: np.ndarray, T_c_b: np.ndarray) -> bool:
-        """False when the cube surely draws nothing in the enlarged (3W x 3H) view: all
-        its vertices behind the near plane, or all in front and projected beyond one
-        side of the view (conservative: True in every other case)."""
+    def _extent(self, K: np.ndarray, T_c_b: np.ndarray) -> str | None:
+        """Where the cube's silhouette can be: None when it surely draws nothing in the
+        enlarged (3W x 3H) view (all vertices behind the near plane, or all in front and
+        projected beyond one side of it); "inside" when every vertex is in front and
+        projects inside the image (its convex hull then too); else "enlarged"."""
         p = self._corners @ T_c_b[:3, :3].T + T_c_b[:3, 3]
         front = p[:, 2] > self.near_m
         if not np.any(front):
-            return False
+            return None
         if not np.all(front):
-            return True
+            return "enlarged"
         K = np.asarray(K, dtype=np.float64)
-        u = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]
+        u = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 1] * p[:, 1] / p[:, 2] + K[0, 2]
         v = K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
         W, H = self.width, self.height
-        return not (np.all(u < -W - 0.5) or np.all(u > 2 * W - 0.5)
-                    or np.all(v < -H - 0.5) or np.all(v > 2 * H - 0.5))
+        if (np.all(u < -W - 0.5) or np.all(u > 2 * W - 0.5) or np.all(v < -H - 0.5)
+                or np.all(v > 2 * H - 0.5)):
+            return None
+        if (u.min() >= -0.5 and u.max() <= W - 0.5 and v.min() >= -0.5
+                and v.max() <= H - 0.5):
+            return "inside"
+        return "enlarged"
 
     def _draw(self, vao, prog, P: np.ndarray, T_c_x: np.ndarray, inst: float | None) -> None:
         prog["mvp"].write(gl.gl_mat4(P @ T_c_x))
