@@ -173,6 +173,34 @@ def _grid(n: int, w: int, h: int, max_size: int) -> tuple[int, int]:
     return gx, gy
 
 
+_GL_FINISH: list = []
+
+
+def _finish_gl_without_gil() -> None:
+    """Wait for the GL queue (llvmpipe rasterises on its own threads) with the GIL
+    released: ``glFinish`` through ctypes (foreign calls drop the GIL; moderngl's
+    blocking read-back keeps it), so Python threads (the closed loop's detection of
+    the previous epoch) run meanwhile. The function comes from ``eglGetProcAddress``
+    (the context is EGL's); where that fails it is a no-op and the read-back waits as
+    before. Changes no pixel."""
+    if not _GL_FINISH:
+        fn = None
+        try:
+            import ctypes
+
+            egl = ctypes.CDLL("libEGL.so.1")
+            egl.eglGetProcAddress.restype = ctypes.c_void_p
+            egl.eglGetProcAddress.argtypes = [ctypes.c_char_p]
+            addr = egl.eglGetProcAddress(b"glFinish")
+            if addr:
+                fn = ctypes.CFUNCTYPE(None)(addr)
+        except (OSError, AttributeError):
+            fn = None
+        _GL_FINISH.append(fn)
+    if _GL_FINISH[0] is not None:
+        _GL_FINISH[0]()
+
+
 _TABLE_IMAGES: dict = {}
 
 
@@ -615,6 +643,7 @@ class Renderer:
         nc = 3 if color else 1
         if read_fbo is not scene_fbo:
             ctx.copy_framebuffer(read_fbo, scene_fbo)      # MSAA resolve (box filter)
+        _finish_gl_without_gil()
         # read back the bounding box of the drawn tiles (all of them: the whole atlas)
         used = [origins[c * blur_n + k] for c in slots for k in range(blur_n)]
         bx0, by0 = min(o[0] for o in used), min(o[1] for o in used)
