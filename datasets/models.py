@@ -100,7 +100,7 @@ def cube_mesh(edge_m: float, face_px: int | None = None) -> tuple[trimesh.Trimes
     return mesh, np.array(tex, dtype=np.float64)
 
 
-def cube_texture(edge_m: float, tags: Sequence[ModelTag], face_px: int = 512,
+def cube_texture(edge_m: float, tags: Sequence[ModelTag], face_px: int = 256,
                  body_albedo: float = 0.35, quiet_zone_cells: int = 1,
                  px_per_cell: int = 32) -> np.ndarray:
     """The 3 x 2 face texture (2 face_px, 3 face_px, 3) uint8 with the tags warped on.
@@ -149,7 +149,7 @@ def cube_texture(edge_m: float, tags: Sequence[ModelTag], face_px: int = 512,
 
 
 def model_ply(edge_m: float, texture_file: str | None = None,
-              face_px: int = 512) -> bytes:
+              face_px: int = 256) -> bytes:
     """ASCII PLY of the cube in mm with vertex normals and, when ``texture_file`` is
     given, ``texture_u`` / ``texture_v`` and ``comment TextureFile <texture_file>``."""
     mesh, tex_px = cube_mesh(edge_m, face_px)
@@ -199,7 +199,7 @@ def cube_rotations() -> list[np.ndarray]:
 
 
 def write_models(out_dir, edge_m: float, tags_by_module: dict[int, Sequence[ModelTag]],
-                 textured: bool = True, face_px: int = 512, body_albedo: float = 0.35,
+                 textured: bool = True, face_px: int = 256, body_albedo: float = 0.35,
                  quiet_zone_cells: int = 1) -> dict[str, dict]:
     """Write ``obj_XXXXXX.ply`` (+ ``.png`` texture when textured) per module and
     ``models_info.json`` under ``out_dir``; return the models_info dict."""
