@@ -277,6 +277,7 @@ class Renderer:
         self._table = None
         self.tile, self._rmap, self.cover_xy = self._optics_for(self.intrinsics)
         self._still: dict[int, tuple] = {}
+        self._cameras: dict[tuple, tuple] = {}
         self.last_still: tuple[str, ...] = ()
         self._pool = ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)),
                                         thread_name_prefix="tpods-render")
@@ -393,8 +394,25 @@ class Renderer:
         """Cameras of the scene, module-major, faces in ``rig.SIDE_FACES`` order.
 
         True extrinsics carry mounting errors drawn (if the rig asks for them) from
-        ``SeedSequence(scene.seed, spawn_key=(1, k, j))``: fixed for a scene.
+        ``SeedSequence(scene.seed, spawn_key=(1, k, j))``: fixed for a scene (so the
+        list is built once per rig, seed and module count; a new list of the same
+        records each call).
         """
+        key = (self.module, len(scene.modules), int(scene.seed))
+        try:
+            hit = self._cameras.get(key)
+        except TypeError:       # an unhashable rig field: built every time
+            key, hit = None, None
+        if hit is not None:
+            return list(hit)
+        cams = self._build_cameras(scene)
+        if key is not None:
+            if len(self._cameras) >= 8:
+                self._cameras.pop(next(iter(self._cameras)))
+            self._cameras[key] = tuple(cams)
+        return cams
+
+    def _build_cameras(self, scene: SceneConfig) -> list[_Camera]:
         rig = self.module.rig
         cams = []
         for k in range(len(scene.modules)):
