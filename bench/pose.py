@@ -12,6 +12,14 @@ each solver (single tag, multi-tag, whole rig) against ground truth and against 
 Cramer-Rao bound (corner noise = measured corner error), flip rate, and per camera
 frame the detection time (ROI steady state and full frame) and the PnP time.
 
+Speed against plain pupil-apriltags (issue 20): the same frames go through the same
+pose stage a second time with the detector's refinements off (``edge_refine`` and
+``model_refine`` false: AprilTag 3 alone, same ROI schedule); ``x apriltag`` is the
+ratio of the steady-state detection times per camera frame, both in process CPU time
+(wall time on a shared machine mostly measures the other processes). JSON rows add
+``det_pnp_ms`` / ``det_pnp_cpu_ms`` (detection plus PnP per camera frame),
+``apriltag_ms`` / ``apriltag_cpu_ms`` and ``ratio_vs_apriltag`` (CPU).
+
 Usage::
 
     .venv/bin/python bench/pose.py            # full table (QVGA and VGA)
@@ -24,6 +32,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -63,7 +72,9 @@ def print_table(all_rows: list[dict], backend: str, frames: int, n_headings: int
                  (f"{s}_bound_med_mm", "bound mm"), (f"{s}_med_ratio", "x bound"),
                  (f"{s}_rot_med_deg", "rot deg"), (f"{s}_flip_rate", "flip")]
     cols += [("det_steady_ms", "det ms"), ("det_roi_ms", "roi ms"), ("det_full_ms", "full ms"),
-             ("pnp_ms", "pnp ms"), ("det_steady_cpu_ms", "det cpu"), ("pnp_cpu_ms", "pnp cpu")]
+             ("pnp_ms", "pnp ms"), ("det_steady_cpu_ms", "det cpu"), ("pnp_cpu_ms", "pnp cpu"),
+             ("det_pnp_cpu_ms", "det+pnp cpu"), ("apriltag_cpu_ms", "apriltag cpu"),
+             ("ratio_vs_apriltag", "x apriltag")]
     print(table([c[1] for c in cols], [[r.get(k) for k, _ in cols] for r in all_rows],
                 title=f"pose accuracy ({backend}; {frames} frames x {n_headings} "
                       f"headings per range; medians; bound = CRLB at the measured corner "
@@ -117,6 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resolutions", default="QVGA,VGA")
     ap.add_argument("--backend", default="apriltag", choices=["apriltag", "aruco"])
     ap.add_argument("--seed", type=int, default=6)
+    ap.add_argument("--ranges", help="comma-separated ranges [m] (default 0.25..2.0)")
+    ap.add_argument("--headings", help="comma-separated headings [deg] (default 0,20,40,-45)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--out", help="also write the rows as JSON to this file")
     ap.add_argument("--plot", help="write a PNG of error and bound against range")
@@ -142,6 +155,18 @@ def main(argv: list[str] | None = None) -> int:
     frames = args.frames
     if args.quick:
         ranges, headings, frames = [0.35, 0.75, 1.5], [20.0, 40.0], 3
+    try:
+        if args.ranges:
+            ranges = [float(x) for x in args.ranges.split(",")]
+        if args.headings:
+            headings = [float(x) for x in args.headings.split(",")]
+    except ValueError:
+        print("error: --ranges / --headings: comma-separated numbers", file=sys.stderr)
+        return 2
+    if not all(np.isfinite(ranges + headings)) or min(ranges) <= 0 or frames < 1:
+        print("error: --ranges must be finite and > 0, --headings finite, --frames >= 1",
+              file=sys.stderr)
+        return 2
     cfg = PoseConfig(detector=DetectorConfig(backend=args.backend))
     all_rows = []
     render_s = 0.0
@@ -158,6 +183,17 @@ def main(argv: list[str] | None = None) -> int:
             records.append(rec)
         rows = pose_accuracy_table(records, cfg, roi_sequences=True, time_full_frame=True,
                                    progress=True)
+        # the same frames with AprilTag alone (refinements off), same ROI schedule
+        plain = replace(cfg, detector=replace(cfg.detector, edge_refine=False,
+                                              model_refine=False))
+        base = pose_accuracy_table(records, plain, roi_sequences=True, progress=True)
+        for row, b in zip(rows, base, strict=True):
+            row["det_pnp_ms"] = row["det_steady_ms"] + row["pnp_ms"]
+            row["det_pnp_cpu_ms"] = row["det_steady_cpu_ms"] + row["pnp_cpu_ms"]
+            row["apriltag_ms"] = b["det_steady_ms"]
+            row["apriltag_cpu_ms"] = b["det_steady_cpu_ms"]
+            row["ratio_vs_apriltag"] = row["det_steady_cpu_ms"] / max(b["det_steady_cpu_ms"],
+                                                                      1e-9)
         all_rows.extend(rows)
     doc = {"machine": machine_info(), "backend": args.backend, "ranges_m": ranges,
            "headings_deg": headings, "frames_per_condition": frames, "rows": all_rows}

@@ -134,3 +134,152 @@ def nnls_gram(q, c):  # pragma: no cover
             best, best_f = x, f
     return best
 
+
+
+@njit(cache=True, nogil=True)
+def _solve_small(a, b):  # pragma: no cover
+    """x with a x = b for a small square matrix (Gaussian elimination, partial
+    pivoting); ok False if a pivot vanishes (singular)."""
+    n = a.shape[0]
+    m = a.copy()
+    x = b.copy()
+    scale = np.abs(a).max() + 1e-300
+    for col in range(n):
+        piv = col
+        for r in range(col + 1, n):
+            if abs(m[r, col]) > abs(m[piv, col]):
+                piv = r
+        if abs(m[piv, col]) < 1e-14 * scale:
+            return x, False
+        if piv != col:
+            for c in range(n):
+                t = m[col, c]
+                m[col, c] = m[piv, c]
+                m[piv, c] = t
+            t = x[col]
+            x[col] = x[piv]
+            x[piv] = t
+        for r in range(col + 1, n):
+            f = m[r, col] / m[col, col]
+            if f != 0.0:
+                for c in range(col, n):
+                    m[r, c] -= f * m[col, c]
+                x[r] -= f * x[col]
+    for r in range(n - 1, -1, -1):
+        s = x[r]
+        for c in range(r + 1, n):
+            s -= m[r, c] * x[c]
+        x[r] = s / m[r, r]
+    return x, True
+
+
+@njit(cache=True, nogil=True)
+def _corners_of(g, tn_inv, qb):  # pragma: no cover
+    """Black-square corners (4, 2) in ideal pixels of the model -> normalised image map
+    g (9,): inv(Tn) inv(G) applied to the model corners qb (4, 2); ok False if G is
+    singular or a corner goes to infinity."""
+    a, b, c, d, e, f, gg, h, i = g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8]
+    A = e * i - f * h
+    B = -(d * i - f * gg)
+    C = d * h - e * gg
+    det = a * A + b * B + c * C
+    out = np.empty((4, 2))
+    if det == 0.0 or not np.isfinite(det):
+        return out, False
+    inv = np.empty((3, 3))
+    inv[0, 0] = A
+    inv[0, 1] = -(b * i - c * h)
+    inv[0, 2] = b * f - c * e
+    inv[1, 0] = B
+    inv[1, 1] = a * i - c * gg
+    inv[1, 2] = -(a * f - c * d)
+    inv[2, 0] = C
+    inv[2, 1] = -(a * h - b * gg)
+    inv[2, 2] = a * e - b * d
+    H = tn_inv @ (inv / det)
+    for k in range(4):
+        x = H[0, 0] * qb[k, 0] + H[0, 1] * qb[k, 1] + H[0, 2]
+        y = H[1, 0] * qb[k, 0] + H[1, 1] * qb[k, 1] + H[1, 2]
+        w = H[2, 0] * qb[k, 0] + H[2, 1] * qb[k, 1] + H[2, 2]
+        if w == 0.0:
+            return out, False
+        out[k, 0] = x / w
+        out[k, 1] = y / w
+    ok = np.all(np.isfinite(out))
+    return out, ok
+
+
+@njit(cache=True, nogil=True)
+def model_fit_loop(tex, sx, sy, nsub, scale, off, img, g0, p0, tn_inv, qb, kk,
+                   iterations, tol, max_move):  # pragma: no cover
+    """The Gauss-Newton iteration of ``fit_tag_model`` (compiled, same steps as its
+    Python form): per step :func:`model_accumulate`, the levels (black level free,
+    blur weights >= 0: :func:`nnls_gram` of the centred normal equations), the
+    residuals, the weight-mixed Jacobian and the 8 x 8 normal equations; stops when no
+    corner moves more than ``tol`` and fails (ok False) when a step is singular, not
+    finite or moves a corner by ``max_move`` or more.
+
+    Returns (corners (4, 2) in ideal pixels, ok).
+    """
+    npix = img.shape[0]
+    m_buf = np.empty((npix, kk))
+    j_buf = np.empty((npix, kk, 8))
+    g = g0.copy()
+    p = p0.copy()
+    im = img.mean()
+    for _ in range(iterations):
+        model_accumulate(tex, g, sx, sy, nsub, scale, off, m_buf, j_buf)
+        mm = np.zeros(kk)
+        for i in range(npix):
+            for k in range(kk):
+                mm[k] += m_buf[i, k]
+        mm /= npix
+        q = np.zeros((kk, kk))
+        cv = np.zeros(kk)
+        for i in range(npix):
+            yi = img[i] - im
+            for k in range(kk):
+                ck = m_buf[i, k] - mm[k]
+                cv[k] += ck * yi
+                for l in range(kk):
+                    q[k, l] += ck * (m_buf[i, l] - mm[l])
+        b = nnls_gram(q, cv)
+        th0 = im
+        for k in range(kk):
+            th0 -= mm[k] * b[k]
+        jtj = np.zeros((8, 8))
+        jtr = np.zeros(8)
+        jr = np.empty(8)
+        for i in range(npix):
+            r = img[i] - th0
+            for k in range(kk):
+                r -= m_buf[i, k] * b[k]
+            for c in range(8):
+                s = 0.0
+                for k in range(kk):
+                    s += j_buf[i, k, c] * b[k]
+                jr[c] = s
+            for c in range(8):
+                jtr[c] += jr[c] * r
+                for e in range(c, 8):
+                    jtj[c, e] += jr[c] * jr[e]
+        for c in range(8):
+            for e in range(c):
+                jtj[c, e] = jtj[e, c]
+        step, ok = _solve_small(jtj, jtr)
+        if not ok or not np.all(np.isfinite(step)):
+            return p, False
+        g_new = g.copy()
+        for c in range(8):
+            g_new[c] += step[c]
+        p_new, ok = _corners_of(g_new, tn_inv, qb)
+        if not ok:
+            return p, False
+        moved = np.abs(p_new - p).max()
+        if not moved < max_move:
+            return p, False
+        g = g_new
+        p = p_new
+        if moved < tol:
+            break
+    return p, True

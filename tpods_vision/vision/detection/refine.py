@@ -323,53 +323,34 @@ def fit_tag_model(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
 
     fast = _FAST_MODEL and _kernels is not None
     if fast:
-        tex = _model_texture(int(tag_id))
-        sxc, syc = np.ascontiguousarray(sx), np.ascontiguousarray(sy)
-        m_buf = np.empty((npix, len(planes)))
-        j_buf = np.empty((npix, len(planes), 8))
-    for _ in range(iterations):
-        if fast:
-            den = None
-            gv = np.ascontiguousarray(G, dtype=np.float64).ravel()
-            _kernels.model_accumulate(tex, gv, sxc, syc, N * N, float(R), float(off),
-                                      m_buf, j_buf)
-            M = m_buf
-        else:
-            den, qx, qy, mx, my = sample(G)
-            M = np.column_stack([remap(p[0], mx, my).mean(axis=1, dtype=np.float64)
-                                 for p in planes])
+        # the same iteration compiled (_kernels.model_fit_loop)
+        p, ok = _kernels.model_fit_loop(
+            _model_texture(int(tag_id)), np.ascontiguousarray(sx), np.ascontiguousarray(sy),
+            N * N, float(R), float(off), np.ascontiguousarray(img),
+            np.ascontiguousarray(G, dtype=np.float64).ravel(), np.ascontiguousarray(cu),
+            np.linalg.inv(Tn), _Q_BLACK, len(planes), int(iterations),
+            float(tol_px if tol_px is not None else 1e-3), float(max_move_px))
+        if not ok:
+            return c
+        iterations = 0
+    for _ in range(iterations):          # the reference path (NumPy / cv2.remap)
+        den, qx, qy, mx, my = sample(G)
+        M = np.column_stack([remap(p[0], mx, my).mean(axis=1, dtype=np.float64)
+                             for p in planes])
         # black level free, blur weights >= 0 (a mixture of blurs: unconstrained
         # weights of the near-collinear planes blow up and make the fit diverge)
         Mm, im = M.mean(axis=0), img.mean()
-        if fast:
-            Mc = M - Mm
-            b = _kernels.nnls_gram(Mc.T @ Mc, Mc.T @ (img - im))
-        else:
-            b = nnls(M - Mm, img - im)[0]
+        b = nnls(M - Mm, img - im)[0]
         th = np.r_[im - Mm @ b, b]
         r = img - th[0] - M @ b
-        if fast:
-            # the footprint-mean Jacobian rows of each plane, mixed by its weight
-            J = np.einsum("ikc,k->ic", j_buf, th[1:])
-        else:
-            # d(model)/d(q) [per cell], the b_k-weighted texture gradients
-            gx = sum(th[k + 1] * remap(p[1], mx, my)
-                     for k, p in enumerate(planes)).ravel() * R
-            gy = sum(th[k + 1] * remap(p[2], mx, my)
-                     for k, p in enumerate(planes)).ravel() * R
-            ex, ey = gx / den, gy / den
-            J = np.column_stack([ex * sx, ex * sy, ex, ey * sx, ey * sy, ey,
-                                 -(ex * qx + ey * qy) * sx, -(ex * qx + ey * qy) * sy])
-            J = J.reshape(npix, N * N, 8).mean(axis=1)
-        if fast:
-            # normal equations: 8 x 8 (LAPACK's least squares on the pixels x 8 matrix
-            # calls threaded BLAS, ms per step on a loaded machine)
-            try:
-                step = np.linalg.solve(J.T @ J, J.T @ r)
-            except np.linalg.LinAlgError:
-                return c
-        else:
-            step = np.linalg.lstsq(J, r, rcond=None)[0]
+        # d(model)/d(q) [per cell], the b_k-weighted texture gradients
+        gx = sum(th[k + 1] * remap(p[1], mx, my) for k, p in enumerate(planes)).ravel() * R
+        gy = sum(th[k + 1] * remap(p[2], mx, my) for k, p in enumerate(planes)).ravel() * R
+        ex, ey = gx / den, gy / den
+        J = np.column_stack([ex * sx, ex * sy, ex, ey * sx, ey * sy, ey,
+                             -(ex * qx + ey * qy) * sx, -(ex * qx + ey * qy) * sy])
+        J = J.reshape(npix, N * N, 8).mean(axis=1)
+        step = np.linalg.lstsq(J, r, rcond=None)[0]
         if not np.all(np.isfinite(step)):
             return c
         try:
@@ -382,7 +363,7 @@ def fit_tag_model(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
             return c
         G = G_new
         p = p_new
-        if moved < (tol_px if tol_px is not None else 1e-3 if fast else 1e-4):
+        if moved < (tol_px if tol_px is not None else 1e-4):
             break
     out = _distort(p, intrinsics)
     if not np.all(np.isfinite(out)) or np.max(np.linalg.norm(out - c, axis=1)) > max_move_px:
