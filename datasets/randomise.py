@@ -22,9 +22,11 @@ file is written). The quantities, and when they are drawn:
 ``albedo`` (per frame)
     Reflectance of the module cube surfaces.
 ``tag`` (per sequence)
-    Printed tag edge [mm] (the rig's ``tag_edge_mm``; tag corners and the module meshes
-    follow it). Tag family: only ``tag36h11`` exists in this project (the renderer's
-    textures and the detectors are built for it), so ``families`` accepts only it.
+    Printed tag edge [mm] (the rig's ``tag_edge_mm``: the black square; tag corners and
+    the module meshes follow it) and the tag family from ``families`` (``tag36h11``,
+    ``tag25h9``, ``tag16h5``: OpenCV's AprilTag dictionaries; the project's own
+    detection pipeline and ``tpods eval --dataset`` read tag36h11 only, so other
+    families are for training / benchmarking other detectors).
 ``lens`` (per sequence and camera)
     Each camera's intrinsics drawn around the nominal: fx, fy relative normal
     ``focal_rel_std``, cx, cy normal ``principal_px_std`` [px], radial k1, k2, k3
@@ -66,7 +68,7 @@ RAND_KEY = 2**32 - 1
 QUANTITIES = ("light", "exposure", "table", "albedo", "tag", "lens", "sensing", "leds",
               "distractors")
 _Q = {q: i for i, q in enumerate(QUANTITIES)}
-TAG_FAMILIES = ("tag36h11",)
+TAG_FAMILIES = ("tag36h11", "tag25h9", "tag16h5")
 TEXTURES = ("granite", "checker")
 
 
@@ -118,7 +120,7 @@ class TagRandom:
 
     enabled: bool = False
     edge_mm: Pair = field(default=(40.0, 64.0), metadata=bounds(10.0, 70.0))
-    families: tuple[str, ...] = TAG_FAMILIES
+    families: tuple[str, ...] = ("tag36h11",)
 
 
 @dataclass(frozen=True)
@@ -224,8 +226,7 @@ def validate_section(sec: RandomiseSection, source: str) -> None:
                           f"a non-empty array of {list(TEXTURES)}", list(sec.table.textures))
     if not sec.tag.families or any(f not in TAG_FAMILIES for f in sec.tag.families):
         raise ConfigError(source, "randomise.tag.families",
-                          f"a non-empty array of {list(TAG_FAMILIES)} (the only family the "
-                          "renderer and detectors implement)", list(sec.tag.families))
+                          f"a non-empty array of {list(TAG_FAMILIES)}", list(sec.tag.families))
     if not sec.distractors.shapes or any(x not in ("box", "cylinder")
                                          for x in sec.distractors.shapes):
         raise ConfigError(source, "randomise.distractors.shapes",

@@ -207,6 +207,18 @@ _PAIRS = {
 def _validate(recipe: Recipe, source: str) -> Recipe:
     """Cross-field checks that the per-field metadata cannot express."""
     validate_section(recipe.randomise, source)
+    if recipe.randomise.tag.enabled:
+        from tpods_vision.rendering.meshes import family_size
+
+        from tpods_vision.vision.rig import module_tags
+
+        k = recipe.scene.modules - 1
+        need = 1 + max(t.tag_id for t in module_tags(k, recipe.rig, 0.10))
+        for fam in recipe.randomise.tag.families:
+            if family_size(fam) < need:
+                raise ConfigError(source, "randomise.tag.families",
+                                  f"families with at least {need} tag ids for "
+                                  f"{recipe.scene.modules} modules", fam)
     for sec, names in _PAIRS.items():
         for name in names:
             lo, hi = getattr(getattr(recipe, sec), name)

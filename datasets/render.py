@@ -159,9 +159,11 @@ class DatasetRenderer:
         if "tag" in d.randomised:
             rig = replace(rig, tag_edge_mm=d.tag_edge_m * 1000.0)
         leds = d.led_specs()
-        if rig != self.geometry.rig or leds != self.geometry.leds:
-            # tag size and LEDs of the sequence: meshes and corners
-            self.geometry = ModuleGeometry(params=self.geometry.params, rig=rig, leds=leds)
+        if (rig != self.geometry.rig or leds != self.geometry.leds
+                or d.tag_family != self.geometry.tag_family):
+            # tag size, family and LEDs of the sequence: meshes, textures and corners
+            self.geometry = ModuleGeometry(params=self.geometry.params, rig=rig, leds=leds,
+                                           tag_family=d.tag_family)
             r.use_module_geometry(self.geometry)
             self._tag_pts = self._tag_points(self.geometry)
         sensor = replace(sequence_sensor(self.recipe, plan, self._sensor0, d.sensing_profile),

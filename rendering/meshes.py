@@ -34,13 +34,42 @@ def cube_vertices(edge_m: float, albedo: float) -> np.ndarray:
     return _pack(tri, nrm, np.full((len(tri), 2), 0.5), 0, albedo)
 
 
-def tag_quad_vertices(tag: TagSpec, layer: int, quiet_cells: int = 1) -> np.ndarray:
+#: cells across the black square (data bits + a one-cell black border) per tag family
+FAMILY_CELLS = {"tag36h11": TAG_CELLS, "tag25h9": 7, "tag16h5": 6}
+_CV_FAMILY = {"tag36h11": cv2.aruco.DICT_APRILTAG_36h11,
+              "tag25h9": cv2.aruco.DICT_APRILTAG_25h9,
+              "tag16h5": cv2.aruco.DICT_APRILTAG_16h5}
+
+
+def family_size(family: str) -> int:
+    """Number of tag ids of an AprilTag family (OpenCV's dictionary)."""
+    return int(cv2.aruco.getPredefinedDictionary(_CV_FAMILY[family]).bytesList.shape[0])
+
+
+def family_tag_image(family: str, tag_id: int, px_per_cell: int = 32,
+                     quiet_cells: int = 1) -> np.ndarray:
+    """Tag image of ``family`` (OpenCV's AprilTag dictionaries) with a white quiet zone,
+    uint8 (N, N), N = (cells + 2 quiet_cells) px_per_cell; tag36h11 is
+    :func:`tpods_vision.vision.tagfamily.tag_image` (same bits)."""
+    if family == "tag36h11":
+        return tag_image(tag_id, px_per_cell, quiet_cells)
+    d = cv2.aruco.getPredefinedDictionary(_CV_FAMILY[family])
+    if not 0 <= tag_id < d.bytesList.shape[0]:
+        raise ValueError(f"{family} tag id must be in [0, {d.bytesList.shape[0]}), got {tag_id}")
+    img = d.generateImageMarker(int(tag_id), FAMILY_CELLS[family] * px_per_cell, borderBits=1)
+    q = quiet_cells * px_per_cell
+    return cv2.copyMakeBorder(img, q, q, q, q, cv2.BORDER_CONSTANT, value=255)
+
+
+def tag_quad_vertices(tag: TagSpec, layer: int, quiet_cells: int = 1,
+                      cells: int = TAG_CELLS) -> np.ndarray:
     """Two triangles (6, 10) of a tag including its quiet zone, in the body frame.
 
-    The quad spans (8 + 2 q) / 8 times the tag edge; uv (0, 0) is the top-left of the
-    tag image (tag frame (-S/2, +S/2)), v grows downwards (image rows).
+    The quad spans (c + 2 q) / c times the tag edge (c cells across the black square:
+    8 for tag36h11); uv (0, 0) is the top-left of the tag image (tag frame (-S/2, +S/2)),
+    v grows downwards (image rows).
     """
-    half = tag.edge_m / 2.0 * (TAG_CELLS + 2 * quiet_cells) / TAG_CELLS
+    half = tag.edge_m / 2.0 * (cells + 2 * quiet_cells) / cells
     # tag frame corners: TL, TR, BR, BL and their texture coordinates
     c_t = np.array([[-half, half, 0.0], [half, half, 0.0], [half, -half, 0.0],
                     [-half, -half, 0.0]])
@@ -53,7 +82,8 @@ def tag_quad_vertices(tag: TagSpec, layer: int, quiet_cells: int = 1) -> np.ndar
 
 
 def module_vertices(tags: list[TagSpec], layers: list[int], edge_m: float, body_albedo: float,
-                    quiet_cells: int = 1, leds=()) -> tuple[np.ndarray, int]:
+                    quiet_cells: int = 1, leds=(), cells: int = TAG_CELLS
+                    ) -> tuple[np.ndarray, int]:
     """Vertices of one module: the cube, its tag quads, then its LED quads (if any).
 
     Returns
@@ -63,7 +93,8 @@ def module_vertices(tags: list[TagSpec], layers: list[int], edge_m: float, body_
         Number of cube vertices (tags and LEDs follow; they are drawn with a depth offset).
     """
     cube = cube_vertices(edge_m, body_albedo)
-    quads = [tag_quad_vertices(t, la, quiet_cells) for t, la in zip(tags, layers, strict=True)]
+    quads = [tag_quad_vertices(t, la, quiet_cells, cells)
+             for t, la in zip(tags, layers, strict=True)]
     quads += [led_quad_vertices(led, edge_m) for led in leds]
     return np.concatenate([cube, *quads]), len(cube)
 
@@ -105,10 +136,11 @@ def distractor_vertices(d) -> np.ndarray:
     return _pack(tri, nrm, np.full((len(tri), 2), 0.5), 0, float(d.albedo))
 
 
-def tag_layers(tag_ids: list[int], px_per_cell: int = 32, quiet_cells: int = 1) -> np.ndarray:
+def tag_layers(tag_ids: list[int], px_per_cell: int = 32, quiet_cells: int = 1,
+               family: str = "tag36h11") -> np.ndarray:
     """Texture-array data (1 + n, N, N) uint8: layer 0 white, then one layer per tag."""
-    imgs = [tag_image(i, px_per_cell, quiet_cells) for i in tag_ids]
-    n = (TAG_CELLS + 2 * quiet_cells) * px_per_cell
+    imgs = [family_tag_image(family, i, px_per_cell, quiet_cells) for i in tag_ids]
+    n = (FAMILY_CELLS[family] + 2 * quiet_cells) * px_per_cell
     white = np.full((n, n), 255, dtype=np.uint8)
     return np.stack([white, *imgs])
 

@@ -246,6 +246,9 @@ class ModuleGeometry:
     rig: RigConfig = RigConfig()
     #: LEDs on the side faces of every module (none by default)
     leds: tuple[LedSpec, ...] = ()
+    #: AprilTag family printed on the modules (its black square is the rig's tag edge)
+    tag_family: str = field(default="tag36h11",
+                            metadata=choices("tag36h11", "tag25h9", "tag16h5"))
 
     @property
     def edge_m(self) -> float:

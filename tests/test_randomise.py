@@ -140,7 +140,7 @@ def test_off_dataset_has_no_records_and_same_images(tmp_path):
     ({"light": {"directional": [1.0, 0.5]}}, "randomise.light.directional", "lo <= hi"),
     ({"exposure": {"gain": [0.0, 1.0]}}, "randomise.exposure.gain", ""),
     ({"table": {"textures": ["marble"]}}, "randomise.table.textures", "granite"),
-    ({"tag": {"families": ["tag25h9"]}}, "randomise.tag.families", "tag36h11"),
+    ({"tag": {"families": ["tagCircle21h7"]}}, "randomise.tag.families", "tag25h9"),
     ({"tag": {"edge_mm": [5.0, 40.0]}}, "randomise.tag.edge_mm", ""),
     ({"lens": {"focal_rel_std": float("nan")}}, "randomise.lens.focal_rel_std", ""),
     ({"lens": {"focal_std": 0.1}}, "randomise.lens.focal_std", "known keys"),

@@ -401,3 +401,52 @@ def test_distractors_where_recorded_and_never_hiding_a_tag():
             assert sorted(fa) == sorted(fb) and fa
             assert all(np.max(np.abs(fa[k] - fb[k])) < 0.05 for k in fa)
     assert views >= 3
+
+
+def test_tag_family_detected_as_recorded():
+    """Each sequence's recorded family is what is printed: OpenCV's ArUco detector with
+    that family's dictionary finds the target's +x tag at the truth's corners (its black
+    square, the rig's edge), and the other families' dictionaries do not find it.
+    (pupil-apriltags 1.0.4's tag16h5 detector corrupts the heap when destroyed, so the
+    independent detector here is OpenCV's.)"""
+    fams = ["tag36h11", "tag25h9", "tag16h5"]
+    dicts = {"tag36h11": cv2.aruco.DICT_APRILTAG_36h11, "tag25h9": cv2.aruco.DICT_APRILTAG_25h9,
+             "tag16h5": cv2.aruco.DICT_APRILTAG_16h5}
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    dets = {f: cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(dicts[f]), params)
+            for f in fams}
+
+    def find(f, img):
+        corners, ids, _ = dets[f].detectMarkers(img)
+        return {} if ids is None else {int(i): c.reshape(4, 2).astype(np.float64)
+                                       for i, c in zip(ids.ravel(), corners, strict=True)}
+
+    rec, dr = make({"tag": {"enabled": True, "edge_mm": [56.0, 56.0], "families": fams}},
+                   camera=QVGA, frames=1, sequences=8)
+    seen = set()
+    for s in range(8):
+        plan = plan_sequence(rec, s)
+        d = dr.draws(plan)[0]
+        images, truth = dr.render_instant(plan, 0, d)
+        cam, _ = _target_view(truth)
+        tag = next(t for t in module_tags(1, rec.rig, 0.10) if t.face == "+x")
+        corners = np.asarray(next(t for t in cam["tags"] if t["id"] == tag.tag_id)
+                             ["corners_px"])
+        found = find(d.tag_family, images["m0/+x"])
+        assert tag.tag_id in found, (s, d.tag_family, list(found))
+        assert _match(found[tag.tag_id], corners) < 0.4
+        for other in set(fams) - {d.tag_family}:
+            o = find(other, images["m0/+x"])
+            assert tag.tag_id not in o or _match(o[tag.tag_id], corners) > 2.0
+        seen.add(d.tag_family)
+    assert seen == set(fams)
+
+
+def test_tag_family_with_too_few_ids_is_refused():
+    from tpods_vision.config import ConfigError
+
+    with pytest.raises(ConfigError, match="randomise.tag.families"):
+        recipe_from_dict({"scene": {"modules": 7},
+                          "randomise": {"tag": {"enabled": True, "families": ["tag16h5"]}}},
+                         source="r.toml")
