@@ -173,6 +173,34 @@ def _grid(n: int, w: int, h: int, max_size: int) -> tuple[int, int]:
     return gx, gy
 
 
+_GL_FINISH: list = []
+
+
+def _finish_gl_without_gil() -> None:
+    """Wait for the GL queue (llvmpipe rasterises on its own threads) with the GIL
+    released: ``glFinish`` through ctypes (foreign calls drop the GIL; moderngl's
+    blocking read-back keeps it), so Python threads (the closed loop's detection of
+    the previous epoch) run meanwhile. The function comes from ``eglGetProcAddress``
+    (the context is EGL's); where that fails it is a no-op and the read-back waits as
+    before. Changes no pixel."""
+    if not _GL_FINISH:
+        fn = None
+        try:
+            import ctypes
+
+            egl = ctypes.CDLL("libEGL.so.1")
+            egl.eglGetProcAddress.restype = ctypes.c_void_p
+            egl.eglGetProcAddress.argtypes = [ctypes.c_char_p]
+            addr = egl.eglGetProcAddress(b"glFinish")
+            if addr:
+                fn = ctypes.CFUNCTYPE(None)(addr)
+        except (OSError, AttributeError):
+            fn = None
+        _GL_FINISH.append(fn)
+    if _GL_FINISH[0] is not None:
+        _GL_FINISH[0]()
+
+
 _TABLE_IMAGES: dict = {}
 
 
@@ -210,6 +238,10 @@ class Renderer:
         If no EGL context can be created (the message lists the system packages).
     """
 
+    #: reuse the radiance of cameras whose view is provably unchanged
+    #: (:meth:`_still_cameras`; the same bits either way; False: always draw)
+    reuse_still: bool = True
+
     def __init__(self, render_cfg: RenderConfig | None = None,
                  module_cfg: ModuleGeometry | str | Path | None = None):
         import moderngl
@@ -244,6 +276,9 @@ class Renderer:
         self._table_key = None
         self._table = None
         self.tile, self._rmap, self.cover_xy = self._optics_for(self.intrinsics)
+        self._still: dict[int, tuple] = {}
+        self._cameras: dict[tuple, tuple] = {}
+        self.last_still: tuple[str, ...] = ()
         self._pool = ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)),
                                         thread_name_prefix="tpods-render")
         #: wall time of the last render's stages [s]: gl_s (rasterise + read back),
@@ -359,8 +394,25 @@ class Renderer:
         """Cameras of the scene, module-major, faces in ``rig.SIDE_FACES`` order.
 
         True extrinsics carry mounting errors drawn (if the rig asks for them) from
-        ``SeedSequence(scene.seed, spawn_key=(1, k, j))``: fixed for a scene.
+        ``SeedSequence(scene.seed, spawn_key=(1, k, j))``: fixed for a scene (so the
+        list is built once per rig, seed and module count; a new list of the same
+        records each call).
         """
+        key = (self.module, len(scene.modules), int(scene.seed))
+        try:
+            hit = self._cameras.get(key)
+        except TypeError:       # an unhashable rig field: built every time
+            key, hit = None, None
+        if hit is not None:
+            return list(hit)
+        cams = self._build_cameras(scene)
+        if key is not None:
+            if len(self._cameras) >= 8:
+                self._cameras.pop(next(iter(self._cameras)))
+            self._cameras[key] = tuple(cams)
+        return cams
+
+    def _build_cameras(self, scene: SceneConfig) -> list[_Camera]:
         rig = self.module.rig
         cams = []
         for k in range(len(scene.modules)):
@@ -537,7 +589,7 @@ class Renderer:
               sensor: SensorConfig, rngs: list, background: float,
               light: tuple[np.ndarray, float, float],
               weights: np.ndarray | None = None,
-              slots: Sequence[int] | None = None) -> list[Future]:
+              slots: Sequence[int] | None = None, keep=None) -> list[Future]:
         """Rasterise ``n_cams`` cameras x ``blur_n`` sub-instants into the atlas, read it
         back once and queue the image formation (futures of the images, in order).
         ``draw(c, k, P)`` draws camera c, sub-instant k with projection P into the
@@ -548,13 +600,15 @@ class Renderer:
         a global shutter, the instants averaged over the exposure).
         ``slots`` (increasing indices into the ``n_cams`` cameras; None: all): draw and
         form only these, each in the atlas tile it has in the full layout (so its
-        image is the same bits as in a render of all cameras); futures in their order."""
+        image is the same bits as in a render of all cameras); futures in their order.
+        ``keep(c, radiance)``: called with each camera's radiance before the sensor
+        (global shutter without lens optics only; :meth:`_still_cameras`)."""
         tile = self._optics_for(intr)[0]
         per_cam = blur_n * tile.width * tile.height
         group = max(1, min(n_cams, ATLAS_MAX_PX // max(per_cam, 1)))
         if group >= n_cams:
             return self._form_group(n_cams, blur_n, draw, intr, sensor, rngs, background,
-                                    light, weights, slots)
+                                    light, weights, slots, keep)
         want = range(n_cams) if slots is None else slots
         futures: list[Future] = []
         gl_s = 0.0
@@ -567,8 +621,10 @@ class Renderer:
             def draw_g(c: int, k: int, P: np.ndarray, c0: int = c0) -> None:
                 draw(c0 + c, k, P)
 
+            keep_g = None if keep is None else \
+                (lambda c, rad, c0=c0: keep(c0 + c, rad))
             futures += self._form_group(n, blur_n, draw_g, intr, sensor, rngs[c0: c0 + n],
-                                        background, light, weights, sub)
+                                        background, light, weights, sub, keep_g)
             gl_s += self.last_timing["gl_s"]
         self.last_timing["gl_s"] = gl_s
         return futures
@@ -577,7 +633,7 @@ class Renderer:
                     sensor: SensorConfig, rngs: list, background: float,
                     light: tuple[np.ndarray, float, float],
                     weights: np.ndarray | None = None,
-                    slots: Sequence[int] | None = None) -> list[Future]:
+                    slots: Sequence[int] | None = None, keep=None) -> list[Future]:
         """One atlas pass of :meth:`_form`: rasterise and read back now; the image
         formation of each camera is queued on the thread pool (futures returned).
         ``slots``: only these cameras (their full-layout tiles; the read-back covers
@@ -605,6 +661,7 @@ class Renderer:
         nc = 3 if color else 1
         if read_fbo is not scene_fbo:
             ctx.copy_framebuffer(read_fbo, scene_fbo)      # MSAA resolve (box filter)
+        _finish_gl_without_gil()
         # read back the bounding box of the drawn tiles (all of them: the whole atlas)
         used = [origins[c * blur_n + k] for c in slots for k in range(blur_n)]
         bx0, by0 = min(o[0] for o in used), min(o[1] for o in used)
@@ -631,7 +688,10 @@ class Renderer:
             where = [(x0 - bx0, y0 - by0) for x0, y0 in origins[c * blur_n: (c + 1) * blur_n]]
             tiles = [atlas[y0: y0 + tile.height, x0: x0 + tile.width] for x0, y0 in where]
             if not optics.active:
-                return expose(form_image(tiles, rmap), sensor, rngs[c])
+                radiance = form_image(tiles, rmap)
+                if keep is not None:
+                    keep(c, radiance)
+                return expose(radiance, sensor, rngs[c])
             dtiles = None if depth is None else \
                 [depth[y0: y0 + tile.height, x0: x0 + tile.width] for x0, y0 in where]
             return expose(form_image_optics(tiles, dtiles, rmap, intr, optics, near, far,
@@ -736,11 +796,97 @@ class Renderer:
             rngs = rng.spawn(len(cams))
         light = (scene.light.direction_w(), scene.light.ambient, scene.light.directional,
                  getattr(scene.light, "color", (1.0, 1.0, 1.0)))
-        futures = self._form(len(cams), n_blur, draw, self.intrinsics, self.cfg.sensor, rngs,
-                             scene.background, light, weights, slots)
+        want = list(range(len(cams))) if slots is None else slots
+        reuse, keep = self._still_cameras(scene, cams, want, n_blur, T_sub, T_c_w_sub, light)
+        draw_slots = [c for c in want if c not in reuse]
+        formed: list[Future] = []
+        if draw_slots:
+            formed = self._form(len(cams), n_blur, draw, self.intrinsics, self.cfg.sensor,
+                                rngs, scene.background, light, weights,
+                                None if len(draw_slots) == len(cams) else draw_slots, keep)
+        else:
+            self.last_timing.update(gl_s=0.0, blur_instants=n_blur)
+        self.last_timing["still_cameras"] = len(reuse)
+        #: names of the cameras of the last render whose radiance was reused
+        self.last_still = tuple(cams[c].name for c in want if c in reuse)
+        it = iter(formed)
+        futures = [self._pool.submit(expose, reuse[c], self.cfg.sensor, rngs[c])
+                   if c in reuse else next(it) for c in want]
         if slots is not None:
             cams = [cams[i] for i in slots]
         return scene, float(t), cams, T_w_b, futures, dict(self.last_timing)
+
+    def _still_cameras(self, scene: SceneConfig, cams: list[_Camera], want: list[int],
+                       n_blur: int, T_sub: np.ndarray, T_c_w_sub: list, light: tuple
+                       ) -> tuple[dict[int, np.ndarray], object]:
+        """Cameras whose radiance (the image before the sensor's noise) is that of their
+        last render, and the ``keep`` callback that stores the new ones.
+
+        A camera's tile holds the table (and distractors) and the modules in view. When
+        every other module is provably outside the tile's view frustum at every
+        exposure instant (its bounding sphere wholly beyond one of the frustum's side
+        planes or the near plane: the clipper draws nothing of it), the tile depends
+        only on the camera's poses at the instants, the scene's static parts (table,
+        distractors, light, background) and the atlas layout (number of cameras and
+        instants, the camera's slot). If those are the same bits as at the camera's
+        last render, so is the radiance (the rasteriser and the image formation are
+        deterministic): it is reused, without drawing the tile or remapping it, and
+        only the sensor (noise, quantisation: a new stream per frame) runs again. A
+        static observer seeing only the table (the static target's other cameras) is
+        the case this serves. Off with lens optics (PSF, rolling shutter) and with
+        ``reuse_still = False``.
+        """
+        if not self.reuse_still or self.cfg.optics.active:
+            return {}, None
+        intr = self.intrinsics
+        cover = self._optics_for(intr)[2]
+        x0, x1, y0, y1 = cover
+        # inward unit normals of the four side planes through the camera centre
+        planes = np.array([[1.0, 0.0, -x0], [-1.0, 0.0, x1], [0.0, 1.0, -y0], [0.0, -1.0, y1]])
+        planes /= np.linalg.norm(planes, axis=1, keepdims=True)
+        edge = self.module.edge_m
+        radius = 0.5 * np.sqrt(3.0) * edge * 1.02 + 1e-3     # cube, tags, LEDs inside
+        near = self.cfg.near_m
+        # the scene's static parts and the layout, compared by value; the GL resources
+        # and the lens by identity (a new table texture or lens: no reuse)
+        static = (len(cams), n_blur, scene.table, getattr(scene, "distractors", ()),
+                  float(scene.background), tuple(float(v) for v in light[0]),
+                  float(light[1]), float(light[2]), tuple(float(v) for v in light[3]),
+                  self.cfg.sensor.color, self.cfg.supersample, self.cfg.msaa)
+        owners = (intr, self._table)
+        reuse: dict[int, np.ndarray] = {}
+        fresh: dict[int, tuple] = {}
+        K = T_sub.shape[1]
+        for c in want:
+            others = [m for m in range(K) if m != cams[c].module]
+            clear = True
+            for k in range(n_blur):
+                T_c_w = T_c_w_sub[c][k]
+                for m in others:
+                    p = T_c_w[:3, :3] @ T_sub[k, m][:3, 3] + T_c_w[:3, 3]
+                    if not (p[2] < near - radius or np.any(planes @ p < -radius)):
+                        clear = False
+                        break
+                if not clear:
+                    break
+            if not clear:
+                self._still.pop(c, None)
+                continue
+            key = (static, b"".join(np.ascontiguousarray(T).tobytes() for T in T_c_w_sub[c]))
+            old = self._still.get(c)
+            if old is not None and old[0] == key and all(
+                    a is b for a, b in zip(old[1], owners, strict=True)):
+                reuse[c] = old[2]
+            else:
+                self._still.pop(c, None)
+                fresh[c] = key
+
+        def keep(c: int, radiance: np.ndarray) -> None:
+            if c in fresh:      # (pool threads: one key per camera, dict item writes)
+                radiance.flags.writeable = False
+                self._still[c] = (fresh[c], owners, radiance)
+
+        return reuse, (keep if fresh else None)
 
     def _finish(self, job: tuple) -> RenderResult:
         """Ground truth (this thread) and the formed images of a submitted instant."""
