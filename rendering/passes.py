@@ -310,13 +310,28 @@ class GeometryPass:
             for m in ob if silhouettes else ():
                 t = tiles.get((i, m))
                 if t is None:       # behind the camera or outside the enlarged view
-                    sils[m] = np.zeros((H, W), dtype=bool)
-                    boxes[m] = None
+                    sils[m] = inst == m
+                    boxes[m] = bop_bbox(sils[m])
                     continue
                 big, dx, dy = t
-                sils[m] = big[dy: dy + H, dx: dx + W] > 127
+                # the visible part belongs to the silhouette: the two rasterisations
+                # (other viewport and projection for an enlarged tile) can split an edge
+                # pixel whose centre lies on the edge differently; the union keeps
+                # mask_visib inside mask (and the box holds both)
+                vis = inst == m
+                sils[m] = (big[dy: dy + H, dx: dx + W] > 127) | vis
                 x, y, w, h = cv2.boundingRect(big)
-                boxes[m] = (x - dx, y - dy, w - 1, h - 1) if w > 0 else None
+                box = (x - dx, y - dy, w - 1, h - 1) if w > 0 else None
+                vb = bop_bbox(vis)
+                if vb is not None:
+                    if box is None:
+                        box = vb
+                    else:
+                        x0, y0 = min(box[0], vb[0]), min(box[1], vb[1])
+                        x1 = max(box[0] + box[2], vb[0] + vb[2])
+                        y1 = max(box[1] + box[3], vb[1] + vb[3])
+                        box = (x0, y0, x1 - x0, y1 - y0)
+                boxes[m] = box
             out.append(GeometryFrame(depth, inst, sils, boxes))
         return out
 
