@@ -574,13 +574,19 @@ class ClosedLoopRunner:
                     bar.update(100)
                     wall = time.perf_counter() - wall0
                     bar.set_postfix(rtf=f"{ls.t / max(wall, 1e-9):.1f}")
+            if self._job is not None:     # the last epoch: booked, never delivered
+                self._resolve(ls)
         except KeyboardInterrupt:
             complete = False
+            if self._job is not None:     # the epoch in process, if it finishes
+                try:
+                    self._resolve(ls)
+                except Exception:  # noqa: BLE001 - an interrupted run keeps what it has
+                    self._job = None
         finally:
             if bar is not None:
                 bar.close()
-            if self._job is not None:     # the last epoch: booked, never delivered
-                self._resolve(ls)
+            self._job = None              # (an error: the epoch in process is dropped)
             close = getattr(ls.parts.vision, "close", None)
             if close is not None:
                 close()
