@@ -154,6 +154,11 @@ class Dataset:
                       for cam, c in manifest["cameras"].items()}
         color = (manifest.get("recipe", {}).get("camera") or {}).get("color", "gray")
         self._channels = {"gray": 1, "rgb565": 3}.get(color)
+        # lens randomisation (datasets.randomise): each sequence has its own true lenses,
+        # in its completion marker; the manifest's cameras are sequence 0's
+        rz = (manifest.get("recipe", {}).get("randomise") or {}).get("lens") or {}
+        self._lens_per_sequence = bool(rz.get("enabled"))
+        self._seq_intr: dict[int, dict[str, CameraIntrinsics]] = {}
 
     # ------------------------------------------------------------------ views
     def __len__(self) -> int:
@@ -187,6 +192,27 @@ class Dataset:
         if camera not in self._intr:
             raise KeyError(f"no camera {camera!r}; cameras: {list(self._intr)}")
         return self._intr[camera]
+
+    def sequence_intrinsics(self, sequence: int, camera: str) -> CameraIntrinsics:
+        """True intrinsics of ``camera`` in ``sequence`` (the same for every sequence
+        unless the recipe randomises lenses; then from the sequence's marker)."""
+        if not self._lens_per_sequence:
+            return self.intrinsics(camera)
+        if sequence not in self._seq_intr:
+            import json
+
+            from tpods_vision.datasets.format import marker_path
+
+            p = safe_path(self.root, marker_path(sequence), "marker")
+            try:
+                cams = json.loads(p.read_bytes())["cameras"]
+                self._seq_intr[sequence] = {
+                    c: CameraIntrinsics(**{k: (tuple(v) if k == "dist" else v)
+                                           for k, v in e["intrinsics"].items()})
+                    for c, e in cams.items()}
+            except (OSError, ValueError, KeyError, TypeError) as e:
+                raise DatasetError(f"{p}: unreadable completion marker ({e})") from None
+        return self._seq_intr[sequence][camera]
 
     def get(self, frame: int, camera: str) -> Sample:
         """The sample of ``camera`` at ``frame``."""
@@ -236,7 +262,8 @@ class Dataset:
         return Sample(
             frame=int(row["frame"]), sequence=int(row["sequence"]), index=int(row["index"]),
             t=float(row["time_s"]), camera=row["camera"], module=int(row["module"]),
-            face=row["face"], intrinsics=self.intrinsics(row["camera"]),
+            face=row["face"],
+            intrinsics=self.sequence_intrinsics(int(row["sequence"]), row["camera"]),
             T_w_c=_m4(row["T_w_c"]), T_b_c=_m4(row["T_b_c"]),
             T_w_b={int(m["module"]): _m4(m["T_w_b"]) for m in mods},
             T_c_b={int(m["module"]): _m4(m["T_c_b"]) for m in mods},

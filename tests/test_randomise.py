@@ -185,3 +185,19 @@ def test_typed_records_round_trip(one_worker):
         draws = draw_sequence(rec, plan_sequence(rec, s), dr._intrinsics0, dr._sensor0,
                               rec.cameras)
         assert load_frames(one_worker / random_path(s)) == draws
+
+
+def test_loader_gives_each_sequence_its_lenses(one_worker):
+    """A lens-randomised dataset's samples carry their own sequence's true lens (the
+    marker's, = the records'), not the manifest's (sequence 0's)."""
+    from tpods_vision import datasets
+
+    ds = datasets.open(one_worker)
+    rows = {(r["sequence"], r["index"], r["camera"]): r
+            for s in range(2) for r in read_records(one_worker / random_path(s))}
+    for smp in ds:
+        r = rows[(smp.sequence, smp.index, smp.camera)]
+        assert (smp.intrinsics.fx, smp.intrinsics.cy, smp.intrinsics.dist) == \
+            (r["fx"], r["cy"], tuple(r["dist"]))
+    s1 = ds.get(2, "m0/+x")
+    assert s1.sequence == 1 and s1.intrinsics != ds.intrinsics("m0/+x")
