@@ -33,7 +33,7 @@ BOP's camera is a pinhole. By default (``undistort=True``) each image is remappe
 with ``cam_K`` land on the image content; with ``undistort=False`` the images are copied
 as they are (distorted), BOP projections are off by the lens distortion, and no depth
 or masks are written (they are pinhole images). Grayscale images are written as
-3-channel PNGs (``rgb/``).
+3-channel PNGs (``rgb/``), or with ``gray=True`` as single-channel PNGs in ``gray/``.
 
 Depth and masks come from :class:`tpods_vision.rendering.passes.GeometryPass`: one
 geometry-only pass per instant over every camera (the cube and table geometry of the
@@ -208,7 +208,7 @@ def _recipe_value(manifest: dict, section: str, key: str, default):
 def export_bop(ds: Dataset, out: str | Path, split: str = "train_pbr",
                undistort: bool = True, png_compression: int = 3, depth: bool = True,
                masks: bool = True, textured_models: bool = True,
-               depth_scale: float = 0.1) -> dict[str, int]:
+               depth_scale: float = 0.1, gray: bool = False) -> dict[str, int]:
     """Write ``ds`` in BOP layout under ``out``; return counts (scenes, images, annotations).
 
     Every file is written atomically (a temporary name renamed; the JSON files and
@@ -226,6 +226,9 @@ def export_bop(ds: Dataset, out: str | Path, split: str = "train_pbr",
         Models with the tag texture (no symmetries) or the plain cube (24 symmetries).
     depth_scale : float
         mm per depth unit.
+    gray : bool
+        Grayscale datasets: single-channel PNGs in ``gray/`` (BOP's folder for gray
+        images) instead of 3-channel copies in ``rgb/``; refused for colour datasets.
 
     Raises
     ------
@@ -308,7 +311,10 @@ def export_bop(ds: Dataset, out: str | Path, split: str = "train_pbr",
                     img = s.image
                     if undistort:
                         img = cv2.undistort(img, ci.K, ci.D)
-                    if img.ndim == 2:
+                    if gray and img.ndim == 3:
+                        raise ValueError("export_bop: --gray needs a grayscale dataset, "
+                                         f"{s.image_path.name} of {s.camera} is colour")
+                    if img.ndim == 2 and not gray:
                         img = np.repeat(img[:, :, None], 3, axis=2)
                     images.append(img)
                 frames = None
@@ -327,7 +333,8 @@ def export_bop(ds: Dataset, out: str | Path, split: str = "train_pbr",
                                           occluders=distractors.get(seq, ()))
                 for j, (s, img) in enumerate(zip(group, images, strict=True)):
                     im_id = bop_image_id(s.index, cams.index(s.camera), len(cams))
-                    put(f"{rel}/rgb/{im_id:06d}.png", encode_png(img, png_compression))
+                    put(f"{rel}/{'gray' if gray else 'rgb'}/{im_id:06d}.png",
+                        encode_png(img, png_compression))
                     R_w2c, t_w2c = _rt_mm(invert(s.T_w_c))
                     scene_cam[str(im_id)] = {"cam_K": intr[j].K.reshape(-1).tolist(),
                                              "depth_scale": float(depth_scale),
@@ -391,7 +398,7 @@ def export_bop(ds: Dataset, out: str | Path, split: str = "train_pbr",
         "source": {"name": man.get("name"), "seed": man.get("seed"),
                    "format_version": man.get("format_version")},
         "options": {"undistort": bool(undistort), "depth": bool(depth), "masks": bool(masks),
-                    "textured_models": bool(textured_models),
+                    "textured_models": bool(textured_models), "gray": bool(gray),
                     "depth_scale": float(depth_scale)},
         "counts": counts_out, "files": files}))
     return counts_out

@@ -176,9 +176,10 @@ def verify_bop(root: str | Path, progress: bool = False) -> VerifyReport:
                 if str(g.get("obj_id")) not in info:
                     bad.append(f"{rel_s}/scene_gt.json[{k}]: obj_id {g.get('obj_id')} has "
                                "no model")
-            rgb = png(f"{rel_s}/rgb/{im:06d}.png")
+            rgb = png(f"{rel_s}/{'gray' if opts.get('gray') else 'rgb'}/{im:06d}.png")
             if rgb is not None and size is not None and rgb.shape[:2] != size:
-                bad.append(f"{rel_s}/rgb/{im:06d}.png: size {rgb.shape[:2]} != camera.json")
+                bad.append(f"{rel_s}: image {im:06d}.png: size {rgb.shape[:2]} != "
+                           "camera.json")
             depth = None
             if opts.get("depth"):
                 rel_d = f"{rel_s}/depth/{im:06d}.png"

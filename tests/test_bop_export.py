@@ -495,3 +495,20 @@ def test_randomised_lens_tag_size_and_distractors(tmp_path):
         assert np.all(p_w[above, 2] <= top + 0.3)      # nothing but the table and them
         n_dis += int(above.sum())
     assert n_dis > 20
+
+
+def test_export_is_deterministic_and_gray_option(ds, bop_dir, tmp_path):
+    """The same dataset exports to the same bytes (every file's SHA-256 in
+    tpods_bop.json); --gray writes single-channel gray/ images equal to rgb/'s channels."""
+    datasets.export_bop(ds, tmp_path / "again")
+    a = json.loads((bop_dir / "tpods_bop.json").read_text())["files"]
+    b = json.loads((tmp_path / "again" / "tpods_bop.json").read_text())["files"]
+    assert a == b and len(a) > 300
+    datasets.export_bop(ds, tmp_path / "g", gray=True, depth=False, masks=False)
+    g = read_png(tmp_path / "g" / "train_pbr" / "000000" / "gray" / "000005.png")
+    rgb = read_png(bop_dir / "train_pbr" / "000000" / "rgb" / "000005.png")
+    assert g.ndim == 2 and np.array_equal(rgb[..., 0], g) and np.array_equal(rgb[..., 2], g)
+    assert not (tmp_path / "g" / "train_pbr" / "000000" / "rgb").exists()
+    from tpods_vision.datasets.verify import verify
+
+    assert verify(tmp_path / "g").ok

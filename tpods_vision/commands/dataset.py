@@ -4,7 +4,7 @@
     tpods dataset verify DIR [--repair [--workers N]]
     tpods dataset info DIR [--sheet PNG] [--json]   (the dataset card: DIR/README.md)
     tpods dataset export-bop DIR --out BOP_DIR [--no-undistort] [--no-depth-masks]
-                             [--untextured-models] [--depth-scale MM]
+                             [--untextured-models] [--depth-scale MM] [--gray]
     tpods dataset verify BOP_DIR          (a BOP export: hashes and BOP consistency)
 
 The core never imports ``datasets`` at module level; this command does, when it runs.
@@ -66,6 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    "cube (none)")
     b.add_argument("--depth-scale", type=number(float, 1e-6, 1e3), default=0.1,
                    help="mm per depth-image unit (default 0.1: up to 6.55 m)")
+    b.add_argument("--gray", action="store_true",
+                   help="grayscale datasets: single-channel images in gray/ (not rgb/)")
     b.add_argument("--json", action="store_true")
 
 
@@ -217,7 +219,7 @@ def _bop(args: argparse.Namespace) -> int:
     dm = not args.no_depth_masks
     counts = export_bop(ds, args.out, undistort=not args.no_undistort, depth=dm, masks=dm,
                         textured_models=not args.untextured_models,
-                        depth_scale=args.depth_scale)
+                        depth_scale=args.depth_scale, gray=args.gray)
     out = {"out": args.out, **counts, "undistorted": not args.no_undistort,
            "depth_and_masks": dm, "textured_models": not args.untextured_models}
     if args.json:
