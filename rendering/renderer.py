@@ -173,17 +173,18 @@ def _grid(n: int, w: int, h: int, max_size: int) -> tuple[int, int]:
     return gx, gy
 
 
-_GL_FINISH: list = []
+_GL_FNS: dict = {}
 
 
-def _finish_gl_without_gil() -> None:
-    """Wait for the GL queue (llvmpipe rasterises on its own threads) with the GIL
-    released: ``glFinish`` through ctypes (foreign calls drop the GIL; moderngl's
-    blocking read-back keeps it), so Python threads (the closed loop's detection of
-    the previous epoch) run meanwhile. The function comes from ``eglGetProcAddress``
-    (the context is EGL's); where that fails it is a no-op and the read-back waits as
-    before. Changes no pixel."""
-    if not _GL_FINISH:
+def _gl_call_without_gil(name: str) -> None:
+    """``glFlush`` / ``glFinish`` through ctypes with the GIL released (foreign calls
+    drop it; moderngl's blocking read-back keeps it), so Python threads (the closed
+    loop's detection of the previous epoch) run while llvmpipe rasterises on its own
+    threads. The function comes from ``eglGetProcAddress`` (the context is EGL's);
+    where that fails it is a no-op (the read-back then waits as before). Changes no
+    pixel."""
+    fn = _GL_FNS.get(name, 0)
+    if fn == 0:
         fn = None
         try:
             import ctypes
@@ -191,14 +192,19 @@ def _finish_gl_without_gil() -> None:
             egl = ctypes.CDLL("libEGL.so.1")
             egl.eglGetProcAddress.restype = ctypes.c_void_p
             egl.eglGetProcAddress.argtypes = [ctypes.c_char_p]
-            addr = egl.eglGetProcAddress(b"glFinish")
+            addr = egl.eglGetProcAddress(name.encode())
             if addr:
                 fn = ctypes.CFUNCTYPE(None)(addr)
         except (OSError, AttributeError):
             fn = None
-        _GL_FINISH.append(fn)
-    if _GL_FINISH[0] is not None:
-        _GL_FINISH[0]()
+        _GL_FNS[name] = fn
+    if fn is not None:
+        fn()
+
+
+def _finish_gl_without_gil() -> None:
+    """Wait for the GL queue without the GIL (:func:`_gl_call_without_gil`)."""
+    _gl_call_without_gil("glFinish")
 
 
 _TABLE_IMAGES: dict = {}
@@ -589,7 +595,8 @@ class Renderer:
               sensor: SensorConfig, rngs: list, background: float,
               light: tuple[np.ndarray, float, float],
               weights: np.ndarray | None = None,
-              slots: Sequence[int] | None = None, keep=None) -> list[Future]:
+              slots: Sequence[int] | None = None, keep=None,
+              before_read=None) -> list[Future]:
         """Rasterise ``n_cams`` cameras x ``blur_n`` sub-instants into the atlas, read it
         back once and queue the image formation (futures of the images, in order).
         ``draw(c, k, P)`` draws camera c, sub-instant k with projection P into the
@@ -602,13 +609,15 @@ class Renderer:
         form only these, each in the atlas tile it has in the full layout (so its
         image is the same bits as in a render of all cameras); futures in their order.
         ``keep(c, radiance)``: called with each camera's radiance before the sensor
-        (global shutter without lens optics only; :meth:`_still_cameras`)."""
+        (global shutter without lens optics only; :meth:`_still_cameras`).
+        ``before_read()``: called once the first atlas' draws are flushed to the
+        rasteriser, before waiting for it (CPU work that overlaps the raster)."""
         tile = self._optics_for(intr)[0]
         per_cam = blur_n * tile.width * tile.height
         group = max(1, min(n_cams, ATLAS_MAX_PX // max(per_cam, 1)))
         if group >= n_cams:
             return self._form_group(n_cams, blur_n, draw, intr, sensor, rngs, background,
-                                    light, weights, slots, keep)
+                                    light, weights, slots, keep, before_read)
         want = range(n_cams) if slots is None else slots
         futures: list[Future] = []
         gl_s = 0.0
@@ -624,7 +633,9 @@ class Renderer:
             keep_g = None if keep is None else \
                 (lambda c, rad, c0=c0: keep(c0 + c, rad))
             futures += self._form_group(n, blur_n, draw_g, intr, sensor, rngs[c0: c0 + n],
-                                        background, light, weights, sub, keep_g)
+                                        background, light, weights, sub, keep_g,
+                                        before_read)
+            before_read = None
             gl_s += self.last_timing["gl_s"]
         self.last_timing["gl_s"] = gl_s
         return futures
@@ -633,7 +644,8 @@ class Renderer:
                     sensor: SensorConfig, rngs: list, background: float,
                     light: tuple[np.ndarray, float, float],
                     weights: np.ndarray | None = None,
-                    slots: Sequence[int] | None = None, keep=None) -> list[Future]:
+                    slots: Sequence[int] | None = None, keep=None,
+                    before_read=None) -> list[Future]:
         """One atlas pass of :meth:`_form`: rasterise and read back now; the image
         formation of each camera is queued on the thread pool (futures returned).
         ``slots``: only these cameras (their full-layout tiles; the read-back covers
@@ -661,6 +673,9 @@ class Renderer:
         nc = 3 if color else 1
         if read_fbo is not scene_fbo:
             ctx.copy_framebuffer(read_fbo, scene_fbo)      # MSAA resolve (box filter)
+        if before_read is not None:
+            _gl_call_without_gil("glFlush")     # the rasteriser starts on the queue
+            before_read()
         _finish_gl_without_gil()
         # read back the bounding box of the drawn tiles (all of them: the whole atlas)
         used = [origins[c * blur_n + k] for c in slots for k in range(blur_n)]
@@ -799,22 +814,33 @@ class Renderer:
         want = list(range(len(cams))) if slots is None else slots
         reuse, keep = self._still_cameras(scene, cams, want, n_blur, T_sub, T_c_w_sub, light)
         draw_slots = [c for c in want if c not in reuse]
+        # the reused cameras' sensors start now, beside the raster
+        still = {c: self._pool.submit(expose, reuse[c], self.cfg.sensor, rngs[c])
+                 for c in reuse}
+        out_cams = cams if slots is None else [cams[i] for i in slots]
+        truth: list = []
+
+        def truth_now() -> None:    # while the rasteriser works (this thread is idle)
+            t1 = time.perf_counter()
+            truth.append(self._truth(scene, float(t), out_cams, T_w_b))
+            truth.append(time.perf_counter() - t1)
+
         formed: list[Future] = []
         if draw_slots:
             formed = self._form(len(cams), n_blur, draw, self.intrinsics, self.cfg.sensor,
                                 rngs, scene.background, light, weights,
-                                None if len(draw_slots) == len(cams) else draw_slots, keep)
+                                None if len(draw_slots) == len(cams) else draw_slots, keep,
+                                truth_now)
+            if truth:
+                self.last_timing["gl_s"] -= truth[1]
         else:
             self.last_timing.update(gl_s=0.0, blur_instants=n_blur)
         self.last_timing["still_cameras"] = len(reuse)
         #: names of the cameras of the last render whose radiance was reused
         self.last_still = tuple(cams[c].name for c in want if c in reuse)
         it = iter(formed)
-        futures = [self._pool.submit(expose, reuse[c], self.cfg.sensor, rngs[c])
-                   if c in reuse else next(it) for c in want]
-        if slots is not None:
-            cams = [cams[i] for i in slots]
-        return scene, float(t), cams, T_w_b, futures, dict(self.last_timing)
+        futures = [still[c] if c in reuse else next(it) for c in want]
+        return scene, float(t), out_cams, T_w_b, futures, dict(self.last_timing), truth
 
     def _still_cameras(self, scene: SceneConfig, cams: list[_Camera], want: list[int],
                        n_blur: int, T_sub: np.ndarray, T_c_w_sub: list, light: tuple
@@ -890,10 +916,13 @@ class Renderer:
 
     def _finish(self, job: tuple) -> RenderResult:
         """Ground truth (this thread) and the formed images of a submitted instant."""
-        scene, t, cams, T_w_b, futures, timing = job
-        t1 = time.perf_counter()
-        truth = self._truth(scene, t, cams, T_w_b)
-        timing["truth_s"] = time.perf_counter() - t1
+        scene, t, cams, T_w_b, futures, timing, early = job
+        if early:       # computed while the raster ran (_submit)
+            truth, timing["truth_s"] = early
+        else:
+            t1 = time.perf_counter()
+            truth = self._truth(scene, t, cams, T_w_b)
+            timing["truth_s"] = time.perf_counter() - t1
         t2 = time.perf_counter()
         images = {cam.name: f.result() for cam, f in zip(cams, futures, strict=True)}
         timing["form_wait_s"] = time.perf_counter() - t2
