@@ -88,3 +88,32 @@ def test_batch_plant_bad_input():
         BatchPlant(np.zeros((1, 3, 4)), np.array([np.nan]), np.array([1.0]))
     with pytest.raises(ValueError, match="mixed kinematics"):
         BatchPlant.of([p, dataclasses.replace(p, kinematics="paper")])
+
+
+def _scaling_bench():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "scaling.py"
+    spec = importlib.util.spec_from_file_location("bench_scaling", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_scaling_bench_bad_input_and_json(capsys):
+    import json
+
+    bench = _scaling_bench()
+    assert bench.main(["--n", "1"]) == 2
+    assert "--n" in capsys.readouterr().err
+    assert bench.main(["--duration", "nan"]) == 2
+    assert "--duration" in capsys.readouterr().err
+    assert bench.main(["--n", "2", "--duration", "0.2", "--paths", "projection",
+                       "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    (run,) = out["runs"]
+    assert run["n"] == 2 and run["cameras"] == 8 and run["rtf"] > 0
+    assert set(run["stages_s_per_sim_s"]) >= {"render", "pnp", "dynamics"}
+    assert out["dynamics"][0]["max_state_diff"] < 1e-12
+    assert "cpus" in out["machine"]

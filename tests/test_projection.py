@@ -208,3 +208,24 @@ def test_bad_projection_config(tmp_path):
     with pytest.raises(ConfigError, match="bogus"):
         load_projection_config(p)
     assert load_projection_config(None) == ProjectionConfig()
+
+
+def test_swarm_sensor_batched_pnp_equals_pose_stage():
+    from tpods_vision.swarm.scenario import convoy_scenario
+    from tpods_vision.vision.sensing.projection import build_projection_swarm
+
+    sc = convoy_scenario(8, mode="vision", duration_s=0.5, seed=0)
+    st = np.array([[m.state[0], m.state[1], np.radians(m.state[2]), 0, 0, 0]
+                   for m in sc.modules])
+    allowed = {k: set(range(8)) - {k} for k in range(8)}
+    a = build_projection_swarm(sc)(lambda t: st, allowed)(0.3)
+    b = build_projection_swarm(sc, ProjectionConfig(batched_pnp=False))(
+        lambda t: st, allowed)(0.3)
+    n = 0
+    for o in allowed:
+        assert [m.target for m in a.measurements[o]] == [m.target for m in b.measurements[o]]
+        for ma, mb in zip(a.measurements[o], b.measurements[o], strict=True):
+            assert (ma.kind, ma.n_tags) == (mb.kind, mb.n_tags)
+            np.testing.assert_allclose(ma.best.planar, mb.best.planar, atol=2e-6)
+            n += 1
+    assert n >= 8

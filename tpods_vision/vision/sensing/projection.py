@@ -64,6 +64,7 @@ from tpods_vision.geometry import invert, planar_transform
 from tpods_vision.vision.camera import RESOLUTIONS, CameraIntrinsics
 from tpods_vision.vision.measurement import PoseMeasurement
 from tpods_vision.vision.pnp import PnpConfig, TagObservation
+from tpods_vision.vision.pnp_batch import solve_single_batch
 from tpods_vision.vision.pose import PoseEstimator
 from tpods_vision.vision.rig import (
     SIDE_FACES,
@@ -134,6 +135,11 @@ class ProjectionConfig:
         alone, float corners in the same message layout).
     occlusion : bool
         Occlusion by other modules' cubes (false: switched off alone).
+    batched_pnp : bool
+        The swarm sensor (:class:`ProjectionSwarmSensor`) solves its single-tag targets
+        together (:func:`tpods_vision.vision.pnp_batch.solve_single_batch`: the same
+        solve, batched; tested against ``solve_single``); false: the pose stage's
+        ``solve`` one target at a time.
     """
 
     corner_sigma_px: float | None = field(default=None, metadata=bounds(0.0, 100.0))
@@ -142,6 +148,7 @@ class ProjectionConfig:
     near_m: float = field(default=0.01, metadata=bounds(0.0, 10.0, lo_open=True))
     rounding: bool = True
     occlusion: bool = True
+    batched_pnp: bool = True
 
     def __post_init__(self) -> None:
         for k in ("corner_sigma_px", "min_side_px", "max_view_angle_deg", "near_m"):
@@ -691,13 +698,25 @@ class ProjectionSwarmSensor:
                     TagObservation(spec.tag_id, cam.name, z, pr.intrinsics, cam.T_b_c_nominal,
                                    spec.T_b_g, spec.edge_m, corner_cov=cov))
         t2 = time.perf_counter()
-        out = {}
-        for o, est in self.estimators.items():
-            mine = {k: v for k, v in obs[o].items() if k in self.allowed.get(o, ())}
-            out[o] = est.solve(mine, float(t))
+        out = {o: self._solve(o, est, obs[o], float(t)) for o, est in self.estimators.items()}
         t3 = time.perf_counter()
         return SwarmSensing(out, render_s=t1 - t0, detect_s=t2 - t1, pnp_s=t3 - t2,
                             detections=dets, cameras=0)
+
+
+    def _solve(self, o: int, est: PoseEstimator, obs: Mapping[int, list[TagObservation]],
+               t: float) -> list[PoseMeasurement]:
+        mine = {k: v for k, v in obs.items() if k in self.allowed.get(o, ())}
+        if not self.projector.cfg.batched_pnp or est.cfg.solver not in ("rig", "single"):
+            return est.solve(mine, t)
+        single = {k: v for k, v in mine.items() if est.cfg.solver == "single" or len(v) == 1}
+        rest = {k: v for k, v in mine.items() if k not in single}
+        pairs = [(k, ob) for k in sorted(single) for ob in single[k]]
+        ms = solve_single_batch([p[1] for p in pairs], est.cfg.pnp, t, [p[0] for p in pairs])
+        if est.cfg.max_ambiguity < 1.0:            # as PoseEstimator.solve
+            ms = [m for m in ms if m.ambiguity_ratio <= est.cfg.max_ambiguity]
+        ms += est.solve(rest, t) if rest else []
+        return sorted(ms, key=lambda m: m.target)
 
 
 def build_projection_swarm(sc, cfg: ProjectionConfig | None = None):
