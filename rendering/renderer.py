@@ -225,6 +225,34 @@ def _table_image(table) -> np.ndarray:
     return img
 
 
+class _PrefetchedRng:
+    """A frame's noise generator whose first ``standard_normal(shape, float32)`` draw
+    was made ahead (:meth:`Renderer._prefetch_next`) from a generator of the same seed:
+    that call returns the array; any other use first makes the same draw on the real
+    generator (discarded), so every later number is the one it would have been."""
+
+    def __init__(self, rng: np.random.Generator, future: Future, shape: tuple):
+        self._rng, self._future, self._shape = rng, future, shape
+        self._state = "ahead"          # "ahead": the first draw not taken yet
+
+    def standard_normal(self, size=None, dtype=np.float64, out=None):
+        if self._state == "ahead" and out is None and size is not None \
+                and tuple(np.atleast_1d(size)) == self._shape \
+                and np.dtype(dtype) == np.float32:
+            self._state = "taken"
+            return self._future.result()
+        return self._real().standard_normal(size, dtype=dtype, out=out)
+
+    def _real(self) -> np.random.Generator:
+        if self._state == "taken":     # the real generator catches up with the taken draw
+            self._rng.standard_normal(self._shape, dtype=np.float32)
+        self._state = "real"
+        return self._rng
+
+    def __getattr__(self, name: str):
+        return getattr(self._real(), name)
+
+
 class Renderer:
     """Offscreen renderer of all module cameras (moderngl, standalone EGL context).
 
@@ -247,6 +275,8 @@ class Renderer:
     #: reuse the radiance of cameras whose view is provably unchanged
     #: (:meth:`_still_cameras`; the same bits either way; False: always draw)
     reuse_still: bool = True
+    #: draw the next frame's sensor noise ahead at a regular cadence (same bits)
+    prefetch_noise: bool = True
 
     def __init__(self, render_cfg: RenderConfig | None = None,
                  module_cfg: ModuleGeometry | str | Path | None = None):
@@ -284,6 +314,10 @@ class Renderer:
         self.tile, self._rmap, self.cover_xy = self._optics_for(self.intrinsics)
         self._still: dict[int, tuple] = {}
         self._cameras: dict[tuple, tuple] = {}
+        self._noise_keys: list[int] = []
+        self._prefetch: tuple | None = None
+        #: whether the last render took its sensor noise drawn ahead
+        self.last_prefetched = False
         self.last_still: tuple[str, ...] = ()
         self._pool = ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)),
                                         thread_name_prefix="tpods-render")
@@ -804,9 +838,11 @@ class Renderer:
             self._draw_scene(P, T_c_w_sub[c][k], T_sub[k], cams[c].module, scene)
 
         if rng is None:
-            seq = np.random.SeedSequence(scene.seed,
-                                         spawn_key=(_KEY_NOISE, int(round(t * 1e6))))
-            rngs = [np.random.default_rng(s) for s in seq.spawn(len(cams))]
+            key_us = int(round(t * 1e6))
+            seq = np.random.SeedSequence(scene.seed, spawn_key=(_KEY_NOISE, key_us))
+            rngs = self._prefetched_noise(scene.seed, key_us, len(cams),
+                                          [np.random.default_rng(s)
+                                           for s in seq.spawn(len(cams))])
         else:
             rngs = rng.spawn(len(cams))
         light = (scene.light.direction_w(), scene.light.ambient, scene.light.directional,
@@ -840,7 +876,49 @@ class Renderer:
         self.last_still = tuple(cams[c].name for c in want if c in reuse)
         it = iter(formed)
         futures = [still[c] if c in reuse else next(it) for c in want]
+        if rng is None:
+            self._prefetch_next(scene.seed, key_us, len(cams))
         return scene, float(t), out_cams, T_w_b, futures, dict(self.last_timing), truth
+
+    # ------------------------------------------------------------ noise prefetch
+    def _noise_shape(self) -> tuple[int, ...] | None:
+        """Shape of the one Gaussian draw the sensor makes per frame (None: it makes
+        another kind of draw, or none: nothing to prefetch)."""
+        s = self.cfg.sensor
+        if not s.noisy or (s.shot_noise and s.shot_model != "gaussian"):
+            return None
+        hw = (self.intrinsics.height, self.intrinsics.width)
+        return hw if s.color == "gray" else hw + (3,)
+
+    def _prefetch_next(self, seed: int, key_us: int, n_cams: int) -> None:
+        """At a regular frame cadence (the last two intervals equal, in integer
+        microseconds of the noise key), draw the next frame's sensor noise now, on the
+        pool, from exactly the generators that frame will spawn: that frame then only
+        takes the arrays (:class:`_PrefetchedRng`), and the draw runs while this thread
+        and the caller do other work. A frame at another time ignores them."""
+        hist = self._noise_keys = (self._noise_keys + [key_us])[-3:]
+        self._prefetch = None
+        shape = self._noise_shape()
+        if shape is None or len(hist) < 3 or hist[2] - hist[1] != hist[1] - hist[0] \
+                or hist[2] == hist[1] or not self.prefetch_noise:
+            return
+        nxt = 2 * hist[2] - hist[1]
+        seq = np.random.SeedSequence(seed, spawn_key=(_KEY_NOISE, nxt))
+
+        def draw(ss: np.random.SeedSequence) -> np.ndarray:
+            return np.random.default_rng(ss).standard_normal(shape, dtype=np.float32)
+
+        self._prefetch = ((int(seed), nxt, n_cams, shape),
+                          [self._pool.submit(draw, ss) for ss in seq.spawn(n_cams)])
+
+    def _prefetched_noise(self, seed: int, key_us: int, n_cams: int, rngs: list) -> list:
+        """The frame's generators, wrapped with the noise drawn ahead for it (if any)."""
+        pre, self._prefetch = self._prefetch, None
+        self.last_prefetched = False
+        if pre is None or pre[0] != (int(seed), key_us, n_cams, self._noise_shape()):
+            return rngs
+        self.last_prefetched = True
+        return [_PrefetchedRng(g, f, pre[0][3]) for g, f in zip(rngs, pre[1], strict=True)]
 
     def _still_cameras(self, scene: SceneConfig, cams: list[_Camera], want: list[int],
                        n_blur: int, T_sub: np.ndarray, T_c_w_sub: list, light: tuple

@@ -74,3 +74,44 @@ def test_module_entering_the_view_is_drawn(pair) -> None:
     sub = reuse.render(ahead, 0.3, cameras=["m0/-x", "m0/+x"])
     assert reuse.last_still == ("m0/-x",)
     _same(sub, fresh.render(ahead, 0.3, cameras=["m0/-x", "m0/+x"]))
+
+
+def test_noise_drawn_ahead_gives_the_same_bits(pair) -> None:
+    """At a regular cadence the next frame's sensor noise is drawn ahead from the same
+    generators: the frames are the bits of a renderer that draws it in place; a frame
+    off the cadence, or rendered twice, does not take it."""
+    reuse, fresh = pair
+    fresh.prefetch_noise = False
+    scene = SceneConfig(seed=11, modules=(ModuleState(0.0, 0.0, 0.0, 0.01, 0.0, 2.0),
+                                          ModuleState(0.55, 0.0, 180.0)))
+    taken = []
+    for t in (1.0, 1.1, 1.2, 1.3, 1.4, 1.45, 1.45, 1.5):
+        a, b = reuse.render(scene, t), fresh.render(scene, t)
+        _same(a, b)
+        taken.append(reuse.last_prefetched)
+        assert not fresh.last_prefetched
+    assert taken == [False, False, False, True, True, False, False, False]
+
+
+def test_prefetched_generator_is_the_generator() -> None:
+    """_PrefetchedRng: the first draw is the array made ahead; any other use gives the
+    numbers the plain generator gives (it catches up with the taken draw)."""
+    from concurrent.futures import Future
+
+    from tpods_vision.rendering.renderer import _PrefetchedRng
+
+    def wrapped(seed: int):
+        f: Future = Future()
+        f.set_result(np.random.default_rng(seed).standard_normal((3, 4), dtype=np.float32))
+        return _PrefetchedRng(np.random.default_rng(seed), f, (3, 4))
+
+    ref = np.random.default_rng(5)
+    w = wrapped(5)
+    np.testing.assert_array_equal(w.standard_normal((3, 4), dtype=np.float32),
+                                  ref.standard_normal((3, 4), dtype=np.float32))
+    np.testing.assert_array_equal(w.standard_normal(7), ref.standard_normal(7))
+    np.testing.assert_array_equal(w.poisson(3.0, 5), ref.poisson(3.0, 5))
+    ref, w = np.random.default_rng(6), wrapped(6)          # another draw first
+    np.testing.assert_array_equal(w.standard_normal((3, 4)), ref.standard_normal((3, 4)))
+    np.testing.assert_array_equal(w.standard_normal((3, 4), dtype=np.float32),
+                                  ref.standard_normal((3, 4), dtype=np.float32))
