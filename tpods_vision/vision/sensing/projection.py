@@ -698,25 +698,38 @@ class ProjectionSwarmSensor:
                     TagObservation(spec.tag_id, cam.name, z, pr.intrinsics, cam.T_b_c_nominal,
                                    spec.T_b_g, spec.edge_m, corner_cov=cov))
         t2 = time.perf_counter()
-        out = {o: self._solve(o, est, obs[o], float(t)) for o, est in self.estimators.items()}
+        out = self._solve_all(obs, float(t))
         t3 = time.perf_counter()
         return SwarmSensing(out, render_s=t1 - t0, detect_s=t2 - t1, pnp_s=t3 - t2,
                             detections=dets, cameras=0)
 
 
-    def _solve(self, o: int, est: PoseEstimator, obs: Mapping[int, list[TagObservation]],
-               t: float) -> list[PoseMeasurement]:
-        mine = {k: v for k, v in obs.items() if k in self.allowed.get(o, ())}
-        if not self.projector.cfg.batched_pnp or est.cfg.solver not in ("rig", "single"):
-            return est.solve(mine, t)
-        single = {k: v for k, v in mine.items() if est.cfg.solver == "single" or len(v) == 1}
-        rest = {k: v for k, v in mine.items() if k not in single}
-        pairs = [(k, ob) for k in sorted(single) for ob in single[k]]
-        ms = solve_single_batch([p[1] for p in pairs], est.cfg.pnp, t, [p[0] for p in pairs])
-        if est.cfg.max_ambiguity < 1.0:            # as PoseEstimator.solve
-            ms = [m for m in ms if m.ambiguity_ratio <= est.cfg.max_ambiguity]
-        ms += est.solve(rest, t) if rest else []
-        return sorted(ms, key=lambda m: m.target)
+    def _solve_all(self, obs: Mapping[int, Mapping[int, list[TagObservation]]], t: float
+                   ) -> dict[int, list[PoseMeasurement]]:
+        """Every observer's measurements: single-tag targets of all observers in one
+        batched solve (``batched_pnp``), the others through each pose stage's
+        ``solve``; per observer sorted by target, as ``PoseEstimator.solve``."""
+        out: dict[int, list[PoseMeasurement]] = {}
+        batch: list[tuple[int, int, TagObservation]] = []
+        for o, est in self.estimators.items():
+            mine = {k: v for k, v in obs[o].items() if k in self.allowed.get(o, ())}
+            if not self.projector.cfg.batched_pnp or est.cfg.solver not in ("rig", "single") \
+                    or len({id(e.cfg.pnp) for e in self.estimators.values()}) > 1:
+                out[o] = est.solve(mine, t)
+                continue
+            single = {k for k, v in mine.items() if est.cfg.solver == "single" or len(v) == 1}
+            rest = {k: v for k, v in mine.items() if k not in single}
+            batch += [(o, k, ob) for k in sorted(single) for ob in mine[k]]
+            out[o] = est.solve(rest, t) if rest else []
+        if batch:
+            est0 = self.estimators[batch[0][0]]
+            ms = solve_single_batch([b[2] for b in batch], est0.cfg.pnp, t,
+                                    [b[1] for b in batch])
+            for (o, _, _), m in zip(batch, ms, strict=True):
+                if self.estimators[o].cfg.max_ambiguity >= 1.0 \
+                        or m.ambiguity_ratio <= self.estimators[o].cfg.max_ambiguity:
+                    out[o].append(m)                # as PoseEstimator.solve's filter
+        return {o: sorted(v, key=lambda m: m.target) for o, v in out.items()}
 
 
 def build_projection_swarm(sc, cfg: ProjectionConfig | None = None):
