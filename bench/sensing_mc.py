@@ -16,7 +16,7 @@ excluded; and the runs' mean tracking error and estimation RMSE.
 Usage::
 
     .venv/bin/python bench/sensing_mc.py [--runs 20] [--duration 15] [--scenario sine]
-        [--profile openmv-h7] [--gyro] [--json]
+        [--profile openmv-h7] [--gyro] [--module-config FILE] [--json]
 
 ``--gyro``: the chaser's GY-80 gyro feeds its EKF (``tpods_vision.imu``), as in
 ``tpods imu``: the chaser's own yaw rate is measured, not inferred from the poses.
@@ -28,6 +28,7 @@ import argparse
 import dataclasses
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -77,7 +78,7 @@ def with_gyro(sc):
 
 
 def run_mc(scenario: str, profile: str, runs: int, duration: float, seed0: int = 1,
-           gyro: bool = False) -> dict:
+           gyro: bool = False, module_config: str | None = None) -> dict:
     """R runs of one scenario and profile: the NEES test and the runs' figures."""
     nees, track, rmse, yaw = [], [], [], []
     t0 = time.perf_counter()
@@ -86,6 +87,8 @@ def run_mc(scenario: str, profile: str, runs: int, duration: float, seed0: int =
         sc = dataclasses.replace(sc, duration_s=duration, seed=seed0 + i,
                                  sensing=dataclasses.replace(sc.sensing, mode="vision",
                                                              profile=profile))
+        if module_config is not None:
+            sc = dataclasses.replace(sc, module_config=module_config)
         hooks = None
         if gyro:
             sc, hooks = with_gyro(sc)
@@ -103,6 +106,7 @@ def run_mc(scenario: str, profile: str, runs: int, duration: float, seed0: int =
     lo, hi = chi2_mean_bounds(3, runs)
     mean = float(avg.mean()) if avg.size else float("nan")
     return {"scenario": scenario, "profile": profile, "gyro": gyro, "runs": runs,
+            "module_config": module_config,
             "duration_s": duration,
             "nees_mean": mean, "nees_band": [lo, hi],
             "inside": bool(lo <= mean <= hi),
@@ -122,18 +126,35 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=15.0, help="simulated seconds per run")
     ap.add_argument("--scenario", action="append", choices=SCENARIOS,
                     help="scenario (repeatable; default both)")
-    ap.add_argument("--profile", action="append", choices=PROFILES,
-                    help="sensing profile (repeatable; default both)")
+    ap.add_argument("--profile", action="append",
+                    help="sensing profile: a shipped name (ideal, openmv-h7) or a profile "
+                    "TOML file (repeatable; default both shipped ones)")
     ap.add_argument("--seed", type=int, default=1, help="seed of the first run")
     ap.add_argument("--gyro", action="store_true",
                     help="the chaser's GY-80 gyro feeds its EKF (yaw rate measured)")
+    ap.add_argument("--module-config", help="a module config TOML instead of the shipped one "
+                    "(e.g. a copy with [pose.pnp] covariance = \"measured\" for the ideal "
+                    "profile's per-measurement covariance)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     if a.runs < 2 or not 0.5 <= a.duration <= 600 or a.seed < 0:
         print("sensing_mc: --runs must be >= 2, --duration in [0.5, 600] s, --seed >= 0",
               file=sys.stderr)
         return 2
-    res = [run_mc(s, p, a.runs, a.duration, a.seed, a.gyro) for s in (a.scenario or SCENARIOS)
+    for p in a.profile or ():
+        if p not in PROFILES and not Path(p).is_file():
+            print(f"sensing_mc: --profile: expected one of {list(PROFILES)} or a profile "
+                  f"TOML file, got {p!r}", file=sys.stderr)
+            return 2
+    a.profile = [p if p in PROFILES else str(Path(p).resolve()) for p in a.profile or ()]
+    if a.module_config is not None:
+        if not Path(a.module_config).is_file():
+            print(f"sensing_mc: --module-config: no such file {a.module_config!r}",
+                  file=sys.stderr)
+            return 2
+        a.module_config = str(Path(a.module_config).resolve())
+    res = [run_mc(s, p, a.runs, a.duration, a.seed, a.gyro, a.module_config)
+           for s in (a.scenario or SCENARIOS)
            for p in (a.profile or PROFILES)]
     out = {"machine": machine_info(), "results": res}
     if a.json:
@@ -142,7 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     m = out["machine"]
     print(f"machine: {m['cpu']} x{m['cpus']}, {m['platform']}, python {m['python']}, "
           f"numpy {m['numpy']}, load {m['load_avg_1min']:.2f}")
-    rows = [[r["scenario"], r["profile"] + (" +gyro" if r["gyro"] else ""), r["runs"],
+    rows = [[r["scenario"], Path(r["profile"]).name + (" +gyro" if r["gyro"] else "")
+             + (f" ({Path(r['module_config']).name})" if r["module_config"] else ""), r["runs"],
              fmt(r["nees_mean"]),
              f"{r['nees_band'][0]:.2f}-{r['nees_band'][1]:.2f}",
              "yes" if r["inside"] else "NO", fmt(r["fraction_steps_in_band"]),

@@ -36,6 +36,7 @@ from tpods_vision.vision.sensing.camera import (
     quantize_corners,
     teensy_tag_pose,
 )
+from tpods_vision.vision.sensing.planar import planar_measurement
 from tpods_vision.vision.sensing.profile import SensingProfile
 
 TagMap = Mapping[int, tuple[int, TagSpec]]
@@ -94,6 +95,11 @@ def collapse_candidates(measurement: PoseMeasurement, sigma_px: float) -> PoseMe
     best = cands[int(np.argmax(w))]
     cand = replace(best, planar=mu, cov3=0.5 * (cov + cov.T))
     return replace(measurement, candidates=(cand,))
+
+
+def _usable(c: PoseCandidate) -> bool:
+    """Whether a candidate has a finite planar pose and covariance."""
+    return bool(np.all(np.isfinite(c.planar)) and np.all(np.isfinite(c.cov3)))
 
 
 def onboard_detector_config(profile: SensingProfile, base: DetectorConfig | None = None
@@ -174,6 +180,9 @@ class TeensyReader:
         sigma = profile.camera.corner_sigma_px
         self.pnp = replace(pnp or PnpConfig(), corner_sigma_px=max(sigma, 1e-6),
                            sigma_from_residuals=False)
+        #: measurements dropped by reason ("non-finite": no candidate with a finite pose
+        #: and covariance)
+        self.dropped: dict[str, int] = {}
 
     def observations(self, payload: bytes, cam: TeensyCamera
                      ) -> tuple[dict[int, list[TagObservation]], list[PoseMeasurement],
@@ -214,6 +223,12 @@ class TeensyReader:
         return PoseMeasurement(t=0.0, target=mod, kind="single", candidates=(cand,),
                                n_tags=1, cameras=(cam.name,))
 
+    def _plane(self, m: PoseMeasurement, obs: Sequence[TagObservation]) -> PoseMeasurement:
+        """``m`` refined in the plane (``solver = "planar"``, :mod:`.planar`), else ``m``."""
+        if self.profile.camera.solver != "planar":
+            return m
+        return planar_measurement(m, obs, self.pnp)
+
     def solve(self, obs_by_target: Mapping[int, Sequence[TagObservation]], t: float,
               solver: str = "rig") -> list[PoseMeasurement]:
         """PnP per target over the given observations (one camera's, or several)."""
@@ -223,10 +238,21 @@ class TeensyReader:
             if not obs:
                 continue
             if len(obs) == 1 or solver == "single":
-                out.extend(solve_single(o, self.pnp, t, target) for o in obs)
+                out.extend(self._plane(solve_single(o, self.pnp, t, target), [o])
+                           for o in obs)
             else:
                 kind = "rig" if len({o.camera for o in obs}) > 1 else "multi"
-                out.append(solve_joint(obs, self.pnp, t, target, kind=kind)[0])
+                out.append(self._plane(solve_joint(obs, self.pnp, t, target, kind=kind)[0],
+                                       obs))
         if self.profile.camera.ambiguity == "mixture":
             out = [collapse_candidates(m, self.pnp.corner_sigma_px) for m in out]
-        return out
+        # a solve with no usable candidate (non-finite pose or covariance: a degenerate
+        # corner set) is no measurement: dropped and counted, never handed to the EKF
+        kept = []
+        for m in out:
+            cands = tuple(c for c in m.candidates if _usable(c))
+            if not cands:
+                self.dropped["non-finite"] = self.dropped.get("non-finite", 0) + 1
+                continue
+            kept.append(m if len(cands) == len(m.candidates) else replace(m, candidates=cands))
+        return kept

@@ -174,6 +174,11 @@ class OnCameraConfig:
         filter confirms itself); "mixture" collapses them into one Gaussian with the
         moments of their mixture, weights from the corner residuals
         (:func:`tpods_vision.vision.sensing.onboard.collapse_candidates`).
+    solver : {"6dof", "planar"}
+        The Teensy's PnP: "6dof" solves the full pose and keeps its planar marginal;
+        "planar" refines each candidate over (x, y, psi) only, the target's height, roll
+        and pitch held at 0 (both modules on one flat table, assumption [A];
+        :mod:`tpods_vision.vision.sensing.planar`).
     """
 
     processing: str = field(default="host", metadata=choices("host", "camera"))
@@ -194,6 +199,7 @@ class OnCameraConfig:
     rounding_correlation: str = field(default="white",
                                       metadata=choices("white", "frame-to-frame"))
     ambiguity: str = field(default="candidates", metadata=choices("candidates", "mixture"))
+    solver: str = field(default="6dof", metadata=choices("6dof", "planar"))
 
     def __post_init__(self) -> None:
         _check_finite(self)
