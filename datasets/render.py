@@ -191,7 +191,7 @@ class DatasetRenderer:
         # frame seed (camera c takes child c, as in a render of all cameras)
         images, cams, covers, modules = {}, [], {}, None
         for c in self.recipe.cameras:
-            r.use_intrinsics(lenses[c])
+            r.use_intrinsics(lenses[c], keep=lenses.values())  # the sequence's lenses stay
             res = r.render(scene, t, np.random.default_rng(plan.frame_seeds[i]), cameras=[c])
             images[c] = res.images[c]
             cams += res.truth["cameras"]

@@ -1181,22 +1181,22 @@ class Renderer:
             tex.release()
         return out
 
-    def use_intrinsics(self, intr: CameraIntrinsics) -> None:
+    def use_intrinsics(self, intr: CameraIntrinsics, keep: Iterable = ()) -> None:
         """Make ``intr`` the true camera of every camera from the next render on.
 
         For dataset lens randomisation (``datasets.render``: one render per camera,
         each with its own drawn lens). Cached optics maps and atlases of intrinsics
-        other than ``intr`` and the constructor's are released (GL objects included),
-        so drawing many lenses does not grow memory. Rendering with the constructor's
-        intrinsics again gives the same bits as before the swap.
+        other than ``intr``, ``keep`` (e.g. the other lenses of the sequence) and the
+        constructor's are released (GL objects included), so drawing many lenses does
+        not grow memory. Rendering with the constructor's intrinsics again gives the
+        same bits as before the swap.
         """
-        if intr == self.intrinsics:
-            return
         if not hasattr(self, "_intrinsics0"):
             self._intrinsics0 = self.intrinsics
-        self.intrinsics = intr
-        self.tile, self._rmap, self.cover_xy = self._optics_for(intr)
-        keep = (intr, self._intrinsics0)
+        if intr != self.intrinsics:
+            self.intrinsics = intr
+            self.tile, self._rmap, self.cover_xy = self._optics_for(intr)
+        keep = (intr, self._intrinsics0, *keep)
         for key in [k for k in self._optics if k[0] not in keep]:
             del self._optics[key]
         sizes = {(t.width, t.height) for t, _, _ in self._optics.values()}
