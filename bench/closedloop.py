@@ -16,10 +16,10 @@ machine's load then hits both alike) and whether their logs are the same bits.
 Per-stage times of a pipelined run overlap (detection runs while the next epoch
 renders), so they add up to more than the wall time per step.
 
-Usage: ``.venv/bin/python bench/closedloop.py [--duration 10] [--compare [--repeat 2]]
-[--json]``. ``--json`` keeps ``runs.<mode>.rtf`` and ``runs.<mode>.ms_per_step``; it adds
-``runs.<mode>.cpu_utilisation``, ``gl_renderer`` and, with ``--compare``,
-``runs.vision-sequential`` and ``pipeline_speedup``.
+Usage: ``.venv/bin/python bench/closedloop.py [--duration 10] [--scenario static-0.5m]
+[--compare [--repeat 2]] [--json]``. ``--json`` keeps ``runs.<mode>.rtf`` and
+``runs.<mode>.ms_per_step``; it adds ``runs.<mode>.cpu_utilisation``, ``gl_renderer``
+and, with ``--compare``, ``runs.vision-sequential`` and ``pipeline_speedup``.
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ import time
 import numpy as np
 
 from tpods_vision.closedloop.assemble import execute, resolve_scenario
+from tpods_vision.config import ConfigError
 from tpods_vision.report import emit_json, machine_info, table
 
 
@@ -71,6 +72,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=10.0, help="simulated seconds per run")
     ap.add_argument("--resolution", default="QVGA", choices=["QVGA", "VGA", "QQVGA"])
+    ap.add_argument("--scenario", default="static-0.5m",
+                    help="shipped scenario name or TOML file (default: static-0.5m)")
     ap.add_argument("--compare", action="store_true",
                     help="also the sequential vision loop, alternating, and the speed-up")
     ap.add_argument("--repeat", type=int, default=2,
@@ -86,8 +89,14 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
 
+    try:
+        base = resolve_scenario(args.scenario)
+    except (ConfigError, OSError, ValueError) as e:
+        print(f"bench/closedloop.py: {e}", file=sys.stderr)
+        return 2
+
     def scenario(mode: str):
-        sc = resolve_scenario("static-0.5m")
+        sc = base
         return dataclasses.replace(sc, duration_s=args.duration, sensing=dataclasses.replace(
             sc.sensing, mode=mode, resolution=args.resolution))
 
@@ -126,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
           f"numpy {m['numpy']}, load {m['load_avg_1min']:.2f}; GL: {out['gl_renderer']}")
     print(table(["sensing", "RTF", "CPU util", "render ms", "detect ms", "pnp ms", "ekf ms",
                  "control ms", "dynamics ms"], rows,
-                title=f"closed loop, 2 modules / 8 cameras {args.resolution}, "
+                title=f"closed loop {args.scenario}, 2 modules / 8 cameras {args.resolution}, "
                       f"{args.duration:g} s simulated (ms per 0.1 s controller step)"))
     if args.compare:
         sp = out["pipeline_speedup"]

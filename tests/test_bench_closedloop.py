@@ -1,0 +1,57 @@
+"""bench/closedloop.py and bench/memory.py: their --json layout and bad input."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+
+def _bench(name: str):
+    path = Path(__file__).resolve().parents[1] / "bench" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("argv", [["--duration", "nan"], ["--duration", "-1"],
+                                  ["--repeat", "0"], ["--scenario", "no-such-scenario"]])
+def test_closedloop_bad_input_is_one_line(argv, capsys):
+    assert _bench("closedloop").main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("bench/closedloop.py: ") and "\n" not in err
+
+
+@pytest.mark.parametrize("argv", [["--duration", "inf"], ["--every", "0"]])
+def test_memory_bad_input_is_one_line(argv, capsys):
+    assert _bench("memory").main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("bench/memory.py: ") and "\n" not in err
+
+
+def test_closedloop_json_layout(capsys):
+    """runs.<mode>.rtf / ms_per_step as before, plus cpu_utilisation and gl_renderer;
+    --compare adds the sequential run and the ratio, with the same bits."""
+    assert _bench("closedloop").main(["--duration", "0.3", "--compare", "--repeat", "1",
+                                      "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out["runs"]) == {"vision", "vision-sequential", "mocap", "truth"}
+    for r in out["runs"].values():
+        assert r["rtf"] > 0 and 0 < r["cpu_utilisation"] < 64
+        assert set(r["ms_per_step"]) >= {"render", "detect", "pnp", "ekf", "control",
+                                         "dynamics"}
+    assert out["runs"]["vision"]["ms_per_step"]["render"] > 0
+    assert out["gl_renderer"]
+    sp = out["pipeline_speedup"]
+    assert sp["same_bits"] is True and len(sp["per_pair"]) == 1
+
+
+def test_memory_json(capsys):
+    assert _bench("memory").main(["--duration", "0.6", "--every", "0.2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [round(s["t_s"], 6) for s in out["samples"]][:3] == [0.0, 0.2, 0.4]
+    assert out["peak_rss_mb"] >= out["rss_end_mb"] > 0
+    assert out["log_rows"] == 7 and out["snapshots"] == 1
