@@ -157,3 +157,19 @@ def test_compiled_fit_faster_than_reference(cases) -> None:
             t_fast += t1 - t0
             t_ref += t2 - t1
     assert t_fast < 0.5 * t_ref, (t_fast, t_ref)
+
+
+def test_model_start_validated(tmp_path) -> None:
+    """[pose.detector] model_start: a value outside {apriltag, edge} is refused naming
+    the file and the key; the shipped module config loads with the default."""
+    from tpods_vision.config import ConfigError
+    from tpods_vision.vision.pose import load_pose_config
+
+    p = tmp_path / "m.toml"
+    p.write_text('[pose.detector]\nmodel_start = "corners"\n')
+    with pytest.raises(ConfigError) as e:
+        load_pose_config(p)
+    assert "model_start" in str(e.value) and "m.toml" in str(e.value)
+    p.write_text('[pose.detector]\nmodel_start = "edge"\n')
+    assert load_pose_config(p).detector.model_start == "edge"
+    assert load_pose_config().detector.model_start == "apriltag"

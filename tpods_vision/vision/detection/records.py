@@ -63,8 +63,10 @@ class DetectorConfig:
         Re-fit each corner as the intersection of straight lines fitted to sub-pixel
         edge points of the black square's outer edges (:func:`refine_corners`).
     model_refine : bool
-        Then fit the whole tag's known image model to the pixels (:func:`fit_tag_model`,
-        ~6 ms a tag): removes the edge fit's code- and view-dependent corner biases
+        Then fit the whole tag's known image model to the pixels (:func:`fit_tag_model`;
+        compiled, about 10x faster than its NumPy form: 3 against 34 ms CPU a tag at
+        0.5 m QVGA on the loaded 2-core machine): removes the edge fit's code- and
+        view-dependent corner biases
         (0.02-0.1 px at 45 deg on rendered QVGA tags, to 0.002-0.015 px). On by
         default: it makes the multi-tag solve 2.4x better than single tags on rendered
         frames (without it the biases cancel the gain).
