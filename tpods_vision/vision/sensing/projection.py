@@ -47,6 +47,16 @@ Not modelled (their effect on a planar-motion tabletop scene is below the noise)
 motion blur, rolling shutter (a corner at row v is taken at the frame time, not
 ``t + row offset``), false detections, the detector's decoding failures at grazing
 angles beyond ``max_view_angle_deg``.
+
+Agreement with the rendered path (single-tag pose errors, projection / rendered; the
+slow test ``tests/test_projection_render.py`` on ``sine``, where the noise levels were
+fitted): ideal median / 95th percentile position 0.94 / 1.01, yaw 0.94 / 1.08;
+openmv-h7 1.04 / 0.98, 0.89 / 1.01. Out of sample it is not within 15 %: on
+``rendezvous`` (openmv-h7, 0.15-0.4 m) 0.91 / 1.17 and 0.73 / 0.72; on
+``controlled-sine`` (ideal) 0.64 / 0.73 and 0.51 / 0.69, where the rendered corners
+themselves are worse than on ``sine`` at the same range and view (0.071 vs 0.026 px RMS;
+the chaser sits elsewhere on the table): the rendered path's corner error depends on
+the scene behind the tag, which i.i.d. corner noise of one level does not represent.
 """
 
 from __future__ import annotations
