@@ -102,7 +102,13 @@ def test_distribution_quantiles_and_empty():
 
 
 def test_recipe_toml_round_trips():
-    for rec in (Recipe(), recipe_from_dict(SMALL)):
+    from tpods_vision.datasets.recipe import load_recipe
+
+    from tpods_vision.resources import config_path
+
+    shipped = sorted(Path(str(config_path("datasets", "default.toml"))).parent.glob("*.toml"))
+    assert len(shipped) >= 2
+    for rec in (Recipe(), recipe_from_dict(SMALL), *(load_recipe(p) for p in shipped)):
         back = recipe_from_dict(tomllib.loads(recipe_toml(rec.to_dict())))
         assert back == rec
 
