@@ -15,6 +15,8 @@ Submodules are imported on first use, so ``import datasets`` stays cheap.
 
 from __future__ import annotations
 
+import sys
+import types
 from typing import Any
 
 __all__ = ["open", "load_recipe", "generate", "verify", "export_bop", "pose_records",
@@ -65,3 +67,20 @@ def pose_records(dataset: Any, **kwargs: Any):
     from tpods_vision.datasets.evaluate import pose_records as _records
 
     return _records(dataset, **kwargs)
+
+
+
+class _Package(types.ModuleType):
+    """This package's module type. Importing the submodule ``generate`` or ``verify``
+    (``from tpods_vision.datasets.verify import check``) binds it as an attribute of the
+    package, which would replace the public function of the same name; the functions stay
+    (the submodules remain in ``sys.modules``)."""
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name in _FUNCTIONS_NAMED_LIKE_SUBMODULES and isinstance(value, types.ModuleType):
+            return
+        super().__setattr__(name, value)
+
+
+_FUNCTIONS_NAMED_LIKE_SUBMODULES = ("generate", "verify")
+sys.modules[__name__].__class__ = _Package
