@@ -1,5 +1,5 @@
-"""Synthetic datasets: generate, store, verify, load (``import datasets`` is this package,
-not Hugging Face's; see README).
+"""Synthetic datasets: generate, store, verify, load (installed as ``tpods_vision.datasets``;
+Hugging Face's ``datasets`` can sit beside it, see FORMAT.md).
 
 Public API::
 
@@ -10,7 +10,7 @@ Public API::
     datasets.export_bop(dataset, out) -> counts
     datasets.pose_records(dataset) -> iterator of pose_accuracy_table records
 
-Submodules are imported on first use, so ``import datasets`` stays cheap.
+Submodules are imported on first use, so ``import tpods_vision.datasets`` stays cheap.
 """
 
 from __future__ import annotations
