@@ -840,7 +840,8 @@ class Renderer:
         if rng is None:
             key_us = int(round(t * 1e6))
             seq = np.random.SeedSequence(scene.seed, spawn_key=(_KEY_NOISE, key_us))
-            rngs = self._prefetched_noise(scene.seed, key_us, len(cams),
+            drawn = tuple(range(len(cams))) if slots is None else tuple(slots)
+            rngs = self._prefetched_noise(scene.seed, key_us, len(cams), drawn,
                                           [np.random.default_rng(s)
                                            for s in seq.spawn(len(cams))])
         else:
@@ -877,7 +878,7 @@ class Renderer:
         it = iter(formed)
         futures = [still[c] if c in reuse else next(it) for c in want]
         if rng is None:
-            self._prefetch_next(scene.seed, key_us, len(cams))
+            self._prefetch_next(scene.seed, key_us, len(cams), drawn)
         return scene, float(t), out_cams, T_w_b, futures, dict(self.last_timing), truth
 
     # ------------------------------------------------------------ noise prefetch
@@ -890,12 +891,14 @@ class Renderer:
         hw = (self.intrinsics.height, self.intrinsics.width)
         return hw if s.color == "gray" else hw + (3,)
 
-    def _prefetch_next(self, seed: int, key_us: int, n_cams: int) -> None:
+    def _prefetch_next(self, seed: int, key_us: int, n_cams: int,
+                       drawn: tuple[int, ...]) -> None:
         """At a regular frame cadence (the last two intervals equal, in integer
         microseconds of the noise key), draw the next frame's sensor noise now, on the
         pool, from exactly the generators that frame will spawn: that frame then only
         takes the arrays (:class:`_PrefetchedRng`), and the draw runs while this thread
-        and the caller do other work. A frame at another time ignores them."""
+        and the caller do other work. Only for the cameras of this render
+        (``drawn``): a frame at another time or of other cameras ignores them."""
         hist = self._noise_keys = (self._noise_keys + [key_us])[-3:]
         self._prefetch = None
         shape = self._noise_shape()
@@ -908,17 +911,21 @@ class Renderer:
         def draw(ss: np.random.SeedSequence) -> np.ndarray:
             return np.random.default_rng(ss).standard_normal(shape, dtype=np.float32)
 
-        self._prefetch = ((int(seed), nxt, n_cams, shape),
-                          [self._pool.submit(draw, ss) for ss in seq.spawn(n_cams)])
+        kids = seq.spawn(n_cams)
+        self._prefetch = ((int(seed), nxt, n_cams, drawn, shape),
+                          {c: self._pool.submit(draw, kids[c]) for c in drawn})
 
-    def _prefetched_noise(self, seed: int, key_us: int, n_cams: int, rngs: list) -> list:
+    def _prefetched_noise(self, seed: int, key_us: int, n_cams: int,
+                          drawn: tuple[int, ...], rngs: list) -> list:
         """The frame's generators, wrapped with the noise drawn ahead for it (if any)."""
         pre, self._prefetch = self._prefetch, None
         self.last_prefetched = False
-        if pre is None or pre[0] != (int(seed), key_us, n_cams, self._noise_shape()):
+        shape = self._noise_shape()
+        if pre is None or pre[0] != (int(seed), key_us, n_cams, drawn, shape):
             return rngs
         self.last_prefetched = True
-        return [_PrefetchedRng(g, f, pre[0][3]) for g, f in zip(rngs, pre[1], strict=True)]
+        return [_PrefetchedRng(g, pre[1][c], shape) if c in pre[1] else g
+                for c, g in enumerate(rngs)]
 
     def _still_cameras(self, scene: SceneConfig, cams: list[_Camera], want: list[int],
                        n_blur: int, T_sub: np.ndarray, T_c_w_sub: list, light: tuple

@@ -91,6 +91,15 @@ def test_noise_drawn_ahead_gives_the_same_bits(pair) -> None:
         taken.append(reuse.last_prefetched)
         assert not fresh.last_prefetched
     assert taken == [False, False, False, True, True, False, False, False]
+    # a subset of the cameras (the on-camera loop): drawn ahead for those only; another
+    # subset does not take them
+    taken = []
+    for t, cams in ((2.0, ["m0/+x"]), (2.1, ["m0/+x"]), (2.2, ["m0/+x"]), (2.3, ["m0/+x"]),
+                    (2.4, ["m0/+x", "m1/-y"])):
+        a, b = reuse.render(scene, t, cameras=cams), fresh.render(scene, t, cameras=cams)
+        _same(a, b)
+        taken.append(reuse.last_prefetched)
+    assert taken == [False, False, False, True, False]
 
 
 def test_prefetched_generator_is_the_generator() -> None:
