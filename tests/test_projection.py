@@ -229,3 +229,42 @@ def test_swarm_sensor_batched_pnp_equals_pose_stage():
             np.testing.assert_allclose(ma.best.planar, mb.best.planar, atol=2e-6)
             n += 1
     assert n >= 8
+
+
+def test_rolling_shutter_corners_equal_the_renderers_truth():
+    """With the openmv-h7 rolling shutter the projected corners of moving modules are
+    the renderer's rolling-shutter ground truth (its own fixed point); switched off,
+    they are the frame-time corners."""
+    from tpods_vision.rendering.renderer import RenderConfig, Renderer
+    from tpods_vision.rendering.scene import ModuleState, SceneConfig
+
+    from tpods_vision.vision.camera import CameraConfig
+
+    prof = load_profile("openmv-h7")
+    rs = prof.optics.rolling_shutter
+    assert rs.enabled
+    r = Renderer(RenderConfig(camera=CameraConfig(resolution="QQVGA"), optics=prof.optics))
+    mods = (ModuleState(0.0, 0.0, 0.0, 0.05, 0.0, 20.0),
+            ModuleState(0.45, 0.05, 170.0, 0.3, -0.2, 90.0))
+    scene = SceneConfig(seed=1, modules=mods)
+    truth = r.render(scene, 0.0).truth
+    st = scene.states()
+    on = CornerProjector(2, r.intrinsics, seed=1, rolling_shutter=rs,
+                         cfg=ProjectionConfig(min_side_px=0.0, max_view_angle_deg=90.0))
+    off = CornerProjector(2, r.intrinsics, seed=1, rolling_shutter=rs,
+                          cfg=ProjectionConfig(min_side_px=0.0, max_view_angle_deg=90.0,
+                                               rolling_shutter=False))
+    p_on, p_off = on.project(st), off.project(st)
+    n = 0
+    for cam in truth["cameras"]:
+        c = on.camera_index[cam["name"]]
+        for tg in cam["tags"]:
+            if not tg["visible"]:
+                continue
+            ti = next(i for i, s in enumerate(on.tags) if s.tag_id == tg["id"])
+            row = np.flatnonzero((p_on.camera == c) & (p_on.tag == ti))[0]
+            np.testing.assert_allclose(p_on.corners_px[row], tg["corners_px"], atol=1e-6)
+            shift = np.abs(p_off.corners_px[row] - p_on.corners_px[row]).max()
+            assert shift > 0.02, shift
+            n += 1
+    assert n >= 1

@@ -145,6 +145,12 @@ class ProjectionConfig:
         alone, float corners in the same message layout).
     occlusion : bool
         Occlusion by other modules' cubes (false: switched off alone).
+    rolling_shutter : bool
+        The profile's rolling shutter (``[sensing.optics.rolling_shutter]``, when
+        enabled there): each corner at its own row's capture time, found as the
+        renderer finds it (fixed point ``tau <- row_offsets_s(v(tau))``), modules moving
+        at their constant body velocities over ``tau`` (exact SE(2) motion); the
+        detection flags stay those of the frame time. False: switched off alone.
     batched_pnp : bool
         The swarm sensor (:class:`ProjectionSwarmSensor`) solves its single-tag targets
         together (:func:`tpods_vision.vision.pnp_batch.solve_single_batch`: the same
@@ -158,6 +164,7 @@ class ProjectionConfig:
     near_m: float = field(default=0.01, metadata=bounds(0.0, 10.0, lo_open=True))
     rounding: bool = True
     occlusion: bool = True
+    rolling_shutter: bool = True
     batched_pnp: bool = True
 
     def __post_init__(self) -> None:
@@ -218,6 +225,28 @@ def module_poses(states: np.ndarray, edge_m: float) -> np.ndarray:
     s = np.asarray(states, dtype=np.float64).reshape(-1, 6)
     return np.array([planar_transform(x[0], x[1], x[2], z=edge_m / 2.0) for x in s]) \
         if len(s) else np.zeros((0, 4, 4))
+
+
+def planar_poses(states: np.ndarray, tau: np.ndarray, edge_m: float) -> np.ndarray:
+    """T_w_b (R, K, 4, 4) of modules with states (R, 6) after offsets tau (R, K) [s] at
+    constant body velocities: the exact SE(2) motion ``(x, y) += R(psi) [[a, -b], [b, a]]
+    (u, v) tau``, ``a = sin(r tau) / (r tau)``, ``b = (1 - cos(r tau)) / (r tau)``,
+    ``psi += r tau``."""
+    x, y, psi, u, v, r = (states[:, i:i + 1] for i in range(6))
+    th = r * tau
+    small = np.abs(th) < 1e-9
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th ** 2 / 6.0, np.sin(ths) / ths)
+    b = np.where(small, th / 2.0, (1.0 - np.cos(ths)) / ths)
+    du, dv = (a * u - b * v) * tau, (b * u + a * v) * tau
+    c, s = np.cos(psi), np.sin(psi)
+    px, py, pp = x + c * du - s * dv, y + s * du + c * dv, psi + th
+    T = np.zeros(tau.shape + (4, 4))
+    cp, sp = np.cos(pp), np.sin(pp)
+    T[..., 0, 0], T[..., 0, 1], T[..., 1, 0], T[..., 1, 1] = cp, -sp, sp, cp
+    T[..., 2, 2] = T[..., 3, 3] = 1.0
+    T[..., 0, 3], T[..., 1, 3], T[..., 2, 3] = px, py, edge_m / 2.0
+    return T
 
 
 def monotonic_radius(dist: Sequence[float]) -> float:
@@ -329,8 +358,15 @@ class CornerProjector:
 
     def __init__(self, n_modules: int, intrinsics: CameraIntrinsics,
                  rig: RigConfig | None = None, edge_m: float = 0.10, seed: int = 0,
-                 cfg: ProjectionConfig | None = None):
+                 cfg: ProjectionConfig | None = None, rolling_shutter=None,
+                 frame_height: int | None = None, row_offset: int = 0):
         self.cfg = cfg or ProjectionConfig()
+        #: RollingShutterConfig (enabled) or None; rows of the full sensor-mode frame
+        #: (``frame_height``; the processed window starts at ``row_offset``)
+        self.rolling_shutter = rolling_shutter if rolling_shutter is not None \
+            and rolling_shutter.enabled and self.cfg.rolling_shutter else None
+        self.frame_height = int(frame_height or intrinsics.height)
+        self.row_offset = int(row_offset)
         self.n = int(n_modules)
         self.intrinsics = intrinsics
         self.edge_m = float(edge_m)
@@ -389,6 +425,9 @@ class CornerProjector:
             if n else np.zeros(0)
         ok = in_cover & in_px
         ci, ti, dist, cosang, uv, side = (a[ok] for a in (ci, ti, dist, cosang, uv, side))
+        if self.rolling_shutter is not None and len(ci):
+            uv = self._rolling_shutter(np.asarray(states, dtype=np.float64).reshape(-1, 6),
+                                       cams[ci], ti, uv)
         occluded = np.zeros(len(ci), dtype=bool)
         if cfg.occlusion and len(ci) and self.n > 1:
             samples_w = self._samples_g[ti] @ np.swapaxes(T_w_g[ti, :3, :], 1, 2)
@@ -403,6 +442,31 @@ class CornerProjector:
         angle = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
         return ProjectedTags(camera=cams[ci], tag=ti, corners_px=uv, detected=detected,
                              occluded=occluded, distance_m=dist, view_angle_deg=angle)
+
+    def _rolling_shutter(self, states: np.ndarray, cam: np.ndarray, tag: np.ndarray,
+                         uv: np.ndarray) -> np.ndarray:
+        """Corners (R, 4, 2) at their rows' capture times (see ``ProjectionConfig``)."""
+        rs, H = self.rolling_shutter, self.frame_height
+        so = states[self.cam_module[cam]]                       # (R, 6) observers
+        st = states[self.tag_module[tag]]                       # (R, 6) tag modules
+        corners = self._corners_g[tag]                          # (R, 4, 4)
+        T_b_c, T_b_g = self._T_b_c[cam], self._T_b_g[tag]
+        out = uv.copy()
+        for _ in range(50):
+            tau = rs.row_offsets_s(out[..., 1] + self.row_offset, H)     # (R, 4)
+            T_wo = planar_poses(so, tau, self.edge_m) @ T_b_c[:, None]   # (R, 4, 4, 4)
+            T_wt = planar_poses(st, tau, self.edge_m) @ T_b_g[:, None]
+            p_c = (invert(T_wo) @ T_wt @ corners[..., None])[..., :3, 0]  # (R, 4, 3)
+            z = np.maximum(p_c[..., 2:3], self.cfg.near_m)
+            xy = (p_c[..., :2] / z).reshape(-1, 2)
+            new = self.intrinsics.project(np.column_stack([xy, np.ones(len(xy))])) \
+                .reshape(out.shape)
+            done = np.max(np.abs(rs.row_offsets_s(new[..., 1] + self.row_offset, H)
+                                 - tau)) < 1e-12
+            out = new
+            if done:
+                break
+        return out
 
     def noise_rng(self, seed: int, camera: int, capture: int) -> np.random.Generator:
         """The generator of one camera's capture (module docstring)."""
@@ -656,7 +720,11 @@ def build_projection_vision(sc, module_cfg_path: str | None = None,
     cam_cfg = replace(mcfg.camera, resolution=profile.sensor.resolution
                       if profile.on_camera else sc.sensing.resolution)
     intr = processed_intrinsics(profile, cam_cfg.intrinsics())
-    projector = CornerProjector(n, intr, mcfg.rig, mcfg.module.edge_m, sc.seed, cfg)
+    _, h = RESOLUTIONS[profile.sensor.resolution] if profile.on_camera else (intr.width,
+                                                                              intr.height)
+    projector = CornerProjector(n, intr, mcfg.rig, mcfg.module.edge_m, sc.seed, cfg,
+                                rolling_shutter=profile.optics.rolling_shutter, frame_height=h,
+                                row_offset=(h - intr.height) // 2)
     sigma = cfg.sigma_for(profile)
 
     def factory(truth_at):
