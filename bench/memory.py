@@ -6,8 +6,9 @@ resident set size (psutil RSS, all threads) every ``--every`` simulated seconds 
 ``advance`` hook (a hook that reads the clock only: the run is the same bits). Prints
 RSS against simulated time, the peak RSS (``getrusage`` ru_maxrss: the high-water
 mark of the whole process, start-up included) and the growth rate: the least-squares
-slope of RSS over the second half of the run [MB per simulated minute], after the
-one-off allocations (GL context, textures, atlases, first frames) are done. The run
+slope of RSS over the second half of the run [MB per simulated minute] (samples
+taken during the run), after the one-off allocations (GL context, textures, atlases,
+first frames) are done. The run
 log (one row per 0.1 s controller step, ~2 kB each: the output itself) and the
 corner-error list grow with duration by design; everything else should not.
 
@@ -79,12 +80,13 @@ def main(argv: list[str] | None = None) -> int:
 
     rss0 = rss_mb()
     out = execute(sc, None, progress=False, hooks=Hooks(advance=[sample]))
-    samples.append((out.summary["sim_time_s"], time.perf_counter() - w0, rss_mb()))
+    # the slope from the samples during the run (after it: the summary's arrays too)
     t = np.array([s[0] for s in samples])
     r = np.array([s[2] for s in samples])
+    samples.append((out.summary["sim_time_s"], time.perf_counter() - w0, rss_mb()))
     res = {"machine": machine_info(), "scenario": sc.name, "duration_s": args.duration,
            "rtf": out.summary["rtf"], "rss_before_mb": rss0, "peak_rss_mb": peak_rss_mb(),
-           "rss_end_mb": float(r[-1]),
+           "rss_end_mb": samples[-1][2],
            "growth_mb_per_sim_min": growth_mb_per_min(t, r),
            "log_rows": len(out.log), "snapshots": len(out.snapshots),
            "snapshots_with_images": sum(1 for s in out.snapshots if s.images),
@@ -97,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{sc.name} vision, {args.duration:g} s simulated, RTF {res['rtf']:.2f}")
     print(table(["sim t s", "wall s", "RSS MB"], [list(s) for s in samples],
                 title="resident set size against simulated time"))
-    print(f"RSS before the run {rss0:.1f} MB, at the end {r[-1]:.1f} MB, peak "
+    print(f"RSS before the run {rss0:.1f} MB, after it {samples[-1][2]:.1f} MB, peak "
           f"{res['peak_rss_mb']:.1f} MB; growth over the second half "
           f"{res['growth_mb_per_sim_min']:+.2f} MB per simulated minute "
           f"({res['log_rows']} log rows, {res['snapshots']} snapshots, "
