@@ -5,7 +5,8 @@ loop, pipelined) for ``--duration`` simulated seconds and samples the process's
 resident set size (psutil RSS, all threads) every ``--every`` simulated seconds from an
 ``advance`` hook (a hook that reads the clock only: the run is the same bits). Prints
 RSS against simulated time, the peak RSS (``getrusage`` ru_maxrss: the high-water
-mark of the whole process, start-up included) and the growth rate: the least-squares
+mark of the whole process, start-up included; at least the largest sample) and the
+growth rate: the least-squares
 slope of RSS over the second half of the run [MB per simulated minute] (samples
 taken during the run), after the one-off allocations (GL context, textures, atlases,
 first frames) are done. The run
@@ -85,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     r = np.array([s[2] for s in samples])
     samples.append((out.summary["sim_time_s"], time.perf_counter() - w0, rss_mb()))
     res = {"machine": machine_info(), "scenario": sc.name, "duration_s": args.duration,
-           "rtf": out.summary["rtf"], "rss_before_mb": rss0, "peak_rss_mb": peak_rss_mb(),
+           "rtf": out.summary["rtf"], "rss_before_mb": rss0,
+           "peak_rss_mb": max(peak_rss_mb(), max(x[2] for x in samples)),
            "rss_end_mb": samples[-1][2],
            "growth_mb_per_sim_min": growth_mb_per_min(t, r),
            "log_rows": len(out.log), "snapshots": len(out.snapshots),
