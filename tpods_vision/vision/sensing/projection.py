@@ -43,10 +43,10 @@ Randomness: one generator per camera and capture, ``SeedSequence(seed, spawn_key
 (KEY, camera index, capture))``: the same seed gives the same bits whatever the number
 of modules processed together or the order of calls.
 
-Not modelled (their effect on a planar-motion tabletop scene is below the noise):
-motion blur, rolling shutter (a corner at row v is taken at the frame time, not
-``t + row offset``), false detections, the detector's decoding failures at grazing
-angles beyond ``max_view_angle_deg``.
+Rolling shutter (on-camera profiles that enable it): each corner at its own row's
+capture time, as the renderer's ground truth (``ProjectionConfig.rolling_shutter``).
+Not modelled: motion blur, false detections, the detector's decoding failures at
+grazing angles beyond ``max_view_angle_deg``, lens PSF.
 
 Agreement with the rendered path (single-tag pose errors, projection / rendered; the
 slow test ``tests/test_projection_render.py`` on ``sine``, where the noise levels were
