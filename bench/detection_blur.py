@@ -20,7 +20,7 @@ fit how many came back (kept within 0.2 px) or were dropped.
 
 Usage::
 
-    .venv/bin/python bench/detection_blur.py [--quick] [--json]
+    .venv/bin/python bench/detection_blur.py [--quick] [--scenes N] [--json]
 """
 
 from __future__ import annotations
@@ -102,6 +102,7 @@ def rendered(sigmas, scenes: int) -> list[dict]:
         intr = r.intrinsics
         rng = np.random.default_rng(0)
         acc = {k: ([], [], 0.0) for k in dets}
+        by_range = {k: {} for k in dets}
         n_tags = 0
         for i in range(scenes):
             d = rng.choice([0.25, 0.35, 0.45, 0.6] if sig > 1 else [0.3, 0.45, 0.6, 0.8])
@@ -123,9 +124,16 @@ def rendered(sigmas, scenes: int) -> list[dict]:
                         r0 = _range(tc, intr)
                         e.append((_range(found[tid], intr) - r0) / r0 * 1000.0)
                         c_err.append(np.sqrt(np.mean(np.sum((found[tid] - tc) ** 2, axis=1))))
+                        by_range[name].setdefault(float(d), []).append(e[-1])
                 acc[name] = (e, c_err, tt)
         for name, (e, c_err, tt) in acc.items():
-            rows.append(_row("rendered", sig, name, e, c_err, n_tags, tt))
+            row = _row("rendered", sig, name, e, c_err, n_tags, tt)
+            # range bias per target distance [m]: (mean, standard error, n)
+            row["bias_by_range"] = {
+                f"{k:g}": (float(np.mean(v)), float(np.std(v) / np.sqrt(len(v)))
+                           if len(v) > 1 else float("nan"), len(v))
+                for k, v in sorted(by_range[name].items())}
+            rows.append(row)
     return rows
 
 
@@ -177,10 +185,16 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer images per row")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--scenes", type=int, default=None,
+                    help="rendered scenes per sigma (default 40, --quick 12); 40 gives a "
+                         "standard error of ~0.25 mm/m on the range bias, 160 ~0.1")
     args = ap.parse_args(argv)
+    if args.scenes is not None and args.scenes < 1:
+        print("bench/detection_blur.py: --scenes must be >= 1", file=sys.stderr)
+        return 2
     sigmas = (0.0, 0.7, 1.5)
-    rows = independent(sigmas, 1 if args.quick else 3) + rendered(sigmas, 12 if args.quick
-                                                                   else 40)
+    n_sc = args.scenes or (12 if args.quick else 40)
+    rows = independent(sigmas, 1 if args.quick else 3) + rendered(sigmas, n_sc)
     occ = occlusion(sigmas, 4 if args.quick else 8)
     if args.json:
         emit_json({"machine": machine_info(), "rows": rows, "occlusion": occ})
@@ -200,6 +214,13 @@ def main(argv: list[str] | None = None) -> int:
                  for o in occ],
                 title="one corner occluded (largest corner error of what each returns; "
                       "psf fit with occluded = keep)", digits=3))
+    print()
+    print("rendered: range bias by target distance, mm/m (+-se, n)")
+    for r in rows:
+        if "bias_by_range" in r:
+            print(f"  sigma {r['sigma_px']:g} {r['method']:<10s} " + "  ".join(
+                f"{k} m: {m:+.2f} +-{se:.2f} ({n})" for k, (m, se, n) in
+                r["bias_by_range"].items()))
     print("machine: " + ", ".join(f"{k}={v}" for k, v in machine_info().items()))
     return 0
 
