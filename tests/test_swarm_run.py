@@ -141,7 +141,14 @@ def test_truth_mode_runs_without_sensor():
 @pytest.mark.slow
 def test_formation_vision_within_3x_mocap_no_contacts():
     v = execute(scenario("formation-4", "vision"), None, plots=False).summary
-    m = execute(scenario("formation-4", "mocap"), None, plots=False).summary
+    # the mocap twin tracks the hub only, as the vision run does (its side neighbours sit
+    # between two cameras' fields of view): the same goal feedback, 5x fewer filters
+    mc = scenario("formation-4", "mocap")
+    mc = dataclasses.replace(mc, modules=tuple(
+        dataclasses.replace(md, sees=("hub",)) if md.role == "active" else md
+        for md in mc.modules))
+    m = execute(mc, None, plots=False).summary
+    assert set(v["tracks"]) == set(m["tracks"])
     assert v["contacts"] == 0 and m["contacts"] == 0 and v["off_table"] == 0
     assert v["formation_rms_mm"] <= 3.0 * m["formation_rms_mm"], (v["formation_rms_mm"],
                                                                    m["formation_rms_mm"])
