@@ -201,3 +201,18 @@ def test_loader_gives_each_sequence_its_lenses(one_worker):
             (r["fx"], r["cy"], tuple(r["dist"]))
     s1 = ds.get(2, "m0/+x")
     assert s1.sequence == 1 and s1.intrinsics != ds.intrinsics("m0/+x")
+
+
+def test_repair_regenerates_a_lost_record(one_worker, tmp_path):
+    """A deleted record file: verify reports it, repair redoes its shard, same bytes."""
+    import shutil
+
+    from tpods_vision.datasets.generate import repair
+
+    d = tmp_path / "ds"
+    shutil.copytree(one_worker, d)
+    (d / random_path(1)).unlink()
+    assert random_path(1) in verify(d).missing
+    res = repair(d, progress=False)
+    assert res.shards_repaired == (1,)
+    assert tree_bytes(d) == tree_bytes(one_worker)
