@@ -114,6 +114,7 @@ def run_mc(scenario: str, profile: str, runs: int, duration: float, seed0: int =
             if avg.size else float("nan"),
             "steps": int(avg.size),
             "run_nees_means": [float(np.nanmean(x[n // 4:n])) for x in nees],
+            "run_track_rms_mm": [float(x) for x in track],
             "track_rms_mm_mean": float(np.mean(track)),
             "est_rmse_pos_mm_mean": float(np.mean(rmse)),
             "est_rmse_yaw_deg_mean": float(np.mean(yaw)),

@@ -88,7 +88,10 @@ def test_integer_corners_rms_at_least_rounding(sharp_renders):
 
 
 def test_firmware_pose_units_and_focal_bias():
+    # the firmware formula at QQVGA (the shipped profile's 240 x 240 window is cropped
+    # from QVGA: fx = 2.8 / 3.984 * 320 there)
     prof = load_profile("openmv-h7")
+    prof = replace(prof, sensor=replace(prof.sensor, resolution="QQVGA", window=(0, 0)))
     cam = onboard_intrinsics(prof, openmv_h7("QVGA")).undistorted()
     T = np.eye(4)
     T[:3, :3] = FACING

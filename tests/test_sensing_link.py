@@ -40,7 +40,7 @@ def test_stream_latency_matches_model():
     p = _profile(transport="stream", crc_error_rate=0.2, drop_rate=0.0)
     lat, lost, sim = _latencies(p, 2500)
     # closed form: L0 + U(-j, j) + k (Tx + timeout) + Tx, k truncated geometric
-    L0 = p.sensor.exposure_s / 2 + 1 / 150.0 + p.camera.processing_s
+    L0 = p.sensor.exposure_s / 2 + 1 / p.sensor.fps + p.camera.processing_s
     j = p.camera.processing_jitter_s
     tx = (8 + 8 + 2 * 18 + 1) * 10 / p.link.baud          # stream header + payload + ack
     d = tx + p.link.retry_timeout_s
@@ -66,7 +66,7 @@ def test_call_latency_matches_model():
     p = _profile(transport="call", crc_error_rate=0.0, drop_rate=0.0)
     lat = np.array([LinkSimulator(p, CAMS, seed=s).deliver(c, s % 7, 2).latency_s
                     for s in range(1500) for c in CAMS])
-    L0 = p.sensor.exposure_s / 2 + 1 / 150.0 + p.camera.processing_s
+    L0 = p.sensor.exposure_s / 2 + 1 / p.sensor.fps + p.camera.processing_s
     j, P = p.camera.processing_jitter_s, 1.0 / p.link.poll_hz
     tx = (44 + 8 + 2 * 18) * 10 / p.link.baud
 
@@ -78,10 +78,16 @@ def test_call_latency_matches_model():
     assert stats.kstest(lat, cdf).pvalue > 0.01
     assert np.mean(lat) == pytest.approx(L0 + tx + P / 2, rel=5e-3)
     assert np.var(lat) == pytest.approx(j ** 2 / 3 + P ** 2 / 12, rel=0.05)
-    # the shipped profile's latency sits in the 25-40 ms range
+    # the shipped profile (240 x 240 window: 2.5 ms exposure half + 13.3 ms readout at
+    # 75 fps + ~50 ms detection + 5 ms mean poll wait + 7.6 ms on the wire: ~80 ms) and
+    # its QQVGA variant, whose latency sits in the 25-40 ms range
     q = load_profile("openmv-h7")
     lat_q, _, _ = _latencies(q, 500)
-    assert 0.025 < np.median(lat_q) < 0.045
+    assert 0.07 < np.median(lat_q) < 0.09
+    qq = replace(q, sensor=replace(q.sensor, resolution="QQVGA", window=(0, 0)),
+                 camera=replace(q.camera, processing_s=0.018, processing_jitter_s=0.002))
+    lat_qq, _, _ = _latencies(qq, 500)
+    assert 0.025 < np.median(lat_qq) < 0.045
 
 
 def test_drops_and_determinism():

@@ -26,7 +26,10 @@ def test_shipped_profiles_load():
     assert ideal == SensingProfile(profile="ideal", description=ideal.description)
     omv = load_profile("openmv-h7")
     assert not omv.ideal and omv.on_camera
-    assert omv.sensor.image_size == (160, 120) and omv.sensor.fps == 150.0
+    # the 240 x 240 window of the QVGA readout (75 fps), the Teensy's planar solve
+    assert omv.sensor.image_size == (240, 240) and omv.sensor.fps == 75.0
+    assert omv.sensor.image_size[0] * omv.sensor.image_size[1] <= omv.sensor.max_pixels
+    assert omv.camera.solver == "planar"
     assert omv.optics.rolling_shutter.enabled
     assert omv.camera.message == "corners-int"
     # integer corners: the Teensy's corner sigma includes 1/sqrt(12) in quadrature
