@@ -216,3 +216,30 @@ def test_repair_regenerates_a_lost_record(one_worker, tmp_path):
     res = repair(d, progress=False)
     assert res.shards_repaired == (1,)
     assert tree_bytes(d) == tree_bytes(one_worker)
+
+
+def test_quantities_off_render_as_the_plain_path(tmp_path):
+    """With randomisation on but every draw neutral (a lens of zero spread), the images
+    and truth are the plain recipe's bit for bit, and the records hold the plain path's
+    values (the plan's exposure, light, texture; the renderer's defaults)."""
+    from tpods_vision.datasets.plan import plan_sequence
+
+    base = {k: v for k, v in TINY.items() if k != "randomise"}
+    zero = dict(base, randomise={"lens": {"enabled": True, "focal_rel_std": 0.0,
+                                          "principal_px_std": 0.0, "radial_rel_std": 0.0,
+                                          "tangential_std": 0.0}})
+    generate(recipe_from_dict(base), tmp_path / "a", progress=False)
+    generate(recipe_from_dict(zero), tmp_path / "b", progress=False)
+    a, b = tree_bytes(tmp_path / "a"), tree_bytes(tmp_path / "b")
+    for k in a:
+        if k.startswith(("images/", "truth/")):
+            assert a[k] == b[k], k
+    rec = recipe_from_dict(base)
+    for s in range(2):
+        plan = plan_sequence(rec, s)
+        rows = read_records(tmp_path / "b" / random_path(s))
+        r = rows[0]
+        assert r["exposure_s"] == plan.exposure_s and r["light_directional"] == \
+            plan.light_intensity and r["table_texture"] == plan.table_texture
+        assert (r["light_ambient"], r["body_albedo"], r["background"]) == (0.45, 0.35, 0.25)
+        assert r["read_noise_e"] == plan.read_noise_dn * 4000.0 / 255.0
