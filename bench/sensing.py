@@ -178,14 +178,18 @@ def summarise(rows: list[dict], key: str | None, value=None) -> dict:
 def configs() -> tuple[list[Config], list[Config]]:
     omv = load_profile("openmv-h7")
     noise = noise_std_dn(omv)
+    # the shipped profile processes a 240 x 240 window of QVGA; the QQVGA frame (the
+    # firmware examples' mode) for comparison and as the effects' bare path
+    qq = replace(omv, sensor=replace(omv.sensor, resolution="QQVGA", window=(0, 0)))
     msg = [Config("ideal (QVGA, host)", None)]
     for m, label in (("corners-int", "(a) corners-int"), ("pose", "(b) pose"),
                      ("corners-subpix", "(c) corners-subpix")):
         msg.append(Config(f"openmv {label}", replace(omv, camera=replace(omv.camera,
                                                                            message=m)),
                           noise=noise))
-    bare = replace(omv, camera=replace(omv.camera, message="corners-int",
-                                       integer_corners=False))
+    msg.append(Config("openmv (a) corners-int, QQVGA", qq, noise=noise))
+    bare = replace(qq, camera=replace(qq.camera, message="corners-int",
+                                      integer_corners=False))
     eff = [Config("bare (QQVGA, float corners)", bare),
            Config("+ integer rounding", replace(bare, camera=replace(bare.camera,
                                                                      integer_corners=True))),
