@@ -10,16 +10,21 @@ cameras were drawn on (``GL_RENDERER``: llvmpipe on a CPU-only machine; the same
 draws on a GPU where EGL offers one).
 
 ``--compare`` also runs the vision loop sequentially (``pipeline=False``: render, then
-detect, in one thread), alternating with the pipelined one ``--repeat`` times in the
-same process, and prints the speed-up as the ratio of their real-time factors (the
-machine's load then hits both alike) and whether their logs are the same bits.
+detect, in one thread) and as the baseline (sequential, and the renderer's still-camera
+reuse and noise drawn ahead off: what the loop did before them), alternating with the
+default one ``--repeat`` times in the same process, and prints the speed-ups as ratios
+of their real-time factors (the machine's load then hits all alike) and whether their
+logs are the same bits. ``CPU ms``: process CPU time per 0.1 s step (the work, which
+the load does not change as much as the wall time).
 Per-stage times of a pipelined run overlap (detection runs while the next epoch
 renders), so they add up to more than the wall time per step.
 
 Usage: ``.venv/bin/python bench/closedloop.py [--duration 10] [--scenario static-0.5m]
 [--compare [--repeat 2]] [--json]``. ``--json`` keeps ``runs.<mode>.rtf`` and
-``runs.<mode>.ms_per_step``; it adds ``runs.<mode>.cpu_utilisation``, ``gl_renderer``
-and, with ``--compare``, ``runs.vision-sequential`` and ``pipeline_speedup``.
+``runs.<mode>.ms_per_step``; it adds ``runs.<mode>.cpu_utilisation``,
+``runs.<mode>.cpu_ms_per_step``, ``gl_renderer`` and, with ``--compare``,
+``runs.vision-sequential``, ``runs.vision-baseline``, ``pipeline_speedup`` and
+``speedup_vs_baseline``.
 """
 
 from __future__ import annotations
@@ -43,12 +48,22 @@ def cpu_seconds() -> float:
     return t.user + t.system + t.children_user + t.children_system
 
 
-def timed_run(sc, pipeline: bool = True):
-    """One run: (outcome, cpu_utilisation over the runner's wall time)."""
-    c0, w0 = cpu_seconds(), time.perf_counter()
-    o = execute(sc, None, progress=False, pipeline=pipeline)
-    wall = time.perf_counter() - w0
-    return o, (cpu_seconds() - c0) / max(wall, 1e-9)
+def timed_run(sc, pipeline: bool = True, fast_render: bool = True):
+    """One run: (outcome, cpu_utilisation over the runner's wall time, CPU seconds).
+    ``fast_render`` False: the renderer's still-camera reuse and noise drawn ahead off
+    (``Renderer.reuse_still``, ``Renderer.prefetch_noise``; the same bits)."""
+    from tpods_vision.rendering.renderer import Renderer
+
+    saved = Renderer.reuse_still, Renderer.prefetch_noise
+    Renderer.reuse_still = Renderer.prefetch_noise = bool(fast_render)
+    try:
+        c0, w0 = cpu_seconds(), time.perf_counter()
+        o = execute(sc, None, progress=False, pipeline=pipeline)
+        wall = time.perf_counter() - w0
+        cpu = cpu_seconds() - c0
+    finally:
+        Renderer.reuse_still, Renderer.prefetch_noise = saved
+    return o, cpu / max(wall, 1e-9), cpu
 
 
 def same_log(a, b) -> bool:
@@ -103,26 +118,34 @@ def main(argv: list[str] | None = None) -> int:
     out = {"machine": machine_info(), "gl_renderer": gl_renderer(), "runs": {}}
     rows = []
 
-    def record(name: str, o, util: float) -> None:
+    def record(name: str, o, util: float, cpu: float) -> None:
         ms = o.summary["ms_per_step"]
+        n_steps = max(1, round(o.summary["sim_time_s"] / 0.1))
         out["runs"][name] = {"rtf": o.summary["rtf"], "cpu_utilisation": util,
-                             "ms_per_step": ms}
-        rows.append([name, o.summary["rtf"], util, ms["render"], ms["detect"], ms["pnp"],
-                     ms["ekf"], ms["control"], ms["dynamics"]])
+                             "cpu_ms_per_step": 1000 * cpu / n_steps, "ms_per_step": ms}
+        rows.append([name, o.summary["rtf"], util, 1000 * cpu / n_steps, ms["render"],
+                     ms["detect"], ms["pnp"], ms["ekf"], ms["control"], ms["dynamics"]])
 
     if args.compare:
-        seq, pipe = [], []
-        for _ in range(args.repeat):
-            seq.append(timed_run(scenario("vision"), pipeline=False))
-            pipe.append(timed_run(scenario("vision"), pipeline=True))
-        best_s = max(seq, key=lambda r: r[0].summary["rtf"])
-        best_p = max(pipe, key=lambda r: r[0].summary["rtf"])
-        record("vision", *best_p)
-        record("vision-sequential", *best_s)
-        ratios = [p[0].summary["rtf"] / s[0].summary["rtf"]
-                  for s, p in zip(seq, pipe, strict=True)]
-        out["pipeline_speedup"] = {"per_pair": ratios, "median": float(np.median(ratios)),
-                                   "same_bits": same_log(best_s[0], best_p[0])}
+        kinds = {"vision": (True, True), "vision-sequential": (False, True),
+                 "vision-baseline": (False, False)}
+        runs: dict[str, list] = {k: [] for k in kinds}
+        for _ in range(args.repeat):         # alternating: the load hits all alike
+            for k, (pipe, fast) in kinds.items():
+                runs[k].append(timed_run(scenario("vision"), pipeline=pipe,
+                                         fast_render=fast))
+        for k, rs in runs.items():
+            record(k, *max(rs, key=lambda r: r[0].summary["rtf"]))
+
+        def ratios(a: str, b: str) -> dict:
+            per = [x[0].summary["rtf"] / y[0].summary["rtf"]
+                   for x, y in zip(runs[a], runs[b], strict=True)]
+            return {"per_pair": per, "median": float(np.median(per)),
+                    "same_bits": all(same_log(x[0], y[0])
+                                     for x, y in zip(runs[a], runs[b], strict=True))}
+
+        out["pipeline_speedup"] = ratios("vision", "vision-sequential")
+        out["speedup_vs_baseline"] = ratios("vision", "vision-baseline")
     else:
         record("vision", *timed_run(scenario("vision")))
     for mode in ("mocap", "truth"):
@@ -133,15 +156,18 @@ def main(argv: list[str] | None = None) -> int:
     m = out["machine"]
     print(f"machine: {m['cpu']} x{m['cpus']}, {m['platform']}, python {m['python']}, "
           f"numpy {m['numpy']}, load {m['load_avg_1min']:.2f}; GL: {out['gl_renderer']}")
-    print(table(["sensing", "RTF", "CPU util", "render ms", "detect ms", "pnp ms", "ekf ms",
-                 "control ms", "dynamics ms"], rows,
+    print(table(["sensing", "RTF", "CPU util", "CPU ms", "render ms", "detect ms", "pnp ms",
+                 "ekf ms", "control ms", "dynamics ms"], rows,
                 title=f"closed loop {args.scenario}, 2 modules / 8 cameras {args.resolution}, "
                       f"{args.duration:g} s simulated (ms per 0.1 s controller step)"))
     if args.compare:
-        sp = out["pipeline_speedup"]
-        print("pipelined / sequential vision RTF per pair: "
-              + ", ".join(f"{r:.2f}" for r in sp["per_pair"])
-              + f" (median {sp['median']:.2f}); same bits: {sp['same_bits']}")
+        for key, what in (("pipeline_speedup", "pipelined / sequential"),
+                          ("speedup_vs_baseline", "all on / baseline (pipeline, still-camera "
+                                                  "reuse, noise ahead off)")):
+            sp = out[key]
+            print(f"{what} vision RTF per pair: "
+                  + ", ".join(f"{r:.2f}" for r in sp["per_pair"])
+                  + f" (median {sp['median']:.2f}); same bits: {sp['same_bits']}")
     return 0
 
 

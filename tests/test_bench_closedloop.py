@@ -33,12 +33,14 @@ def test_memory_bad_input_is_one_line(argv, capsys):
 
 
 def test_closedloop_json_layout(capsys):
-    """runs.<mode>.rtf / ms_per_step as before, plus cpu_utilisation and gl_renderer;
-    --compare adds the sequential run and the ratio, with the same bits."""
+    """runs.<mode>.rtf / ms_per_step as before, plus cpu_utilisation, cpu_ms_per_step
+    and gl_renderer; --compare adds the sequential and baseline runs and the ratios,
+    with the same bits."""
     assert _bench("closedloop").main(["--duration", "0.3", "--compare", "--repeat", "1",
                                       "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert set(out["runs"]) == {"vision", "vision-sequential", "mocap", "truth"}
+    assert set(out["runs"]) == {"vision", "vision-sequential", "vision-baseline", "mocap",
+                                "truth"}
     for r in out["runs"].values():
         assert r["rtf"] > 0 and 0 < r["cpu_utilisation"] < 64
         assert set(r["ms_per_step"]) >= {"render", "detect", "pnp", "ekf", "control",
