@@ -123,7 +123,11 @@ def _check(res: dict) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("profile", ["ideal", "openmv-h7"])
-def test_projection_matches_rendered_error_distribution(profile):
-    _check(compare(profile))
+@pytest.mark.parametrize("profile,scenario", [
+    ("ideal", "sine"), ("openmv-h7", "sine"),
+    # out of sample for the noise level (fitted on sine at QQVGA before the profile
+    # moved to the 240 x 240 QVGA window)
+    ("openmv-h7", "rendezvous"), ("openmv-h7", "controlled-sine")])
+def test_projection_matches_rendered_error_distribution(profile, scenario):
+    _check(compare(profile, names=(scenario,)))
 

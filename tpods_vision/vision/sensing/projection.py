@@ -48,15 +48,17 @@ capture time, as the renderer's ground truth (``ProjectionConfig.rolling_shutter
 Not modelled: motion blur, false detections, the detector's decoding failures at
 grazing angles beyond ``max_view_angle_deg``, lens PSF.
 
-Agreement with the rendered path (single-tag pose errors, projection / rendered; the
-slow test ``tests/test_projection_render.py`` on ``sine``, where the noise levels were
-fitted): ideal median / 95th percentile position 0.94 / 1.01, yaw 0.94 / 1.08;
-openmv-h7 1.04 / 0.98, 0.89 / 1.01. Out of sample it is not within 15 %: on
-``rendezvous`` (openmv-h7, 0.15-0.4 m) 0.91 / 1.17 and 0.73 / 0.72; on
-``controlled-sine`` (ideal) 0.64 / 0.73 and 0.51 / 0.69, where the rendered corners
-themselves are worse than on ``sine`` at the same range and view (0.071 vs 0.026 px RMS;
-the chaser sits elsewhere on the table): the rendered path's corner error depends on
-the scene behind the tag, which i.i.d. corner noise of one level does not represent.
+Agreement with the rendered path (single-tag pose errors, projection / rendered, median
+and 95th percentile of position, then of yaw; states of mocap-flown runs;
+``tests/test_projection_render.py``, slow): ideal on ``sine`` (where its noise level was
+fitted) 0.94 / 1.01, 0.94 / 1.08; openmv-h7 (240 x 240 window of QVGA; its noise level
+was fitted at QQVGA) on ``sine`` 0.97 / 0.93, 0.98 / 0.99, ``rendezvous`` 0.88 / 0.96,
+0.93 / 1.01, ``controlled-sine`` 0.98 / 1.00, 1.08 / 1.06. Not within 15 %: ideal on
+``controlled-sine`` 0.64 / 0.73, 0.51 / 0.69, where the rendered corners themselves are
+worse than on ``sine`` at the same range (0.071 vs 0.026 px RMS; in that run's second half
+the target is off to the side and seen obliquely): the rendered whole-tag fit's corner
+error depends on the view and the scene behind the tag, which i.i.d. corner noise of one
+level does not represent.
 """
 
 from __future__ import annotations
