@@ -177,6 +177,8 @@ def summarise(rows: list[dict], key: str | None, value=None) -> dict:
 
 def configs() -> tuple[list[Config], list[Config]]:
     omv = load_profile("openmv-h7")
+    # a free tag in front of the camera, no table plane: the Teensy's six-dof solve
+    omv = replace(omv, camera=replace(omv.camera, solver="6dof"))
     noise = noise_std_dn(omv)
     # the shipped profile processes a 240 x 240 window of QVGA; the QQVGA frame (the
     # firmware examples' mode) for comparison and as the effects' bare path
