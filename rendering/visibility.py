@@ -57,22 +57,7 @@ def segments_blocked(origin_w: np.ndarray, points_w: np.ndarray, T_w_boxes: np.n
     for T in T_b_w:
         o = transform_points(T, origin_w)                  # (3,)
         q = transform_points(T, points_w)                  # (N, 3)
-        d = q - o
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / d
-            t1 = (-half_extent - o) * inv
-            t2 = (half_extent - o) * inv
-        tn = np.minimum(t1, t2)
-        tf = np.maximum(t1, t2)
-        # a slab parallel to the segment: inside it for all t, or never
-        par = d == 0
-        inside = np.abs(o) <= half_extent
-        tn = np.where(par, np.where(inside, -np.inf, np.inf), tn)
-        tf = np.where(par, np.where(inside, np.inf, -np.inf), tf)
-        t_enter = np.max(tn, axis=1)
-        t_exit = np.min(tf, axis=1)
-        hit = (t_enter <= t_exit) & (t_exit > eps) & (t_enter < 1.0 - eps)
-        blocked |= hit
+        blocked |= _slab_hit(np.broadcast_to(o, q.shape), q, half_extent, eps)
     return blocked
 
 
@@ -180,15 +165,8 @@ def cameras_tags_visibility(T_w_g: np.ndarray, tag_edges_m, T_w_cs, select: list
     dist = np.linalg.norm(los, axis=1)
     cosang = np.einsum("ni,ni->n", T_w_g[ti, :3, 2], los) / np.maximum(dist, 1e-300)
     facing = cosang > 0.0
-    occluded = np.zeros(n, dtype=bool)
-    r0 = 0
-    for c, s in enumerate(sel):
-        if len(s):
-            blocked = segments_blocked(T_w_cs[c, :3, 3], samples_w[s].reshape(-1, 3),
-                                       np.asarray(T_w_occluders[c]).reshape(-1, 4, 4),
-                                       edge_m / 2)
-            occluded[r0: r0 + len(s)] = blocked.reshape(len(s), 9).any(axis=1)
-        r0 += len(s)
+    occluded = _occluded_rows(T_w_cs[:, :3, 3], ci, p_w_g[ti], samples_w[ti], T_w_occluders,
+                              edge_m / 2)
     visible = in_image & facing & ~occluded
     angle = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
     uv_l, ii_l, fa_l, oc_l = uv.tolist(), in_image.tolist(), facing.tolist(), occluded.tolist()
@@ -200,6 +178,75 @@ def cameras_tags_visibility(T_w_g: np.ndarray, tag_edges_m, T_w_cs, select: list
     for k in counts:
         out.append(rows[r0: r0 + k])
         r0 += k
+    return out
+
+
+def _slab_hit(o: np.ndarray, q: np.ndarray, half: float, eps: float) -> np.ndarray:
+    """Slab test of segments o -> q (K, 3), both in the box frame, against the cube of
+    half edge ``half`` centred at the origin: (K,) bool (see :func:`segments_blocked`)."""
+    d = q - o
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        t1 = (-half - o) * inv
+        t2 = (half - o) * inv
+    tn = np.minimum(t1, t2)
+    tf = np.maximum(t1, t2)
+    # a slab parallel to the segment: inside it for all t, or never
+    par = d == 0
+    inside = np.abs(o) <= half
+    tn = np.where(par, np.where(inside, -np.inf, np.inf), tn)
+    tf = np.where(par, np.where(inside, np.inf, -np.inf), tf)
+    t_enter = np.max(tn, axis=1)
+    t_exit = np.min(tf, axis=1)
+    return (t_enter <= t_exit) & (t_exit > eps) & (t_enter < 1.0 - eps)
+
+
+def _occluded_rows(cams_w: np.ndarray, ci: np.ndarray, centres_w: np.ndarray,
+                   samples_w: np.ndarray, T_w_occluders: list, half: float,
+                   eps: float = 1e-6) -> np.ndarray:
+    """Whether any of each row's sample points (R, 9, 3) is hidden from its camera
+    (centre ``cams_w[ci]``) by one of that camera's occluders, all rows in one pass.
+
+    The boxes of all cameras are merged into one set (equal poses once) with a
+    camera-by-box mask. Broad phase per row (camera, tag centre ``centres_w``) and box:
+    a point of the segment camera -> sample is within ``r_s`` (the largest distance of a
+    sample from its tag centre) of the point at the same parameter on the segment
+    camera -> tag centre, and a cube meets a segment only inside its circumscribed
+    sphere (radius sqrt(3) half), so a box whose centre is farther than
+    sqrt(3) half + r_s from the centre segment hides none of the row's samples.
+    Narrow phase: the slab test of :func:`segments_blocked` on the remaining
+    (sample, box) pairs. tests/test_visibility_batch.py checks that the booleans equal
+    the per-camera, per-box loop's (:func:`segments_blocked`).
+    """
+    n = len(ci)
+    occ = [np.asarray(o, dtype=np.float64).reshape(-1, 4, 4) for o in T_w_occluders]
+    counts = np.array([len(o) for o in occ], dtype=np.intp)
+    if n == 0 or counts.sum() == 0:
+        return np.zeros(n, dtype=bool)
+    boxes, inv = np.unique(np.concatenate(occ).reshape(-1, 16), axis=0, return_inverse=True)
+    T_w_boxes = boxes.reshape(-1, 4, 4)
+    cam_ok = np.zeros((len(occ), len(boxes)), dtype=bool)
+    cam_ok[np.repeat(np.arange(len(occ)), counts), np.asarray(inv).reshape(-1)] = True
+    # broad phase: rows x boxes
+    o_w = cams_w[ci]                                              # (R, 3)
+    d_w = centres_w - o_w                                         # (R, 3)
+    r_s = float(np.sqrt(np.max(np.sum((samples_w - centres_w[:, None]) ** 2, axis=2))))
+    dd = np.maximum(np.einsum("ri,ri->r", d_w, d_w), 1e-300)
+    w = T_w_boxes[None, :, :3, 3] - o_w[:, None, :]               # (R, M, 3)
+    tt = np.clip(np.einsum("rmi,ri->rm", w, d_w) / dd[:, None], 0.0, 1.0)
+    gap = np.linalg.norm(w - tt[:, :, None] * d_w[:, None, :], axis=2)
+    reach = (np.sqrt(3.0) * half + r_s) * (1.0 + 1e-9) + 1e-12
+    ri, mi = np.nonzero((gap <= reach) & cam_ok[ci])
+    out = np.zeros(n, dtype=bool)
+    if len(ri) == 0:
+        return out
+    # narrow phase: each candidate pair's nine samples in the box's frame
+    T_b_w = invert(T_w_boxes)[mi]                                 # (P, 4, 4)
+    R, tb = T_b_w[:, :3, :3], T_b_w[:, :3, 3]
+    o = np.einsum("pij,pj->pi", R, o_w[ri]) + tb                  # (P, 3)
+    q = np.einsum("pij,pkj->pki", R, samples_w[ri]) + tb[:, None]  # (P, 9, 3)
+    hit = _slab_hit(np.repeat(o, 9, axis=0), q.reshape(-1, 3), half, eps)
+    out[ri[hit.reshape(-1, 9).any(axis=1)]] = True
     return out
 
 
