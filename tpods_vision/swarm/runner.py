@@ -16,9 +16,12 @@ Per fine step ``dt`` (1 ms, as the two-module runner, closedloop.runner):
   controller's thrust command; sharing modules broadcast their estimates (lost with
   the link's probability, delivered after its latency); one log row per module and per
   track;
-* **advance**: the active modules' thruster banks and rigid bodies (``Plant.step_batch``
-  over all active modules), the passive modules' prescribed motion, contact and
-  table-edge events from the true states.
+* **advance**: the active modules' thrusters (one ``ThrusterBank(batch=(N,))`` for all
+  active modules, commanded together at each controller step: the per-module maths of
+  N banks, but modules without a PWM/valve event in a step also run the batch's event
+  segments (of zero length), so states differ from N separate banks at rounding level,
+  ~1e-16) and rigid bodies (``Plant.step_batch`` over all active modules), the passive
+  modules' prescribed motion, contact and table-edge events from the true states.
 
 Ground truth reaches the sensor only through ``truth_at`` (the factory's argument).
 """
@@ -50,6 +53,26 @@ from tpods_vision.swarm.scenario import TABLE, SwarmScenario
 SensorFactory = Callable[[Callable[[float], np.ndarray], dict[int, set[int]]], object]
 
 STAGES = ("render", "detect", "pnp", "ekf", "link", "control", "dynamics", "contact")
+
+
+class BankRow:
+    """One module's row of the run's batched :class:`ThrusterBank` (``batch=(N,)``):
+    what the summary and :class:`~tpods_vision.closedloop.runner.KnownThrust` read."""
+
+    def __init__(self, bank: ThrusterBank, row: int):
+        self.bank, self.row = bank, int(row)
+
+    @property
+    def duty(self) -> np.ndarray:
+        return self.bank.duty[self.row]
+
+    @property
+    def impulse_Ns(self) -> np.ndarray:
+        return self.bank.impulse_Ns[self.row]
+
+    @property
+    def valve_open_s(self) -> np.ndarray:
+        return self.bank.valve_open_s[self.row]
 
 
 @dataclass
@@ -155,7 +178,7 @@ class SwarmRunner:
         m_thr = plant.B.shape[1]
         tmax = plant.params.thrust_max_N
         self.motions: dict[int, TargetTrajectory] = {}
-        self.banks: dict[int, ThrusterBank] = {}
+        self.banks: dict[int, BankRow] = {}
         self.known: dict[int, KnownThrust] = {}
         self.controllers: dict[int, object] = {}
         self.commands = np.zeros((n, m_thr))
@@ -165,12 +188,14 @@ class SwarmRunner:
                     self.motions[i] = TargetTrajectory(m.motion, self.states[i], plant)
                     self.states[i] = self.motions[i].state(0.0)
             else:
-                self.banks[i] = ThrusterBank(self.actuators, m_thr, tmax)
                 self.known[i] = KnownThrust(self.actuators, tmax, ())
                 if m.goal.relative_to:
                     self.controllers[i] = self.controller_factory(
                         sc.control.controller, plant, sc.control.period_s)
-        self.active = sorted(self.banks)
+        self.active = [i for i, m in enumerate(sc.modules) if m.role != "passive"]
+        # one thruster bank for all active modules (batch=(n_active,)); row views
+        self.bank = ThrusterBank(self.actuators, m_thr, tmax, batch=(len(self.active),))
+        self.banks = {i: BankRow(self.bank, r) for r, i in enumerate(self.active)}
         names = sc.names
         self.allowed: dict[int, set[int]] = {}
         for i, m in enumerate(sc.modules):
@@ -338,6 +363,8 @@ class SwarmRunner:
         t0 = time.perf_counter()
         for i in range(self.n):
             self._control_module(i)
+        if self.active:          # every active module's command, latched at t together
+            self.bank.command(self.commands[self.active], self.t)
         self.times["control"] += time.perf_counter() - t0
         for (o, tg), tr in self.tracks.items():
             zt = relative_state(self.states[o], self.states[tg])[:3]
@@ -410,8 +437,7 @@ class SwarmRunner:
                                                             Reference.constant(sp)),
                                  dtype=float)
         if i in self.banks:
-            self.banks[i].command(cmd, self.t)
-            self.commands[i] = cmd
+            self.commands[i] = cmd           # latched by control() for all modules at once
         err, yerr = np.nan, np.nan
         if j is not None:
             q = control_state(relative_state(self.states[i], self._frame_state(j)))
@@ -425,7 +451,7 @@ class SwarmRunner:
         dt = self.dt
         t0 = time.perf_counter()
         if self.active:
-            thr = np.stack([self.banks[i].step(dt) for i in self.active])
+            thr = self.bank.step(dt)
             self.states[self.active] = self.plant.step_batch(self.states[self.active], thr, dt)
         for i, mo in self.motions.items():
             self.states[i] = mo.advance(self.t + dt, dt)
