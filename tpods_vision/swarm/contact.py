@@ -72,7 +72,6 @@ class ContactMonitor:
 
     def check(self, t: float, states: np.ndarray) -> None:
         s = np.asarray(states)
-        n = s.shape[0]
         d = np.hypot(s[:, None, 0] - s[None, :, 0], s[:, None, 1] - s[None, :, 1])
         near = d <= self.edge_m * np.sqrt(2.0) + 1e-12
         now = set()
@@ -81,9 +80,9 @@ class ContactMonitor:
             if squares_touch(s[i], s[j], self.edge_m):
                 now.add((i, j))
         lim = 0.5 * self.table_m - 0.5 * self.edge_m      # quick test before the corners
-        for i in range(n):
-            if (abs(s[i, 0]) > lim or abs(s[i, 1]) > lim) and \
-                    off_table(s[i], self.edge_m, self.table_m):
+        edge = np.flatnonzero((np.abs(s[:, 0]) > lim) | (np.abs(s[:, 1]) > lim))
+        for i in edge.tolist():
+            if off_table(s[i], self.edge_m, self.table_m):
                 now.add((i, -1))
         for key in now:
             if key not in self._open:

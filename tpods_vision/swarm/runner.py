@@ -350,10 +350,13 @@ class SwarmRunner:
     def control(self) -> None:
         t = self.t
         t0 = time.perf_counter()
+        known: dict[int, np.ndarray] = {}       # each observer's known thrust, once
         for (o, _tg), tr in self.tracks.items():
-            thrust = self.known[o](self.banks[o], self.commands[o]) if o in self.banks \
-                else np.zeros(self.commands.shape[1])
-            tr.ekf.predict_thrust(t, thrust)
+            thrust = known.get(o)
+            if thrust is None:
+                thrust = known[o] = self.known[o](self.banks[o], self.commands[o]) \
+                    if o in self.banks else np.zeros(self.commands.shape[1])
+            tr.ekf.predict_thrust(t, thrust.copy())
         self.times["ekf"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         self._link_receive()
