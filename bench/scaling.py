@@ -17,7 +17,10 @@ dynamics (PWM / valves and ``Plant.step_batch`` at 1 ms), contact), the real-tim
 (simulated / wall time) and the total cost per camera relative to N = 2 (1.0 = linear
 in cameras). A last table times the batched plant step alone
 (:class:`tpods_vision.model.batch.BatchDynamics`: one ``ThrusterBank(batch=(N,))`` and
-``step_batch`` per 1 ms step) against one bank and ``Plant.step`` per module.
+``step_batch`` per 1 ms step) against one bank and ``Plant.step`` per module, and one
+more the renderer's occlusion truth per epoch (rendering.visibility, one batched pass
+over all cameras) against the per-camera, per-box slab loop it replaced, with a check
+that both give the same booleans.
 
 Goals (issue 14): rendered RTF >= 0.3 and projection RTF >= 20 at N = 16; cost no worse
 than linear in cameras. The machine is shared: figures are wall times under the load
@@ -101,6 +104,62 @@ def dynamics_cost(n: int, steps: int = 1000) -> dict:
             "max_state_diff": float(np.max(np.abs(dyn.states - s)))}
 
 
+def truth_cost(n: int, repeats: int = 3) -> dict:
+    """Wall time [s] of the renderer's occlusion ground truth for one epoch of ``n``
+    convoy modules (every camera, every other module's tags): the batched pass of
+    :func:`tpods_vision.rendering.visibility.cameras_tags_visibility` (whole truth, with
+    corners and the other flags) against the per-camera, per-box loop of
+    ``segments_blocked`` it replaced (occlusion alone); best of ``repeats``, and whether
+    the occluded flags agree."""
+    from tpods_vision.rendering.visibility import (
+        _tag_points_g,
+        cameras_tags_visibility,
+        segments_blocked,
+    )
+
+    from tpods_vision.swarm.runner import initial_states
+    from tpods_vision.swarm.scenario import convoy_scenario
+    from tpods_vision.vision.camera import openmv_h7
+    from tpods_vision.vision.rig import RigConfig
+    from tpods_vision.vision.sensing.projection import CornerProjector, module_poses
+
+    edge = 0.10
+    pr = CornerProjector(n, openmv_h7("QVGA"), RigConfig(), edge, seed=0)
+    T_w_b = module_poses(initial_states(convoy_scenario(n)), edge)
+    T_w_g = T_w_b[pr.tag_module] @ np.array([t.T_b_g for t in pr.tags])
+    T_w_c = np.array([T_w_b[c.module] @ c.T_b_c for c in pr.cameras])
+    select = [np.flatnonzero(pr.tag_module != c.module) for c in pr.cameras]
+    occ = [T_w_b[np.arange(n) != c.module] for c in pr.cameras]
+    edges = [t.edge_m for t in pr.tags]
+    cover = (-10.0, 10.0, -10.0, 10.0)
+
+    def batched():
+        vis = cameras_tags_visibility(T_w_g, edges, T_w_c, select, pr.intrinsics, cover,
+                                      occ, edge)
+        return np.array([r["occluded"] for rows in vis for r in rows])
+
+    def loop():
+        samples_g = _tag_points_g(tuple(float(e) for e in edges))[1]
+        samples_w = (np.einsum("nij,nkj->nki", T_w_g[:, :3, :3], samples_g)
+                     + T_w_g[:, None, :3, 3])
+        return np.concatenate([segments_blocked(T_w_c[c, :3, 3],
+                                                samples_w[s].reshape(-1, 3), occ[c],
+                                                edge / 2).reshape(len(s), 9).any(axis=1)
+                               for c, s in enumerate(select)])
+
+    tb, tl = [], []
+    for _ in range(repeats):        # alternating
+        t0 = time.perf_counter()
+        a = batched()
+        tb.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        b = loop()
+        tl.append(time.perf_counter() - t0)
+    return {"n": n, "rows": int(a.size), "batched_truth_s": min(tb),
+            "per_box_loop_occlusion_s": min(tl), "speedup": min(tl) / min(tb),
+            "same_booleans": bool(np.array_equal(a, b))}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, nargs="+", default=[2, 4, 8, 16],
@@ -125,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         for n in args.n:
             rows.append(run_path(n, path, args.duration))
     dyn = [dynamics_cost(n) for n in args.n]
+    truth = [truth_cost(n) for n in args.n]
     base = {}
     for r in rows:
         per_cam = r["total_s_per_sim_s"] / r["cameras"]
@@ -135,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     info["load_1min_end"] = os.getloadavg()[0]
     if args.json:
         emit_json({"machine": info, "duration_s": args.duration, "runs": rows,
-                   "dynamics": dyn})
+                   "dynamics": dyn, "truth": truth})
         return 0
     print(f"machine: {info}")
     heads = ["path", "N", "cams"] + [f"{s} s/s" for s in STAGES] + \
@@ -154,6 +214,11 @@ def main(argv: list[str] | None = None) -> int:
                 [[d["n"], d["batched_s_per_sim_s"], d["separate_s_per_sim_s"], d["speedup"],
                   d["max_state_diff"]] for d in dyn],
                 title="PWM chain + rigid body at 1 ms: BatchDynamics vs per-module"))
+    print(table(["N", "rows", "batched truth s", "per-box loop s", "speedup", "same"],
+                [[d["n"], d["rows"], d["batched_truth_s"], d["per_box_loop_occlusion_s"],
+                  d["speedup"], d["same_booleans"]] for d in truth],
+                title="renderer occlusion truth per epoch: one batched pass vs the "
+                      "per-camera, per-box loop (occlusion alone)"))
     return 0
 
 

@@ -116,4 +116,5 @@ def test_scaling_bench_bad_input_and_json(capsys):
     assert run["n"] == 2 and run["cameras"] == 8 and run["rtf"] > 0
     assert set(run["stages_s_per_sim_s"]) >= {"render", "pnp", "dynamics"}
     assert out["dynamics"][0]["max_state_diff"] < 1e-12
+    assert out["truth"][0]["same_booleans"] and out["truth"][0]["rows"] > 0
     assert "cpus" in out["machine"]
