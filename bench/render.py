@@ -120,13 +120,13 @@ def detection_range(edges_mm=(56.0, 64.0), resolutions=("QVGA",),
                     ranges=(0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.5), frames: int = 8) -> list:
     """Detection rate of the target's +x tag vs range, per tag edge and resolution."""
     import numpy as np
-    from pupil_apriltags import Detector
     from tpods_vision.rendering.scene import ModuleGeometry, ModuleState, SceneConfig, TableConfig
 
     from tpods_vision.model.params import ModuleParams
+    from tpods_vision.vision.detection.backends import pupil_detector
     from tpods_vision.vision.rig import RigConfig
 
-    det = Detector(families="tag36h11", quad_decimate=1.0, refine_edges=True)
+    det = pupil_detector("tag36h11", quad_decimate=1.0)
     base = RenderConfig.load()
     out = []
     for res in resolutions:

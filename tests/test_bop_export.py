@@ -309,9 +309,9 @@ def test_models_info_from_the_ply(bop, bop_dir):
 def test_model_texture_carries_the_tags(bop, ds):
     """Detect the tags in each model texture (pupil-apriltags) and find them where the
     PLY's texture coordinates put the manifest's tag centres."""
-    from pupil_apriltags import Detector
+    from tpods_vision.vision.detection.backends import pupil_detector
 
-    det = Detector(families="tag36h11", quad_decimate=1.0)
+    det = pupil_detector("tag36h11", quad_decimate=1.0)
     for oid, ply in bop["models"].items():
         tex = ply["texture"]
         gray = cv2.cvtColor(tex, cv2.COLOR_BGR2GRAY)

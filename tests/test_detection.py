@@ -10,7 +10,6 @@ supersampled and box-filtered, through the lens distortion).
 from __future__ import annotations
 
 import numpy as np
-import pupil_apriltags
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -27,6 +26,7 @@ from tpods_vision.vision.detection import (
     make_detector,
     merge_boxes,
 )
+from tpods_vision.vision.detection.backends import pupil_detector
 from tpods_vision.vision.rig import tag_corners_g
 
 FACING = np.diag([1.0, -1.0, -1.0])  # tag x = camera x, tag y up = -camera y, z to camera
@@ -51,7 +51,7 @@ def truth_corners(cam, T_c_t, edge=EDGE):
 def test_apriltag_reports_pixel_centres_at_half_and_detector_shifts_them(rng):
     """Raw AprilTag corners sit +0.5 px from the OpenCV-convention truth; ours do not."""
     cam = openmv_h7("QVGA", distorted=False)
-    raw_det = pupil_apriltags.Detector(families="tag36h11", quad_decimate=1.0, refine_edges=1)
+    raw_det = pupil_detector("tag36h11", quad_decimate=1.0)  # raw pupil-apriltags
     ours = AprilTagDetector(DetectorConfig(edge_refine=False))  # the shift alone
     raw_err, our_err = [], []
     for _ in range(12):

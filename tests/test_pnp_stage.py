@@ -9,12 +9,12 @@ true poses; module poses T_w_b).
 from __future__ import annotations
 
 import numpy as np
-import pupil_apriltags
 import pytest
 from scipy import stats
 
 from tpods_vision.geometry import invert
 from tpods_vision.vision.detection import APRILTAG_TO_ARUCO
+from tpods_vision.vision.detection.backends import pupil_detector
 from tpods_vision.vision.pnp import PnpConfig, normalised_error, pose_errors
 from tpods_vision.vision.pose import (
     PoseConfig,
@@ -48,7 +48,7 @@ def true_T_o_t(truth, o=0, t=1):
 
 def test_rendered_corners_shift_and_accuracy(renderer):
     """On rendered frames: raw AprilTag corners are +0.5 px off; ours <= 0.15 px RMS."""
-    raw_det = pupil_apriltags.Detector(families="tag36h11", quad_decimate=1.0, refine_edges=1)
+    raw_det = pupil_detector("tag36h11", quad_decimate=1.0)  # raw pupil-apriltags
     est = PoseEstimator(PoseConfig(), build_tag_map(2))
     raw, ours = [], []
     for k, (x, psi) in enumerate([(0.4, 190.0), (0.5, 215.0), (0.45, 170.0), (0.6, 200.0)]):

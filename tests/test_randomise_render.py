@@ -141,9 +141,9 @@ def test_table_texture_kind_and_seed_are_the_render_inputs(lit):
 
 def _detect(img: np.ndarray) -> dict[int, np.ndarray]:
     """pupil-apriltags corners in OpenCV pixels (AprilTag puts pixel centres at i + 0.5)."""
-    from pupil_apriltags import Detector
+    from tpods_vision.vision.detection.backends import pupil_detector
 
-    det = Detector(families="tag36h11", nthreads=1, quad_decimate=1.0, refine_edges=True)
+    det = pupil_detector("tag36h11", quad_decimate=1.0)   # raw pupil-apriltags
     return {d.tag_id: np.asarray(d.corners, dtype=np.float64) - 0.5 for d in det.detect(img)}
 
 

@@ -155,11 +155,11 @@ def test_aruco_detects_id_and_corner_order() -> None:
 
 def test_pupil_apriltags_detects_id() -> None:
     """The AprilTag library's own tag36h11 decoder reads the rendered OpenCV tag."""
-    from pupil_apriltags import Detector
+    from tpods_vision.vision.detection.backends import pupil_detector
 
     r = _renderer(False)
     res = r.render(_scene(0.40, -0.03, 185.0), 0.0)
-    dets = Detector(families="tag36h11").detect(res.images["m0/+x"])
+    dets = pupil_detector("tag36h11", quad_decimate=2.0).detect(res.images["m0/+x"])
     assert [d.tag_id for d in dets] == [5]
 
 

@@ -190,6 +190,35 @@ def _release_pupil_detectors() -> None:
     _PUPIL_DETECTORS.clear()
 
 
+def pupil_detector(family: str = "tag36h11", threads: int = 1, quad_decimate: float = 1.0,
+                   quad_sigma: float = 0.0, refine_edges: bool = True,
+                   decode_sharpening: float = 0.25):
+    """The process's one native ``pupil_apriltags.Detector`` for these parameters.
+
+    Created on first use and never destroyed (pointers cleared at exit,
+    :func:`_release_pupil_detectors`): creating and destroying many native detectors was
+    seen to coincide with heap corruption next to the EGL renderer (an abort in an
+    unrelated allocation later in the process). Everything that wants raw AprilTag
+    output (the backend, tests, benches) takes its detector from here. Not for use from
+    several threads at once.
+    """
+    import pupil_apriltags
+
+    key = (family, int(threads), float(quad_decimate), float(quad_sigma), bool(refine_edges),
+           float(decode_sharpening))
+    if key not in _PUPIL_DETECTORS:
+        if not _PUPIL_DETECTORS:
+            import atexit
+
+            atexit.unregister(_release_pupil_detectors)   # registered once
+            atexit.register(_release_pupil_detectors)
+        _PUPIL_DETECTORS[key] = pupil_apriltags.Detector(
+            families=family, nthreads=int(threads), quad_decimate=float(quad_decimate),
+            quad_sigma=float(quad_sigma), refine_edges=int(bool(refine_edges)),
+            decode_sharpening=float(decode_sharpening))
+    return _PUPIL_DETECTORS[key]
+
+
 class AprilTagDetector(_RoiDetector):
     """pupil-apriltags (AprilTag 3) backend.
 
@@ -199,27 +228,10 @@ class AprilTagDetector(_RoiDetector):
     """
 
     def __init__(self, cfg: DetectorConfig | None = None):
-        import pupil_apriltags
-
         self.cfg = cfg or DetectorConfig()
-        key = (self.cfg.family, self.cfg.threads, self.cfg.quad_decimate,
-               self.cfg.quad_sigma, bool(self.cfg.refine_edges), self.cfg.decode_sharpening)
-        # One native detector per parameter set and process, never destroyed: creating
-        # and destroying many (one per estimator) was seen to coincide with heap
-        # corruption next to the EGL renderer. Detection is single-threaded per
-        # process; do not call one AprilTagDetector from several threads at once.
-        if key not in _PUPIL_DETECTORS:
-            if not _PUPIL_DETECTORS:
-                import atexit
-
-                atexit.unregister(_release_pupil_detectors)   # registered once
-                atexit.register(_release_pupil_detectors)
-            _PUPIL_DETECTORS[key] = pupil_apriltags.Detector(
-                families=self.cfg.family, nthreads=self.cfg.threads,
-                quad_decimate=self.cfg.quad_decimate, quad_sigma=self.cfg.quad_sigma,
-                refine_edges=int(self.cfg.refine_edges),
-                decode_sharpening=self.cfg.decode_sharpening)
-        self._det = _PUPIL_DETECTORS[key]
+        c = self.cfg
+        self._det = pupil_detector(c.family, c.threads, c.quad_decimate, c.quad_sigma,
+                                   bool(c.refine_edges), c.decode_sharpening)
 
     def _detect_gray(self, gray: np.ndarray, camera: str) -> list[Detection]:
         out = []
