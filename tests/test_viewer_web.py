@@ -42,6 +42,28 @@ def _free_ports(n: int) -> list[int]:
     return ports
 
 
+def _seen(word: str, text: str) -> bool:
+    """``word`` in the OCR text: as a substring, or (words of 6+ letters) as a token that
+    differs by OCR's one-character confusions ('plus3sigma' read as 'plusasigma'):
+    similarity ratio >= 0.85 at the same length."""
+    if word in text:
+        return True
+    if len(word) < 6:
+        return False
+    import difflib
+    import re
+
+    return any(len(tok) == len(word)
+               and difflib.SequenceMatcher(None, tok, word).ratio() >= 0.85
+               for tok in re.findall(r"[a-z0-9]+", text))
+
+
+def test_seen_tolerates_one_ocr_confusion_only():
+    assert _seen("plus3sigma", "x plusasigma y") and _seen("truth", "the truth")
+    assert not _seen("plus3sigma", "minus3sigma") and not _seen("plus3sigma", "plusabcdma")
+    assert not _seen("nis", "nls")
+
+
 def test_web_viewer_renders_the_run_and_lists_its_entities(tmp_path):
     chromium = _need("chromium", "apt-get install -y chromium")
     tesseract = _need("tesseract", "apt-get install -y tesseract-ocr")
@@ -83,7 +105,7 @@ def test_web_viewer_renders_the_run_and_lists_its_entities(tmp_path):
                 page.screenshot(path=str(shot))
                 text = subprocess.run([tesseract, str(shot), "-"], capture_output=True,
                                       text=True, timeout=60).stdout.lower()
-                if all(w in text for w in want):
+                if all(_seen(w, text) for w in want):
                     break
             browser.close()
     finally:
@@ -93,5 +115,5 @@ def test_web_viewer_renders_the_run_and_lists_its_entities(tmp_path):
     assert img is not None and img.shape[:2] == (800, 1280)
     # not blank: many colours, real contrast
     assert len(np.unique(img.reshape(-1, 3), axis=0)) > 200 and float(img.std()) > 20
-    missing = [w for w in want if w not in text]
+    missing = [w for w in want if not _seen(w, text)]
     assert not missing, f"entity names not listed in the viewer: {missing}\nOCR: {text[:800]}"
