@@ -119,6 +119,47 @@ def test_firmware_pose_units_and_focal_bias():
     np.testing.assert_allclose(T2, T, atol=1e-5)
 
 
+def test_firmware_focal_in_a_window():
+    # The shipped profile: find_apriltags gets the 240 x 240 frame buffer that
+    # set_windowing((240, 240)) makes of QVGA, so the firmware's default is
+    # fx = 2.8 / 3.984 * 240 (image->w), fy = 2.8 / 2.952 * 240 (image->h), cx = cy = 120
+    # (openmv/openmv modules/py_image.c, py_image_find_apriltags).
+    prof = load_profile("openmv-h7")
+    assert prof.sensor.image_size == (240, 240) and prof.sensor.resolution == "QVGA"
+    cam = onboard_intrinsics(prof, openmv_h7("QVGA")).undistorted()
+    fx, fy, cx, cy = firmware_intrinsics(prof, cam)
+    assert fx == pytest.approx(2.8 / 3.984 * 240) and fy == pytest.approx(2.8 / 2.952 * 240)
+    assert (cx, cy) == (120.0, 120.0)
+    # the camera itself: QVGA pixels (2 x 2 binned of the 640 x 480 image), the window
+    # only crops: its focal lengths are QVGA's, not 240 / 320 of them
+    q = openmv_h7("QVGA")
+    assert (cam.fx, cam.fy) == (q.fx, q.fy)
+    assert fx / cam.fx == pytest.approx(240 / 320 * 640 / 656, rel=1e-9)   # 26.8 % short
+    # a fronto-parallel tag on the optical axis: range scaled by sqrt(fx' fy' / (fx fy))
+    # (the scale of K^-1 H's columns), 15.2 % short; the on-axis x, y stay 0
+    cam = replace(cam, cx=cx - 0.5, cy=cy - 0.5)     # the principal point at the centre
+    T = np.eye(4)
+    T[:3, :3] = FACING
+    T[:3, 3] = [0.0, 0.0, 0.45]
+    t, r = firmware_pose(_truth(cam, T), fx, fy, cx, cy)
+    T_est = teensy_tag_pose(t, r, EDGE)
+    expected = math.sqrt(240 / 320 * 640 / 656 * 480 / 488)
+    assert expected == pytest.approx(0.848, abs=1e-3)
+    assert T_est[2, 3] == pytest.approx(0.45 * expected, rel=1e-5)
+    assert abs(T_est[0, 3]) < 1e-6 and abs(T_est[1, 3]) < 1e-6
+    # the same camera with the whole QVGA mode would give the 2 % of the array only
+    whole = replace(prof, sensor=replace(prof.sensor, window=(0, 0)))
+    camw = onboard_intrinsics(whole, openmv_h7("QVGA")).undistorted()
+    fxw, fyw, _, _ = firmware_intrinsics(whole, camw)
+    assert fxw == pytest.approx(2.8 / 3.984 * 320) and fyw == pytest.approx(fy)
+    # switched off alone: the true focal lengths and no bias in the window either
+    off = replace(prof, camera=replace(prof.camera, firmware_focal=False))
+    fx2, fy2, cx2, cy2 = firmware_intrinsics(off, cam)
+    assert (fx2, fy2, cx2, cy2) == (cam.fx, cam.fy, 120.0, 120.0)
+    np.testing.assert_allclose(teensy_tag_pose(*firmware_pose(_truth(cam, T), fx2, fy2, cx2,
+                                                              cy2), EDGE), T, atol=1e-5)
+
+
 def test_firmware_pose_round_trip_any_pose():
     rng = np.random.default_rng(2)
     cam = openmv_h7("QQVGA", distorted=False)
@@ -154,6 +195,7 @@ def test_teensy_reads_messages(sharp_renders):
     assert not obs and len(poses) == 1 and poses[0].target == 1
     spec = tag_map[5][1]
     T_c_g = poses[0].best.T_o_t @ spec.T_b_g
-    # ranges short by the focal bias plus the detector/distortion error (few %)
-    assert 0.9 < T_c_g[2, 3] / T[2, 3] < 1.0
+    # ranges short by the firmware's focal bias in the 240 x 240 window (15.2 % on the
+    # optical axis, test_firmware_focal_in_a_window) plus the detector/distortion error
+    assert 0.80 < T_c_g[2, 3] / T[2, 3] < 0.90
     assert np.all(np.linalg.eigvalsh(poses[0].best.cov3) > 0)

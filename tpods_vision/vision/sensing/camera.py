@@ -61,15 +61,29 @@ def firmware_intrinsics(profile: SensingProfile, cam: CameraIntrinsics
                         ) -> tuple[float, float, float, float]:
     """(fx, fy, cx, cy) the firmware uses, cx, cy in AprilTag convention.
 
-    ``firmware_focal``: the default formula on the sensor mode's size; otherwise the
-    true focal lengths (a script passing its calibration). The principal point is the
-    image centre either way (``W / 2`` in AprilTag convention).
+    ``firmware_focal``: the firmware's default formula on the size of the image that
+    ``find_apriltags`` is given, which with a window is the window, not the sensor mode:
+    ``fx = (2.8 / 3.984) * image->w``, ``fy = (2.8 / 2.952) * image->h``,
+    ``cx = image->w * 0.5``, ``cy = image->h * 0.5`` ([V] openmv/openmv
+    ``modules/py_image.c``, ``py_image_find_apriltags``, commit cbbb877), and
+    ``set_windowing((w, h))`` makes the frame buffer itself ``w x h``, centred in the
+    mode (``fb->w = w``, offset ``res / 2 - w / 2``: [V] ``modules/py_csi.c``
+    ``py_omv_csi_set_windowing``, ``common/omv_csi.c`` ``omv_csi_set_windowing``).
+    So in the shipped 240 x 240 window of QVGA the firmware's fx is 240 / 320 of its
+    QVGA value while its fy is unchanged: fx is 26.8 % short of the camera's
+    (240 / 320 times the 640 / 656 of the full array), fy 1.6 % short, and the
+    homography's scale puts ranges ``1 - sqrt(fx' fy' / (fx fy))`` = 15.2 % short for
+    a fronto-parallel tag on the optical axis (tested; the anisotropic K also skews the
+    rotation). ``cam`` is the processed image's camera
+    (:func:`onboard_intrinsics`), so ``cam.width`` x ``cam.height`` is that image.
+    Otherwise the true focal lengths (a script passing its calibration). The principal
+    point is the image centre either way (``W / 2`` in AprilTag convention), which for
+    a centred window is the window's centre.
     """
     c = profile.camera
     if c.firmware_focal:
-        mw, mh = RESOLUTIONS[profile.sensor.resolution]
-        fx = c.lens_focal_mm / c.array_width_mm * mw
-        fy = c.lens_focal_mm / c.array_height_mm * mh
+        fx = c.lens_focal_mm / c.array_width_mm * cam.width
+        fy = c.lens_focal_mm / c.array_height_mm * cam.height
     else:
         fx, fy = cam.fx, cam.fy
     return fx, fy, cam.width / 2.0, cam.height / 2.0

@@ -136,15 +136,21 @@ class OnCameraConfig:
         (a) only: round the corners to integer pixels as ``find_apriltags`` does
         (false: the same message with its exact float corners).
     firmware_focal : bool
-        (b) only: the firmware's focal length ``lens_focal_mm / array_width_mm * W``
-        (false: the camera's true fx, fy, as a script passing them would).
+        (b) only: the firmware's focal length ``lens_focal_mm / array_width_mm * W``,
+        ``lens_focal_mm / array_height_mm * H`` with W x H the image ``find_apriltags``
+        is given: the window when there is one ([V] ``py_image.c`` and ``py_csi.c``
+        ``set_windowing``, :func:`~tpods_vision.vision.sensing.camera.
+        firmware_intrinsics`) (false: the camera's true fx, fy, as a script passing
+        them would).
     lens_focal_mm, array_width_mm, array_height_mm : float
         Inputs of the firmware formula: 2.8 mm lens over the full 656 x 488 array,
         3.984 x 2.952 mm ([V] ``apriltags_3d_pose.py``). With the project's camera
-        model (the image spans 640 x 480 of the 656 x 488 array) fx is 2.4 % and fy
-        1.6 % short, and the homography's scale puts ranges short by
-        ``1 - sqrt(640/656 * 480/488)`` = 2.0 % ([C], tested); with a 6.0 um pitch
-        (3.84 mm active width) fx would be 3.6 % short.
+        model (the image spans 640 x 480 of the 656 x 488 array), on a whole sensor
+        mode fx is 2.4 % and fy 1.6 % short, and the homography's scale puts ranges
+        short by ``1 - sqrt(640/656 * 480/488)`` = 2.0 % ([C], tested); in the
+        240 x 240 window of QVGA fx is 26.8 % short (W = 240, not 320) and ranges
+        15.2 % short ([C], tested); with a 6.0 um pitch (3.84 mm active width) fx
+        would be 3.6 % short on a whole mode.
     edge_refine : bool
         (c) only: the custom script's sub-pixel edge-line corner fit.
     detector_sigma_px : float
