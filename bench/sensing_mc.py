@@ -19,7 +19,9 @@ Usage::
         [--profile openmv-h7] [--gyro] [--module-config FILE] [--json]
 
 ``--gyro``: the chaser's GY-80 gyro feeds its EKF (``tpods_vision.imu``), as in
-``tpods imu``: the chaser's own yaw rate is measured, not inferred from the poses.
+``tpods imu``: the chaser's own yaw rate is measured, not inferred from the poses. A
+profile with ``[sensing.imu] gyro = true`` (openmv-h7) has it without the flag (the
+``+gyro`` label says which runs had it).
 """
 
 from __future__ import annotations
@@ -105,6 +107,9 @@ def run_mc(scenario: str, profile: str, runs: int, duration: float, seed0: int =
     avg = A[:, steps].mean(axis=0)
     lo, hi = chi2_mean_bounds(3, runs)
     mean = float(avg.mean()) if avg.size else float("nan")
+    from tpods_vision.vision.sensing.profile import load_profile
+
+    gyro = gyro or load_profile(profile).imu.gyro     # asked for, or the profile's own
     return {"scenario": scenario, "profile": profile, "gyro": gyro, "runs": runs,
             "module_config": module_config,
             "duration_s": duration,

@@ -58,6 +58,12 @@ def test_openmv_profile_in_the_loop(openmv_run):
             assert 0.0 < k * 1e-3 - m.t < 0.25
     assert sum(len(ms) for _, ms in delivered) >= 5
     assert any(m.kind in ("multi", "single") for _, ms in delivered for m in ms)
+    # the profile's gyro ([sensing.imu] gyro) fed the EKF at its output rate
+    from tpods_vision.imu.closedloop_hooks import GyroFeed
+
+    feeds = [h for h in runner.hooks.advance if isinstance(h, GyroFeed)]
+    assert len(feeds) == 1 and feeds[0].samples >= int(1.2 / feeds[0].period) - 1
+    assert feeds[0].accepted > 0
     # snapshots carry every camera's image (frames.png draws all four)
     assert outcome.snapshots and sorted(outcome.snapshots[0].images) == \
         sorted(f"m0/{f}" for f in ("+x", "+y", "-x", "-y"))

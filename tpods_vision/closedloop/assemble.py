@@ -113,8 +113,11 @@ def build_runner(sc: Scenario, progress: bool = True,
     from tpods_vision.control.controllers import make_controller
     from tpods_vision.estimation.ekf import EstimatorConfig
     from tpods_vision.estimation.imm import make_filter  # RelativeEKF or the IMM
+    from tpods_vision.imu.closedloop_hooks import profile_gyro
     from tpods_vision.module_config import load_module_config, load_section
 
+    # the sensing profile's own gyro ([sensing.imu] gyro: openmv-h7) into the EKF
+    sc, hooks = profile_gyro(sc, hooks)
     mcfg = load_module_config(sc.module_config)
     plant = mcfg.plant()
     if sc.thrusters.thrust_max_N:
@@ -168,6 +171,12 @@ def execute(sc: Scenario, out: Path | None, progress: bool = True,
     if out is not None:
         write_run_header(out, sc_dict, sc.seed)
     outcome = runner.run()
+    from tpods_vision.imu.closedloop_hooks import GyroFeed
+
+    feeds = [h for h in runner.hooks.advance if isinstance(h, GyroFeed)]
+    if feeds:       # the module's gyro fed the EKF (samples taken, updates accepted)
+        outcome.summary["gyro"] = {"samples": feeds[0].samples,
+                                   "accepted": feeds[0].accepted}
     if sc.thrusters.fails and outcome.log:
         from tpods_vision.closedloop.failures import failure_summary
 

@@ -74,22 +74,53 @@ class CameraDropout:
         self.dropped += before - len(ls.pending)
 
 
+def gyro_estimator_keys(cfg: ImuConfig, duration_s: float) -> dict:
+    """``[estimator]`` keys of a filter fed by the GY-80 gyro: the gyro-bias state on,
+    the rate noise (white noise over the output bandwidth ODR / 2 plus the LSB's
+    1/sqrt(12)) and the bias prior (the calibration's residual over ``still_s`` and the
+    zero-rate temperature drift until the end of a ``duration_s`` run), as
+    :mod:`tpods_vision.imu.fusion`."""
+    dps = np.pi / 180.0
+    sig = cfg.gyro.noise_density_dps * dps * np.sqrt(cfg.gyro.odr_hz / 2.0)
+    lsb = cfg.gyro.sensitivity_mdps * 1e-3 * dps
+    n = cfg.calibration.still_s * cfg.gyro.odr_hz
+    drift = cfg.gyro.zero_rate_tempco_dps_per_c * dps * abs(
+        cfg.temperature.rate_c_per_min) / 60.0 * (100.0 + duration_s)
+    return {"gyro_enabled": True,
+            "gyro_noise_std_radps": float(np.hypot(sig, lsb / np.sqrt(12.0))),
+            "gyro_bias_std_radps": float(np.hypot(sig / np.sqrt(n), drift))}
+
+
 def imu_scenario(sc, gyro: bool, cfg: ImuConfig, dropout_s: float = 10.0):
     """``sc`` with the estimator's gyro state on (noise and bias prior from the GY-80
     model, as :mod:`tpods_vision.imu.fusion`) and a loss timeout beyond the dropout."""
     est = dict(sc.estimator)
     est["loss_timeout_s"] = dropout_s + 2.0
     if gyro:
-        dps = np.pi / 180.0
-        sig = cfg.gyro.noise_density_dps * dps * np.sqrt(cfg.gyro.odr_hz / 2.0)
-        lsb = cfg.gyro.sensitivity_mdps * 1e-3 * dps
-        n = cfg.calibration.still_s * cfg.gyro.odr_hz
-        drift = cfg.gyro.zero_rate_tempco_dps_per_c * dps * abs(
-            cfg.temperature.rate_c_per_min) / 60.0 * (100.0 + sc.duration_s)
-        est.update(gyro_enabled=True,
-                   gyro_noise_std_radps=float(np.hypot(sig, lsb / np.sqrt(12.0))),
-                   gyro_bias_std_radps=float(np.hypot(sig / np.sqrt(n), drift)))
+        est.update(gyro_estimator_keys(cfg, sc.duration_s))
     return dataclasses.replace(sc, estimator=est)
+
+
+def profile_gyro(sc, hooks):
+    """The sensing profile's gyro (``[sensing.imu] gyro``) for a closed-loop scenario:
+    ``(sc, hooks)`` with the estimator's gyro keys (the scenario's own ``[estimator]``
+    keys win) and a :class:`GyroFeed` (seed ``sc.seed + 1000``) appended to the advance
+    hooks, for vision runs of a profile that asks for it; ``(sc, hooks)`` unchanged
+    otherwise, or when the hooks already feed a gyro (``bench/sensing_mc.py --gyro``,
+    :func:`run_loop_dropout`)."""
+    from tpods_vision.closedloop.state import Hooks
+    from tpods_vision.imu.config import load_imu_config
+    from tpods_vision.vision.sensing.profile import load_profile
+
+    if sc.sensing.mode != "vision" or not load_profile(sc.sensing.profile).imu.gyro:
+        return sc, hooks
+    if hooks is not None and any(isinstance(h, GyroFeed) for h in hooks.advance):
+        return sc, hooks
+    cfg = load_imu_config()
+    est = {**gyro_estimator_keys(cfg, sc.duration_s), **sc.estimator}
+    hooks = hooks if hooks is not None else Hooks()
+    hooks = dataclasses.replace(hooks, advance=[*hooks.advance, GyroFeed(cfg, sc.seed + 1000)])
+    return dataclasses.replace(sc, estimator=est), hooks
 
 
 @dataclass(frozen=True)

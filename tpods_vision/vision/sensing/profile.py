@@ -316,6 +316,25 @@ class LinkConfig:
 
 
 @dataclass(frozen=True)
+class ImuFeed:
+    """``[sensing.imu]``: the module's own inertial sensors in the relative-navigation
+    filter.
+
+    Attributes
+    ----------
+    gyro : bool
+        The chaser's gyro (the GY-80 board's L3G4200D, z rate; HARDWARE-FACTS: the
+        board is on every TPODS module) feeds its EKF at the gyro's output rate, with
+        the filter's gyro-bias state on and its noise and bias prior from the sensor
+        model (:mod:`tpods_vision.imu`, ``configs/imu.toml`` defaults): the chaser's
+        own yaw rate is measured instead of inferred from the poses. Vision runs only
+        (the motion-capture comparison keeps its own sensing).
+    """
+
+    gyro: bool = False
+
+
+@dataclass(frozen=True)
 class SensingProfile:
     """``[sensing]``: one camera system, from photons to the Teensy's filter.
 
@@ -330,10 +349,12 @@ class SensingProfile:
     render_sensor: dict[str, Any] = field(default_factory=dict)
     camera: OnCameraConfig = field(default_factory=OnCameraConfig)
     link: LinkConfig = field(default_factory=LinkConfig)
+    imu: ImuFeed = field(default_factory=ImuFeed)
 
     @property
     def ideal(self) -> bool:
-        """Whether every effect is neutral (the original path, bit-identical)."""
+        """Whether every camera effect is neutral (the original vision path,
+        bit-identical; ``imu`` is wired by the closed loop's assembly either way)."""
         return (self.camera.processing == "host" and self.link.model == "fixed"
                 and not self.optics.active and not self.render_sensor
                 and self.sensor == SensorSpec())
