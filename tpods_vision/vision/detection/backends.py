@@ -192,7 +192,7 @@ def _release_pupil_detectors() -> None:
 
 def pupil_detector(family: str = "tag36h11", threads: int = 1, quad_decimate: float = 1.0,
                    quad_sigma: float = 0.0, refine_edges: bool = True,
-                   decode_sharpening: float = 0.25):
+                   decode_sharpening: float = 0.25, instance: int = 0):
     """The process's one native ``pupil_apriltags.Detector`` for these parameters.
 
     Created on first use and never destroyed (pointers cleared at exit,
@@ -200,12 +200,16 @@ def pupil_detector(family: str = "tag36h11", threads: int = 1, quad_decimate: fl
     seen to coincide with heap corruption next to the EGL renderer (an abort in an
     unrelated allocation later in the process). Everything that wants raw AprilTag
     output (the backend, tests, benches) takes its detector from here. Not for use from
-    several threads at once.
+    several threads at once: a caller that detects in ``k`` threads asks for
+    ``instance`` 0 .. k-1 (one native detector per instance, same parameters, same
+    output; also kept for the process's life).
     """
     import pupil_apriltags
 
     key = (family, int(threads), float(quad_decimate), float(quad_sigma), bool(refine_edges),
            float(decode_sharpening))
+    if int(instance) != 0:
+        key = key + (int(instance),)
     if key not in _PUPIL_DETECTORS:
         if not _PUPIL_DETECTORS:
             import atexit
@@ -225,13 +229,17 @@ class AprilTagDetector(_RoiDetector):
     Corners come back from AprilTag with pixel centres at (i + 0.5) and counter-clockwise
     from the bottom-left corner; they are shifted by ``APRILTAG_PIXEL_SHIFT`` = -0.5 px
     and reordered with ``APRILTAG_TO_ARUCO`` into the project convention.
+    ``instance``: which of the process's native detectors of these settings it uses
+    (:func:`pupil_detector`; detectors used from different threads at once need
+    different instances).
     """
 
-    def __init__(self, cfg: DetectorConfig | None = None):
+    def __init__(self, cfg: DetectorConfig | None = None, instance: int = 0):
         self.cfg = cfg or DetectorConfig()
         c = self.cfg
         self._det = pupil_detector(c.family, c.threads, c.quad_decimate, c.quad_sigma,
-                                   bool(c.refine_edges), c.decode_sharpening)
+                                   bool(c.refine_edges), c.decode_sharpening,
+                                   instance=instance)
 
     def _detect_gray(self, gray: np.ndarray, camera: str) -> list[Detection]:
         out = []

@@ -183,6 +183,20 @@ def _homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return (h / h[8]).reshape(3, 3)
 
 
+def reserve_model_cache(tag_ids: int, grid_points: int | None = None) -> None:
+    """Let the whole-tag fit's caches hold at least ``tag_ids`` tag ids' model textures
+    (10.6 MB an id: planes and interleaved texture) and, with ``grid_points``,
+    undistortion maps of up to that many sub-sample points (16 bytes each; QVGA at
+    N = 8: 4.9 M points, 79 MB, filled lazily). Never shrinks them. Only the cost
+    changes: a cached texture or map is the same bits as a recomputed one. For runs
+    that see more tag ids than the default 32 (a 16-module swarm: 48-64), where the
+    first-in-first-out eviction rebuilt textures for most fits."""
+    global _MODEL_PLANES_MAX, _UGRID_MAX_POINTS
+    _MODEL_PLANES_MAX = max(_MODEL_PLANES_MAX, int(tag_ids))
+    if grid_points is not None:
+        _UGRID_MAX_POINTS = max(_UGRID_MAX_POINTS, int(grid_points))
+
+
 def _model_planes(tag_id: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Per blur of MODEL_BLURS_CELLS: the tag's texture (0 black, 1 white; quiet zone
     and a padding cell white) and its x / y derivatives per texel, float32."""

@@ -24,16 +24,22 @@ from tpods_vision.vision.detection.records import (
 
 
 def make_tracker(detector_cfg: DetectorConfig | None = None,
-                 roi_cfg: RoiConfig | None = None) -> RoiTracker:
+                 roi_cfg: RoiConfig | None = None, instance: int = 0) -> RoiTracker:
     """A :class:`RoiTracker` with the configured detector and, for the AprilTag backend
-    with ``discovery_decimate`` > 1, a decimated discovery detector."""
+    with ``discovery_decimate`` > 1, a decimated discovery detector. ``instance``: the
+    native AprilTag detectors' instance (:func:`~.backends.pupil_detector`; trackers
+    used from different threads at once need different instances)."""
     detector_cfg = detector_cfg or DetectorConfig()
     roi_cfg = roi_cfg or RoiConfig()
-    det = make_detector(detector_cfg)
+    if detector_cfg.backend == "apriltag" and instance:
+        det = AprilTagDetector(detector_cfg, instance=instance)
+    else:
+        det = make_detector(detector_cfg)
     disc = None
     if detector_cfg.backend == "apriltag" and roi_cfg.discovery_decimate > 1.0:
         disc = AprilTagDetector(replace(detector_cfg, quad_decimate=roi_cfg.discovery_decimate,
-                                        edge_refine=False, model_refine=False))
+                                        edge_refine=False, model_refine=False),
+                                instance=instance)
     return RoiTracker(det, roi_cfg, disc)
 
 
