@@ -43,6 +43,8 @@ from tpods_vision.closedloop.relative import (
 from tpods_vision.closedloop.runner import KnownThrust
 from tpods_vision.closedloop.target import TargetTrajectory
 from tpods_vision.control.reference import Reference
+from tpods_vision.estimation.batch import BatchRelativeEKF
+from tpods_vision.estimation.filter import RelativeEKF
 from tpods_vision.model.actuators import ThrusterBank
 from tpods_vision.model.dynamics import Plant, wrap_angle
 from tpods_vision.swarm.compose import compose, goal_frame_position, propagate
@@ -240,7 +242,28 @@ class SwarmRunner:
         self.link_latency_steps = int(round(sc.link.latency_s / dt))
         self.sensor = self.sensor_factory(self.truth_at, self.allowed) \
             if self.sensor_factory is not None else None
+        # all tracks in one batched filter when the filter is the cv-model EKF and the
+        # schedule never delivers a measurement captured before a track's time (the
+        # batch has no replay): else one make_filter filter per track
+        probe = self.ekf_factory()
+        self.batch = BatchRelativeEKF(probe.cfg, probe.plant) \
+            if (type(probe) is RelativeEKF and BatchRelativeEKF.supports(probe.cfg)
+                and self.in_order()) else None
         self.monitor.check(0.0, self.states)
+
+    def in_order(self) -> bool:
+        """Whether every measurement reaches its track no earlier than the track's time:
+        no controller step (which predicts every track to its time) falls strictly between
+        a sensing step and that epoch's delivery ``latency_steps`` later."""
+        if not self.every_sense:
+            return True
+        S, C, L = self.every_sense, self.every_control, self.latency_steps
+        period = S * C // np.gcd(S, C)
+        for ks in range(0, period, S):
+            first = (ks // C + 1) * C             # first controller step after ks
+            if first < ks + L:
+                return False
+        return True
 
     def _need_share(self, sender: int, target: int, receiver: int) -> None:
         key = (sender, target)
@@ -270,7 +293,8 @@ class SwarmRunner:
     def _track(self, o: int, tg: int) -> Track:
         tr = self.tracks.get((o, tg))
         if tr is None:
-            tr = self.tracks[(o, tg)] = Track(o, tg, self.ekf_factory())
+            ekf = self.batch.new_track() if self.batch is not None else self.ekf_factory()
+            tr = self.tracks[(o, tg)] = Track(o, tg, ekf)
         return tr
 
     def sense(self) -> None:
@@ -296,9 +320,13 @@ class SwarmRunner:
             return
         self.pending = [p for p in self.pending if p[0] > self.k]
         t0 = time.perf_counter()
-        for _, o, m in due:
-            tr = self._track(o, m.target)
-            r = tr.ekf.update(m)
+        trs = [self._track(o, m.target) for _, o, m in due]
+        if self.batch is not None:      # every due measurement in one batched update
+            res = self.batch.update([(tr.ekf.row, p[2]) for tr, p in zip(trs, due,
+                                                                         strict=True)])
+        else:
+            res = [tr.ekf.update(p[2]) for tr, p in zip(trs, due, strict=True)]
+        for (_, _, m), tr, r in zip(due, trs, res, strict=True):
             if r.accepted:
                 if tr.last_accept_t is not None:
                     tr.max_gap_s = max(tr.max_gap_s, m.t - tr.last_accept_t)
@@ -351,12 +379,16 @@ class SwarmRunner:
         t = self.t
         t0 = time.perf_counter()
         known: dict[int, np.ndarray] = {}       # each observer's known thrust, once
-        for (o, _tg), tr in self.tracks.items():
-            thrust = known.get(o)
-            if thrust is None:
-                thrust = known[o] = self.known[o](self.banks[o], self.commands[o]) \
+        for (o, _tg) in self.tracks:
+            if o not in known:
+                known[o] = self.known[o](self.banks[o], self.commands[o]) \
                     if o in self.banks else np.zeros(self.commands.shape[1])
-            tr.ekf.predict_thrust(t, thrust.copy())
+        if self.batch is not None and self.tracks:      # all tracks in one call
+            self.batch.predict_thrust([tr.ekf.row for tr in self.tracks.values()], t,
+                                      np.array([known[o] for (o, _tg) in self.tracks]))
+        else:
+            for (o, _tg), tr in self.tracks.items():
+                tr.ekf.predict_thrust(t, known[o].copy())
         self.times["ekf"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         self._link_receive()
