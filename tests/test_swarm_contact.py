@@ -77,3 +77,32 @@ def test_keepout_setpoint():
     u = np.array([-0.05, 0.05]) / np.hypot(0.05, 0.05)
     assert np.allclose(out[:2], obst[1] + ko * u)
     assert np.array_equal(keepout_setpoint(sp, here, obst, 0.0), sp)
+
+
+def test_check_many_equals_check_per_step():
+    """ContactMonitor.check_many over spans (its pre-test skips steps) gives the events
+    of check at every step: modules drifting into and out of contact and over the table
+    edge, a span starting with an interval open."""
+    rng = np.random.default_rng(5)
+    n, m = 6, 900
+    s0 = np.column_stack([rng.uniform(-1.2, 1.2, n), rng.uniform(-1.2, 1.2, n),
+                          rng.uniform(-3, 3, n), rng.normal(0, 0.1, (n, 2)),
+                          rng.normal(0, 1.0, n)])
+    s0[1, :2] = s0[0, :2] + [0.16, 0.0]
+    s0[1, 3:5] = s0[0, 3:5] - [0.5, 0.0]           # 1 drives through 0
+    s0[2, :2] = [1.40, 0.2]
+    s0[2, 3:5] = [0.1, 0.0]                         # 2 leaves the table
+    t = np.arange(1, m + 1) * 1e-3
+    seq = s0[None] + t[:, None, None] * np.c_[s0[:, 3:5], np.zeros((n, 4))][None] * 1.0
+    seq[:, :, 2] = s0[:, 2] + t[:, None] * s0[:, 5]
+    a = ContactMonitor(0.10, 3.0, lambda i, j, tt: i + j == 1)
+    for j in range(m):
+        a.check(t[j], seq[j])
+    b = ContactMonitor(0.10, 3.0, lambda i, j, tt: i + j == 1)
+    for lo, hi in ((0, 100), (100, 137), (137, 500), (500, 900)):
+        b.check_many(t[lo:hi], seq[lo:hi])
+    ea = [(e.kind, e.a, e.b, e.t_start, e.t_end, e.planned) for e in a.events]
+    eb = [(e.kind, e.a, e.b, e.t_start, e.t_end, e.planned) for e in b.events]
+    assert ea == eb
+    kinds = {e[0] for e in ea}
+    assert kinds == {"contact", "off_table"} and any(e[4] is not None for e in ea)

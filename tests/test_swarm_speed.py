@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from tpods_vision.model.actuators import ThrusterBank
 from tpods_vision.swarm.assemble import build_runner
@@ -33,3 +34,55 @@ def test_batched_bank_equals_separate_banks_replayed():
         np.testing.assert_array_equal(runner.banks[i].duty, bank.duty)
         moved += int(np.sum(bank.impulse_Ns) > 0)
     assert moved >= 2                       # the modules did fire
+
+
+def _numbers(d, p=""):
+    for k, v in d.items():
+        if isinstance(v, dict):
+            yield from _numbers(v, p + k + ".")
+        elif isinstance(v, int | float) and not isinstance(v, bool):
+            yield p + k, v
+
+
+def test_batched_filter_and_compiled_dynamics_equal_the_per_step_loop():
+    """The runner's fast path (all tracks in one BatchRelativeEKF, the fine steps between
+    events in one compiled call, the contact pre-test over a span) against the per-track
+    filters and one bank.step + step_batch + contact check per 1 ms step: the same
+    summary to rounding, the same events and counts; and the same bits when repeated."""
+    from tpods_vision.estimation.filter import RelativeEKF
+    from tpods_vision.vision.sensing.projection import build_projection_swarm
+
+    sc = convoy_scenario(8, mode="vision", duration_s=1.5, seed=4)
+    outs = []
+    for fast in (False, True, True):
+        r = build_runner(sc, sensor_factory=build_projection_swarm(sc))
+        assert r.batch is not None and r.compiled
+        if not fast:
+            r.batch, r.compiled = None, False
+        outs.append(r.run())
+        if not fast:
+            assert all(type(t.ekf) is RelativeEKF for t in r.tracks.values())
+    slow, fast, again = (o.summary for o in outs)
+    skip = ("time", "rtf", "ms_per", "s_per")
+    a, b = dict(_numbers(slow)), dict(_numbers(fast))
+    assert a.keys() == b.keys()
+    for k in a:
+        if not any(s in k for s in skip):
+            assert b[k] == pytest.approx(a[k], rel=1e-8, abs=1e-12), k
+    assert slow["tracks"].keys() == fast["tracks"].keys() and len(fast["tracks"]) >= 6
+    for k, v in slow["tracks"].items():
+        assert (v["inits"], v["accepted"], v["gated"], v["lost"]) == \
+            tuple(fast["tracks"][k][c] for c in ("inits", "accepted", "gated", "lost"))
+    assert slow["contact_events"] == fast["contact_events"]
+    c = dict(_numbers(again))
+    assert all(c[k] == b[k] for k in b if not any(s in k for s in skip))
+    np.testing.assert_array_equal(np.array([m.state for m in outs[1].modules]),
+                                  np.array([m.state for m in outs[2].modules]))
+
+
+def test_mocap_at_50hz_keeps_the_per_track_filters():
+    """Mocap at 50 Hz with a 30 ms latency and a 0.1 s controller delivers measurements
+    captured before the tracks' time: the runner keeps the per-track filters (replay)."""
+    sc = convoy_scenario(3, mode="mocap", duration_s=0.2, seed=1)
+    r = build_runner(sc)
+    assert not r.in_order() and r.batch is None

@@ -95,6 +95,32 @@ class ContactMonitor:
             if key not in now:
                 self._open.pop(key).t_end = t
 
+    def check_many(self, ts, states_seq: np.ndarray) -> None:
+        """:meth:`check` at each time ``ts[j]`` with states ``states_seq[j]`` (m, N, 6),
+        the same events: a step is checked exactly when an interval is open or its
+        vectorised pre-test (a pair within the circumscribed-circle distance plus a
+        margin, or a module near the table's edge) finds something; on the others
+        :meth:`check` would find nothing to open or close."""
+        S = np.asarray(states_seq)
+        if S.shape[0] == 0:
+            return
+        n = S.shape[1]
+        d = np.hypot(S[:, :, None, 0] - S[:, None, :, 0], S[:, :, None, 1] - S[:, None, :, 1])
+        d[:, np.arange(n), np.arange(n)] = np.inf
+        busy = np.any(d <= self.edge_m * np.sqrt(2.0) + 1e-9, axis=(1, 2))
+        lim = 0.5 * self.table_m - 0.5 * self.edge_m - 1e-9
+        busy |= np.any((np.abs(S[:, :, 0]) > lim) | (np.abs(S[:, :, 1]) > lim), axis=1)
+        j = 0
+        m = S.shape[0]
+        while j < m:
+            if not self._open:
+                nxt = np.flatnonzero(busy[j:])
+                if nxt.size == 0:
+                    return
+                j += int(nxt[0])
+            self.check(ts[j], S[j])
+            j += 1
+
     def counts(self) -> dict[str, int]:
         c = [e for e in self.events if e.kind == "contact"]
         return {"contacts": len(c), "unplanned_contacts": sum(not e.planned for e in c),

@@ -46,6 +46,7 @@ from tpods_vision.control.reference import Reference
 from tpods_vision.estimation.batch import BatchRelativeEKF
 from tpods_vision.estimation.filter import RelativeEKF
 from tpods_vision.model.actuators import ThrusterBank
+from tpods_vision.model.batch import advance_compiled, compiled_supported, warm_up_compiled
 from tpods_vision.model.dynamics import Plant, wrap_angle
 from tpods_vision.swarm.compose import compose, goal_frame_position, propagate
 from tpods_vision.swarm.contact import ContactMonitor, keepout_setpoint
@@ -240,6 +241,12 @@ class SwarmRunner:
         self.latency_steps = int(round(s.latency_s / dt))
         self.every_link = max(1, int(round(sc.link.period_s / dt)))
         self.link_latency_steps = int(round(sc.link.latency_s / dt))
+        # fine steps between sensing / delivery / controller steps in one compiled call
+        # (model.batch.advance_compiled) when the bank is one it models; False: one
+        # bank.step + step_batch per 1 ms step (the same maths, to rounding)
+        self.compiled = compiled_supported(self.bank)
+        if self.compiled and self.active:
+            warm_up_compiled(self.bank, self.plant)     # numba's one-time load, not in run
         self.sensor = self.sensor_factory(self.truth_at, self.allowed) \
             if self.sensor_factory is not None else None
         # all tracks in one batched filter when the filter is the cv-model EKF and the
@@ -495,15 +502,58 @@ class SwarmRunner:
         self.monitor.check(self.t + dt, self.states)
         self.times["contact"] += time.perf_counter() - t0
 
-    def step(self) -> None:
+    def advance_span(self, m: int) -> None:
+        """``m`` fine steps from the present (step ``self.k``) in which nothing but the
+        dynamics happens: the active modules' thrusters and bodies in one compiled call,
+        the passive modules' prescribed motion and the contact monitor per step."""
+        if m <= 1 or not self.compiled:
+            k0 = self.k
+            for j in range(m):
+                self.k, self.t = k0 + j, (k0 + j) * self.dt
+                self.advance()
+            self.k, self.t = k0, k0 * self.dt
+            return
+        dt, k0 = self.dt, self.k
+        t0 = time.perf_counter()
+        seq = np.repeat(self.states[None], m, axis=0)
+        if self.active:
+            seq[:, self.active] = advance_compiled(self.bank, self.plant,
+                                                   self.states[self.active], m, dt)
+        ts = [(k0 + j) * dt + dt for j in range(m)]
+        for i, mo in self.motions.items():
+            for j in range(m):
+                seq[j, i] = mo.advance(ts[j], dt)
+        self.states = seq[-1].copy()
+        self.times["dynamics"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        self.monitor.check_many(ts, seq)
+        self.times["contact"] += time.perf_counter() - t0
+
+    def next_event(self) -> int:
+        """The first fine step after the present at which the loop senses, delivers or
+        controls (or the end)."""
+        k = self.k
+        nxt = min(self.n_steps, (k // self.every_control + 1) * self.every_control)
+        if self.sensor is not None:
+            nxt = min(nxt, (k // self.every_sense + 1) * self.every_sense)
+        if self.pending:
+            nxt = min(nxt, min(p[0] for p in self.pending))
+        return max(nxt, k + 1)
+
+    def step(self) -> int:
+        """The present step's sensing, delivery and control, then the dynamics up to
+        the next step at which any of them happens; returns that step."""
         if self.sensor is not None and self.k % self.every_sense == 0:
             self.sense()
         if self.pending:
             self.deliver()
         if self.k % self.every_control == 0:
             self.control()
-        if self.k < self.n_steps:
-            self.advance()
+        if self.k >= self.n_steps:
+            return self.k + 1
+        nxt = self.next_event()
+        self.advance_span(nxt - self.k)
+        return nxt
 
     # --------------------------------------------------------------------- run
     def run(self) -> SwarmOutcome:
@@ -516,11 +566,13 @@ class SwarmRunner:
             bar = tqdm(total=self.n_steps, unit="ms", desc=self.sc.name, leave=False,
                        mininterval=0.5)
         try:
-            for k in range(self.n_steps + 1):
+            k = 0
+            while k <= self.n_steps:
                 self.k, self.t = k, k * self.dt
-                self.step()
-                if bar is not None and k < self.n_steps and k % 100 == 0:
-                    bar.update(100)
+                nxt = self.step()
+                if bar is not None:
+                    bar.update(min(nxt, self.n_steps) - k)
+                k = nxt
         except KeyboardInterrupt:
             complete = False
         finally:
