@@ -32,6 +32,12 @@ import numpy as np
 from tpods_vision.config import bounds, choices
 from tpods_vision.vision.camera import CameraIntrinsics
 
+#: image formation's box filter, vignetting and sensor compiled (rendering._kernels:
+#: the same bits as the NumPy path, one pass each); False: the NumPy path
+COMPILED = True
+_EMPTY1 = np.zeros(0, dtype=np.float32)
+_EMPTY2 = np.zeros((0, 0), dtype=np.float32)
+
 
 @dataclass(frozen=True)
 class SensorConfig:
@@ -241,6 +247,15 @@ def form_image(tiles: list[np.ndarray], rmap: ResampleMap) -> np.ndarray:
     if rmap.map1 is not None:
         src = cv2.remap(src, rmap.map1, rmap.map2, cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_REPLICATE)
+    ss = rmap.ss
+    if COMPILED and src.dtype == np.uint8 and src.ndim == 2 and ss & (ss - 1) == 0:
+        # one exposure instant, grayscale: the compiled box filter and vignetting
+        # (integer block sums: exact, the same bits as below)
+        from ._kernels import box_vignette
+
+        out = np.empty((rmap.height, rmap.width), dtype=np.float32)
+        vig = _EMPTY2 if rmap.vignette is None else rmap.vignette
+        return box_vignette(src, ss, vig, np.float32(1.0 / 255.0), out)
     img = src.astype(np.float32)
     if rmap.ss > 1:
         img = cv2.resize(img, (rmap.width, rmap.height), interpolation=cv2.INTER_AREA)
@@ -286,6 +301,9 @@ def expose(radiance: np.ndarray, sensor: SensorConfig, rng: np.random.Generator 
     rng : numpy.random.Generator or None
         Required when noise is on.
     """
+    gaussian = not (sensor.shot_noise and sensor.shot_model == "poisson")
+    if COMPILED and sensor.quantize and (gaussian or not sensor.noisy):
+        return _expose_compiled(np.asarray(radiance, dtype=np.float32), sensor, rng)
     # in-place float32 arithmetic: few full-size temporaries (this runs per camera frame)
     dn = radiance.astype(np.float32, copy=True)
     if sensor.gain != 1.0:
@@ -318,6 +336,29 @@ def expose(radiance: np.ndarray, sensor: SensorConfig, rng: np.random.Generator 
         return dn
     np.rint(dn, out=dn)
     out = dn.astype(np.uint8)
+    if out.ndim == 3 and sensor.color == "rgb565":
+        out = rgb565(out)
+    return out
+
+
+def _expose_compiled(rad: np.ndarray, sensor: SensorConfig, rng: np.random.Generator | None
+                     ) -> np.ndarray:
+    """:func:`expose` (quantised, Gaussian or no noise) in one compiled pass
+    (:func:`rendering._kernels.expose_gauss`): the same draw from ``rng`` and bits."""
+    from ._kernels import expose_gauss
+
+    fw = np.float32(sensor.full_well_e)
+    if sensor.noisy:
+        if rng is None:
+            raise ValueError("sensor noise is on: pass a numpy.random.Generator")
+        z = rng.standard_normal(rad.shape, dtype=np.float32).reshape(-1)
+        scale = np.float32(255.0) / fw
+    else:
+        z, scale = _EMPTY1, np.float32(255.0)
+    out = np.empty(rad.shape, dtype=np.uint8)
+    expose_gauss(np.ascontiguousarray(rad).reshape(-1), np.float32(sensor.gain), fw,
+                 np.float32(sensor.read_noise_e ** 2), bool(sensor.shot_noise), z, scale,
+                 bool(sensor.noisy), out.reshape(-1))
     if out.ndim == 3 and sensor.color == "rgb565":
         out = rgb565(out)
     return out

@@ -108,3 +108,21 @@ def test_step_batch_equals_step(rng, kin, r_scale, dt):
                                rtol=1e-13, atol=1e-14)
     assert plant.step_batch(s.reshape(30, 100, 6), T.reshape(30, 100, 4), dt).shape == (30, 100, 6)
     np.testing.assert_allclose(plant.step_batch(s[0], T[0], dt), ref[0], rtol=1e-13, atol=1e-14)
+
+
+@pytest.mark.parametrize("kin", ["rotated", "paper"])
+def test_unrolled_single_step_is_the_reference_bits(rng, kin):
+    """The closed loop's unrolled RK4 (Plant._step_single) gives the bits of the tuple
+    form it replaced, over random states, wrenches and steps (large yaw rates too)."""
+    p = Plant(kinematics=kin)
+    for i in range(3000):
+        s = rng.normal(size=6) * [1.0, 1.0, 3.0, 0.1, 0.1, 2.0]
+        w = rng.normal(size=3) * 0.05
+        dt = (1e-3, 0.01, 0.1, 0.37)[i % 4]
+        a, b = p._step_single(s, w, dt), p._step_single_reference(s, w, dt)
+        assert a.dtype == b.dtype == np.float64
+        assert np.array_equal(a, b), (s, w, dt, a - b)
+    # and it is RK4: a free spin with constant moment integrates psi exactly (quadratic)
+    s0 = np.array([0.0, 0.0, 0.3, 0.0, 0.0, 0.2])
+    s1 = p.step(s0, np.array([0.0, 0.0, 0.0, 0.0]), 0.1)
+    assert s1[2] == pytest.approx(0.3 + 0.2 * 0.1, abs=1e-15)

@@ -92,7 +92,54 @@ class Plant:
 
     def _step_single(self, s: np.ndarray, w: np.ndarray, dt: float) -> np.ndarray:
         """RK4 for one module in plain floats (the closed loop's hot path; same maths
-        as :meth:`f_wrench`, without numpy's per-call overhead)."""
+        as :meth:`f_wrench`, without numpy's per-call overhead), unrolled: every
+        stage is the same floating-point operations in the same order as
+        :meth:`_step_single_reference` (the same bits, tests/test_dynamics.py), only
+        without building tuples (x and y do not enter f)."""
+        m = self.params.mass_kg
+        w0, w1, w2 = w.tolist()
+        ax, ay, al = w0 / m, w1 / m, w2 / self.params.izz
+        x, y, psi, u, v, r = s.tolist()
+        h = 0.5 * dt
+        if self.kinematics == "rotated":
+            cos, sin = math.cos, math.sin
+            c, sn = cos(psi), sin(psi)
+            k1x, k1y = u * c - v * sn, u * sn + v * c
+            k1u, k1v = ax + r * v, ay - r * u
+            p2, u2, v2, r2 = psi + h * r, u + h * k1u, v + h * k1v, r + h * al
+            c, sn = cos(p2), sin(p2)
+            k2x, k2y = u2 * c - v2 * sn, u2 * sn + v2 * c
+            k2u, k2v = ax + r2 * v2, ay - r2 * u2
+            p3, u3, v3, r3 = psi + h * r2, u + h * k2u, v + h * k2v, r + h * al
+            c, sn = cos(p3), sin(p3)
+            k3x, k3y = u3 * c - v3 * sn, u3 * sn + v3 * c
+            k3u, k3v = ax + r3 * v3, ay - r3 * u3
+            p4, u4, v4, r4 = psi + dt * r3, u + dt * k3u, v + dt * k3v, r + dt * al
+            c, sn = cos(p4), sin(p4)
+            k4x, k4y = u4 * c - v4 * sn, u4 * sn + v4 * c
+        else:
+            k1x, k1y = u, v
+            k1u, k1v = ax + r * v, ay - r * u
+            u2, v2, r2 = u + h * k1u, v + h * k1v, r + h * al
+            k2x, k2y = u2, v2
+            k2u, k2v = ax + r2 * v2, ay - r2 * u2
+            u3, v3, r3 = u + h * k2u, v + h * k2v, r + h * al
+            k3x, k3y = u3, v3
+            k3u, k3v = ax + r3 * v3, ay - r3 * u3
+            u4, v4, r4 = u + dt * k3u, v + dt * k3v, r + dt * al
+            k4x, k4y = u4, v4
+        k4u, k4v = ax + r4 * v4, ay - r4 * u4
+        d6 = dt / 6.0
+        return np.array([x + d6 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x),
+                         y + d6 * (k1y + 2.0 * k2y + 2.0 * k3y + k4y),
+                         psi + d6 * (r + 2.0 * r2 + 2.0 * r3 + r4),
+                         u + d6 * (k1u + 2.0 * k2u + 2.0 * k3u + k4u),
+                         v + d6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v),
+                         r + d6 * (al + 2.0 * al + 2.0 * al + al)])
+
+    def _step_single_reference(self, s: np.ndarray, w: np.ndarray, dt: float
+                               ) -> np.ndarray:
+        """The tuple form of :meth:`_step_single` (kept as its bit-for-bit reference)."""
         ax, ay = float(w[0]) / self.params.mass_kg, float(w[1]) / self.params.mass_kg
         al = float(w[2]) / self.params.izz
         rotated = self.kinematics == "rotated"
