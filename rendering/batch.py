@@ -19,6 +19,7 @@ option for swarm studies, not a sensor effect. Default "none".
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -96,20 +97,52 @@ class BatchRenderer:
         cams = self._projector.cameras
         return [cams[i].name for i in sorted(set(pt.camera[~pt.occluded].tolist()))]
 
-    def render(self, states: np.ndarray, t: float) -> BatchFrames:
+    def render(self, states: np.ndarray, t: float, cameras: Sequence[str] | None = None,
+               truth: bool = True) -> BatchFrames:
         """Render every (or every non-culled) camera at time ``t`` [s] with the module
-        states (N, 6) (x, y, psi [rad], u, v, r [rad/s])."""
+        states (N, 6) (x, y, psi [rad], u, v, r [rad/s]). ``cameras``: only these
+        (and, with culling, only those of them in view of a tag); each image the same
+        bits as in the render of all cameras. ``truth`` False: no ground truth
+        (``frameset.truth`` None; same images)."""
         states = np.asarray(states, dtype=np.float64).reshape(-1, 6)
         t0 = time.perf_counter()
-        cams = None
+        cams = None if cameras is None else list(cameras)
         if self.cull == "no-tags":
-            cams = self._visible_cameras(states)
+            seen = self._visible_cameras(states)
+            cams = seen if cams is None else [c for c in cams if c in set(seen)]
         if cams is not None and not cams:
             fs = FrameSet(float(t), (), None)
         else:
-            fs = self.renderer.render(self._scene(states), float(t), cameras=cams).frameset
+            fs = self.renderer.render(self._scene(states), float(t), cameras=cams,
+                                      truth=truth).frameset
         by = [[] for _ in range(len(states))]
         for f in fs.frames:
             by[f.module].append(f)
         return BatchFrames(fs, tuple(tuple(b) for b in by), len(fs.frames),
                            time.perf_counter() - t0)
+
+
+class BatchFrameSource:
+    """A frame source (``frames_at(t, cameras=...)``, as
+    :class:`~tpods_vision.rendering.source.RenderedFrameSource`) over a
+    :class:`BatchRenderer`: the module states come from ``poses_fn(t)`` (N, 6) (the loop's
+    ground truth, checked finite and of the scene's shape); ``truth`` False renders
+    without ground truth (same images). Frames are the same bits as
+    ``RenderedFrameSource.from_poses(renderer, scene, poses_fn).frames_at(t, cameras)``
+    (tests/test_swarm_render_speed.py)."""
+
+    def __init__(self, batch: BatchRenderer, poses_fn, truth: bool = True):
+        self.batch, self.poses_fn, self.truth = batch, poses_fn, bool(truth)
+        self.last: BatchFrames | None = None
+
+    def frames_at(self, t: float, cameras: Sequence[str] | None = None) -> FrameSet:
+        """The frame set of the cameras (all: None) at ``t`` [s]."""
+        k = len(self.batch.scene.modules)
+        states = np.asarray(self.poses_fn(float(t)), dtype=np.float64)
+        if states.shape != (k, 6):
+            raise ValueError(f"scene poses at t={t!r} s: expected module states ({k}, 6), "
+                             f"got shape {states.shape}")
+        if not np.all(np.isfinite(states)):
+            raise ValueError(f"scene poses at t={t!r} s: non-finite module state {states}")
+        self.last = self.batch.render(states, float(t), cameras=cameras, truth=self.truth)
+        return self.last.frameset

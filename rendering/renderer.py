@@ -277,6 +277,9 @@ class Renderer:
     reuse_still: bool = True
     #: draw the next frame's sensor noise ahead at a regular cadence (same bits)
     prefetch_noise: bool = True
+    #: clear only the atlas tiles drawn in a render (the still cameras' are not read;
+    #: same bits; False: the whole atlas)
+    clear_drawn_only: bool = True
 
     def __init__(self, render_cfg: RenderConfig | None = None,
                  module_cfg: ModuleGeometry | str | Path | None = None):
@@ -695,7 +698,16 @@ class Renderer:
         scene_fbo.use()
         ctx.enable_only(mgl.DEPTH_TEST)
         scene_fbo.viewport = (0, 0, size[0], size[1])
-        scene_fbo.clear(background, background, background, 1.0, depth=1.0)
+        if self.clear_drawn_only and len(slots) < n_cams and read_fbo is scene_fbo:
+            # only the tiles drawn now (the others are not read: still cameras reuse
+            # their radiance): fewer texels for llvmpipe to clear, the same drawn bits
+            for c in slots:
+                for k in range(blur_n):
+                    scene_fbo.clear(background, background, background, 1.0, depth=1.0,
+                                    viewport=(*origins[c * blur_n + k], tile.width,
+                                              tile.height))
+        else:
+            scene_fbo.clear(background, background, background, 1.0, depth=1.0)
         for prog in (self.prog_scene, self.prog_plane):
             self._set_light(prog, light)
             prog["gray"].value = 0 if color else 1
@@ -755,7 +767,7 @@ class Renderer:
     # ----------------------------------------------------------------- public API
     def render(self, scene: SceneConfig, t: float = 0.0,
                rng: np.random.Generator | None = None,
-               cameras: Iterable[str] | None = None) -> RenderResult:
+               cameras: Iterable[str] | None = None, truth: bool = True) -> RenderResult:
         """Render all cameras of all modules of ``scene`` at time ``t`` [s].
 
         Module states in ``scene`` hold at ``t`` (mid-exposure); during the exposure
@@ -774,6 +786,10 @@ class Renderer:
             and each camera's truth, is the same bits as in the render of all cameras
             (same atlas tile, same noise stream, same exposure instants); ``images``,
             the frame set and ``truth["cameras"]`` hold only these.
+        truth : bool
+            False: no ground truth (``truth`` and ``frameset.truth`` are None; the
+            images are the same bits), for callers that never read it (the swarm
+            loop's sensor: at 64 cameras the truth was ~20 % of the render's CPU).
 
         Returns
         -------
@@ -784,7 +800,7 @@ class Renderer:
             "facing", "occluded", "visible", "distance_m", "view_angle_deg"}]}]};
             corners_px are distorted, OpenCV pixel centres, ArUco corner order.
         """
-        return self._finish(self._submit(scene, t, rng, cameras))
+        return self._finish(self._submit(scene, t, rng, cameras, truth=truth))
 
     def render_iter(self, items: Iterable[tuple[SceneConfig, float]]
                     ) -> Iterator[RenderResult]:
@@ -804,7 +820,7 @@ class Renderer:
             yield self._finish(pending)
 
     def _submit(self, scene: SceneConfig, t: float, rng: np.random.Generator | None,
-                cameras: Iterable[str] | None = None) -> tuple:
+                cameras: Iterable[str] | None = None, truth: bool = True) -> tuple:
         """Rasterise and read back one instant; image formation queued (see render)."""
         states = scene.states()
         K = len(states)
@@ -855,9 +871,12 @@ class Renderer:
         still = {c: self._pool.submit(expose, reuse[c], self.cfg.sensor, rngs[c])
                  for c in reuse}
         out_cams = cams if slots is None else [cams[i] for i in slots]
-        truth: list = []
+        want_truth = truth
+        truth: list = [] if want_truth else [None, 0.0]
 
         def truth_now() -> None:    # while the rasteriser works (this thread is idle)
+            if not want_truth:
+                return
             t1 = time.perf_counter()
             truth.append(self._truth(scene, float(t), out_cams, T_w_b))
             truth.append(time.perf_counter() - t1)

@@ -8,6 +8,7 @@ loop, imported lazily for ``sensing.mode = "vision"``). ``tpods run`` dispatches
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
 import numpy as np
@@ -16,15 +17,30 @@ from tpods_vision.swarm.runner import SensorFactory, SwarmOutcome, SwarmRunner
 from tpods_vision.swarm.scenario import SwarmScenario
 from tpods_vision.swarm.sensors import MocapSwarmSensor, RenderedSwarmSensor
 
+#: threads of the observers' pose stages (RenderedSwarmSensor ``workers``; the results
+#: are the same bits for any number): one per core, at most 4
+POSE_WORKERS = max(1, min(4, os.cpu_count() or 1))
 
-def build_vision(sc: SwarmScenario) -> SensorFactory:
+
+def build_vision(sc: SwarmScenario, workers: int | None = None,
+                 cull: str = "none") -> SensorFactory:
     """The rendered sensor of a swarm scenario: one renderer over all modules (the
     module config's rig and camera at ``sensing.resolution``), one pose stage per
-    observer (the two-module path's settings, closedloop.assemble.build_vision)."""
+    observer (the two-module path's settings, closedloop.assemble.build_vision), run in
+    ``workers`` threads (default :data:`POSE_WORKERS`; same bits for any number).
+    The whole-tag fit's caches are sized for every tag id of the scenario and the
+    camera's undistortion maps up to 8 x 8 sub-samples (refine.reserve_model_cache:
+    only the cost changes). The observers' cameras are rendered in one
+    :class:`~tpods_vision.rendering.batch.BatchRenderer` call per epoch without the
+    renderer's ground truth (the loop never reads it; same images). ``cull``: the
+    batch renderer's culling ("none", or "no-tags": cameras with no other module's tag
+    in view are not rendered, see rendering.batch)."""
     from tpods_vision.module_config import load_module_config, load_section
+    from tpods_vision.rendering.batch import BatchFrameSource, BatchRenderer
     from tpods_vision.rendering.renderer import RenderConfig, Renderer
     from tpods_vision.rendering.scene import ModuleState, SceneConfig
-    from tpods_vision.rendering.source import RenderedFrameSource
+    from tpods_vision.vision.detection import make_tracker
+    from tpods_vision.vision.detection.refine import reserve_model_cache
     from tpods_vision.vision.pose import PoseConfig, PoseEstimator, build_tag_map
     from tpods_vision.vision.rig import SIDE_FACES
 
@@ -39,12 +55,26 @@ def build_vision(sc: SwarmScenario) -> SensorFactory:
     mods = tuple(ModuleState(m.state[0], m.state[1], m.state[2]) for m in sc.modules)
     scene = SceneConfig(seed=sc.seed, modules=mods)
     tag_map = build_tag_map(len(mods), mcfg.rig, mcfg.module.edge_m)
+    n_workers = POSE_WORKERS if workers is None else int(workers)
+    if n_workers < 1:
+        raise ValueError(f"workers: expected at least 1, got {workers!r}")
 
     def factory(truth_at, allowed: dict[int, set[int]]) -> RenderedSwarmSensor:
-        source = RenderedFrameSource.from_poses(Renderer(rcfg, mcfg), scene, truth_at)
-        ests = {o: PoseEstimator(pcfg, tag_map) for o in sorted(allowed)}
+        renderer = Renderer(rcfg, mcfg)
+        intr = renderer.intrinsics
+        reserve_model_cache(len(tag_map), grid_points=intr.width * intr.height * 64)
+        source = BatchFrameSource(BatchRenderer(renderer, scene, cull=cull), truth_at,
+                                  truth=False)
+        ests = {}
+        for k, o in enumerate(sorted(allowed)):
+            est = PoseEstimator(pcfg, tag_map)
+            w = k % n_workers
+            if w:       # this worker's own native detectors (see RenderedSwarmSensor)
+                est.tracker = make_tracker(pcfg.detector, pcfg.roi, instance=w)
+                est.detector = est.tracker.detector
+            ests[o] = est
         cams = [f"m{o}/{face}" for o in sorted(allowed) for face in SIDE_FACES]
-        return RenderedSwarmSensor(source, ests, cams, allowed)
+        return RenderedSwarmSensor(source, ests, cams, allowed, workers=n_workers)
 
     return factory
 

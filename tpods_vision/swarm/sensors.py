@@ -95,24 +95,73 @@ class RenderedSwarmSensor:
         The observers' camera names ("m{i}/{face}"), rendered each epoch.
     allowed : {observer: set of targets}
         Targets each observer tracks (``sees``); other measurements are dropped.
+    workers : int
+        Threads that run the observers' pose stages side by side (1: in this thread).
+        Observer ``o`` (the k-th in sorted order) always runs in worker ``k % workers``
+        and each worker's estimators own their native AprilTag detectors
+        (``make_tracker(instance=w)``), so no detector or estimator is ever used by two
+        threads at once. Each observer's stage reads only its own frames and state, so
+        the measurements are the same bits for any ``workers`` (tests/test_swarm_render
+        _speed.py). What runs in parallel: the native AprilTag search and the compiled
+        whole-tag fit (both release the GIL), OpenCV and NumPy kernels.
+
+    The epoch's ``detect_s`` and ``pnp_s`` are wall time: with ``workers`` > 1, the
+    parallel section's elapsed time split in the ratio of the per-observer sums.
     """
 
     def __init__(self, source, estimators: Mapping[int, object], cameras: Sequence[str],
-                 allowed: Mapping[int, set[int]]):
+                 allowed: Mapping[int, set[int]], workers: int = 1):
+        if int(workers) < 1:
+            raise ValueError(f"workers: expected at least 1, got {workers!r}")
         self.source, self.estimators = source, dict(estimators)
         self.cameras, self.allowed = list(cameras), {k: set(v) for k, v in allowed.items()}
+        self.workers = int(workers)
+        order = sorted(self.estimators)
+        self.groups = [order[w::self.workers] for w in range(self.workers)]
+        self.groups = [g for g in self.groups if g]
+        self._pool = None
+        if len(self.groups) > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=len(self.groups),
+                                            thread_name_prefix="swarm-pose")
+
+    def _run_group(self, fs, observers: Sequence[int], predicted: Predicted | None):
+        out = []
+        for o in observers:
+            est = self.estimators[o]
+            pred = (predicted or {}).get(o) or None
+            ms = est.estimate(fs, o, pred)
+            out.append((o, ms, est.last_timing.detection_s, est.last_timing.pnp_s,
+                        {cam: len(ds) for cam, ds in est.last_detections.items()}))
+        return out
 
     def __call__(self, t: float, predicted: Predicted | None = None) -> SwarmSensing:
         t0 = time.perf_counter()
         fs = self.source.frames_at(t, cameras=self.cameras)
-        out = SwarmSensing({}, render_s=time.perf_counter() - t0,
-                           cameras=len(self.cameras))
-        for o, est in self.estimators.items():
-            pred = (predicted or {}).get(o) or None
-            ms = est.estimate(fs, o, pred)
+        t1 = time.perf_counter()
+        out = SwarmSensing({}, render_s=t1 - t0, cameras=len(self.cameras))
+        if self._pool is None:
+            results = [r for g in self.groups for r in self._run_group(fs, g, predicted)]
+        else:
+            futs = [self._pool.submit(self._run_group, fs, g, predicted) for g in self.groups]
+            results = [r for f in futs for r in f.result()]
+        elapsed = time.perf_counter() - t1
+        results.sort(key=lambda r: r[0])
+        det = sum(r[2] for r in results)
+        pnp = sum(r[3] for r in results)
+        if self._pool is None:
+            out.detect_s, out.pnp_s = det, pnp
+        else:       # wall time of the parallel section, split like the per-observer sums
+            share = det / (det + pnp) if det + pnp > 0 else 1.0
+            out.detect_s, out.pnp_s = elapsed * share, elapsed * (1.0 - share)
+        for o, ms, _, _, ncam in results:
             out.measurements[o] = [m for m in ms if m.target in self.allowed[o]]
-            out.detect_s += est.last_timing.detection_s
-            out.pnp_s += est.last_timing.pnp_s
-            for cam, ds in est.last_detections.items():
-                out.detections[cam] = len(ds)
+            out.detections.update(ncam)
         return out
+
+    def close(self) -> None:
+        """Stop the worker threads (idempotent)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
