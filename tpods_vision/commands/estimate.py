@@ -12,6 +12,9 @@ scenario file's ``[estimator]`` table.
 each holding a list in scenario order, plus ``scenario`` (the names). ``--model cv
 --model singer`` runs every scenario once per target-acceleration model (rows and list
 entries scenario by scenario, model by model; ``target_model`` names the model).
+``gated`` counts the camera measurements each model's filter rejected at its gate (the
+IMM: rejected by every mode); ``gated_modes`` (the table's "gated by mode", IMM rows
+only) each IMM mode's own count, quiet / manoeuvring.
 """
 
 from __future__ import annotations
@@ -87,10 +90,11 @@ def run(args: argparse.Namespace) -> int:
                      f"[{r.nis_bounds[0]:.2f}, {r.nis_bounds[1]:.2f}]", r.rmse_pos_mm,
                      r.raw_rmse_pos_mm, r.rmse_pos_mm / r.raw_rmse_pos_mm, r.rmse_yaw_deg,
                      r.raw_rmse_yaw_deg, r.rmse_rate_o_dps, min(r.frac_3sigma), r.gated,
+                     "-" if r.gated_modes is None else "/".join(str(g) for g in r.gated_modes),
                      r.injected, r.reinit, r.diverged])
     print(table(["scenario", "model", "runs", "NEES", "95% bounds", "in", "NIS", "95% bounds",
                  "pos mm", "raw mm", "ratio", "yaw deg", "raw deg", "r_o dps", "3sig", "gated",
-                 "faults", "reinit", "diverged"], rows,
+                 "gated by mode", "faults", "reinit", "diverged"], rows,
                 title="Relative-navigation EKF, Monte Carlo (3-dof pose NEES/NIS, "
                       "figures after settle_s)"))
     return 0

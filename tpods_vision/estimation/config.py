@@ -72,8 +72,8 @@ class EstimatorConfig:
         white residual acceleration of density ``singer_q_residual`` [m^2/s^3] (the
         table disturbance; replaces ``q_target_accel`` in this model). The states sit
         last (index :attr:`accel_index`). "imm": an interacting multiple model
-        (:mod:`tpods_vision.estimation.imm`) of a quiet mode (the cv model's
-        ``q_target_accel``, the acceleration state pinned near zero by
+        (:mod:`tpods_vision.estimation.imm`) of a quiet mode (the white residual
+        ``singer_q_residual`` only, the acceleration state pinned near zero by
         ``imm_quiet_tau_s`` / ``imm_quiet_accel_std_mps2``) and the "singer" mode, in the
         Singer state layout.
     singer_tau_s : float

@@ -3,7 +3,8 @@
 Two :class:`~tpods_vision.estimation.filter.RelativeEKF` in the Singer state layout
 (:mod:`tpods_vision.estimation.ekf`, target acceleration a in O last):
 
-* mode 0, quiet: the constant-velocity model's white acceleration ``q_target_accel``, the
+* mode 0, quiet: a target that only feels the table's disturbance (the white residual
+  acceleration ``singer_q_residual``, not the cv model's ``q_target_accel``), the
   acceleration state a first-order Gauss-Markov process with the short ``imm_quiet_tau_s``
   and tiny ``imm_quiet_accel_std_mps2`` (so a ~ 0, an acceleration mixed in from mode 1
   is forgotten within ~tau);

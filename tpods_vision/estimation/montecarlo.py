@@ -35,6 +35,10 @@ Figures (N runs, K grid steps, pose error e = (x, y, psi) estimate - truth, psi 
 * ``rmse_rate_o_dps``: RMSE of the observer's own yaw-rate estimate r_o (what the gyro
   improves most).
 * ``diverged``: runs whose position error exceeds 50 mm at any step after ``settle_s``.
+* ``gated``: camera measurements the filter rejected at its chi-square gate, over all
+  runs (the IMM's: rejected by every mode); ``gated_modes`` (IMM only, else ``None``):
+  the count of each mode's own gate (quiet, manoeuvring), a measurement one mode gates
+  while the other accepts it is still used.
 """
 
 from __future__ import annotations
@@ -301,6 +305,7 @@ class MCResult:
     diverged: int
     rmse_rate_o_dps: float = math.nan
     model: str = "cv"
+    gated_modes: tuple[int, ...] | None = None
 
     def summary(self) -> dict:
         """The ``tpods estimate --json`` object."""
@@ -314,6 +319,7 @@ class MCResult:
             "frac_3sigma": list(self.frac_3sigma), "gated": self.gated,
             "accepted": self.accepted, "reinit": self.reinit, "injected": self.injected,
             "diverged": self.diverged, "rmse_rate_o_dps": self.rmse_rate_o_dps,
+            "gated_modes": None if self.gated_modes is None else list(self.gated_modes),
         }
 
 
@@ -352,6 +358,7 @@ def run_montecarlo(sc: Scenario, runs: int | None = None, plant: Plant | None = 
     nis = np.full((R, K), np.nan)
     rate_o = np.full((R, K), np.nan)
     counters = np.zeros(3, dtype=np.int64)
+    gated_modes = None
     bar = None
     if progress:
         from tpods_vision.report import progress as progress_bar
@@ -378,6 +385,10 @@ def run_montecarlo(sc: Scenario, runs: int | None = None, plant: Plant | None = 
                 cov[r, k] = f.relative_pose_cov()
                 rate_o[r, k] = f.x[5]
         counters += [f.counters["accepted"], f.counters["gated"], f.counters["reinit"]]
+        modes = getattr(f, "modes", None)       # the IMM: each mode's own gate
+        if modes is not None:
+            g = np.array([m.counters["gated"] for m in modes], dtype=np.int64)
+            gated_modes = g if gated_modes is None else gated_modes + g
         if bar is not None:
             bar.update(1)
     if bar is not None:
@@ -387,7 +398,9 @@ def run_montecarlo(sc: Scenario, runs: int | None = None, plant: Plant | None = 
     settled = res.valid & (t_eval >= scn.settle_s)
     e_ro = rate_o[:, settled] - rel[:, eval_idx][:, settled, 5]
     return replace(res, rmse_rate_o_dps=float(np.rad2deg(np.sqrt(np.mean(e_ro**2)))),
-                   model=ecfg.target_model)
+                   model=ecfg.target_model,
+                   gated_modes=None if gated_modes is None else tuple(int(v) for v in
+                                                                      gated_modes))
 
 
 def _figures(scn: ScenarioConfig, R: int, t_eval, est, cov, nis, truth_eval, batch,
