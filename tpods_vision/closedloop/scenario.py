@@ -147,6 +147,29 @@ class Thrusters:
 
 
 @dataclass(frozen=True)
+class SharedCommand:
+    """The target's thrust command shared with the chaser over the telemetry link.
+
+    With ``enabled`` the target sends its commanded acceleration each time it commands
+    (a ``controlled`` target: the body wrench of the thrust it knows it produces, Tmax x
+    the valve's thrust-vs-duty curve at its PWM duty, over its mass and inertia; a
+    carried ``static`` / ``sine`` / ``circle`` target: its prescribed acceleration,
+    every ``target.controller_period_s``). Each message arrives ``latency_s`` later or is
+    lost with probability ``loss`` (independent seeded draws), the link model of the
+    many-module runs (:class:`tpods_vision.swarm.scenario.Link`, same defaults and the
+    same assumption: the modules' radio is not specified in the paper, 50 ms and 10 %).
+    The chaser's EKF then holds the latest received command as the target's known input
+    (``RelativeEKF.predict_to(target_accel=...)``), and the tracker's feed-forward takes
+    the filter's ``target_accel()`` (the shared command plus, for "singer" / "imm", the
+    estimated residual acceleration), whichever ``target_model`` runs. Off by default.
+    """
+
+    enabled: bool = False
+    latency_s: float = field(default=0.05, metadata=bounds(0.0, 10.0))
+    loss: float = field(default=0.1, metadata=bounds(0.0, 1.0, hi_open=True))
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A closed-loop run: modules, target motion, goal, sensing, control, duration, seed.
 
@@ -170,6 +193,7 @@ class Scenario:
     control: Control = Control()
     thrusters: Thrusters = Thrusters()
     estimator: dict[str, Any] = field(default_factory=dict)
+    shared_command: SharedCommand = SharedCommand()
 
     def __post_init__(self) -> None:
         roles = [m.role for m in self.modules]
@@ -236,6 +260,11 @@ def check_modules(mods: tuple[ModuleSpec, ...], source: str) -> None:
                                   list(mods[j].state[:2]))
 
 
+#: Target motions whose commanded acceleration the target can share (a ``trajectory``
+#: is sampled from a solver's states, with no acceleration kept).
+SHARED_COMMAND_MOTIONS = ("static", "sine", "circle", "controlled")
+
+
 def scenario_from_dict(data: dict, source: str = "<scenario>") -> Scenario:
     """Validate a parsed scenario table (see :class:`Scenario`)."""
     if isinstance(data, dict) and data.get("format") == "swarm":
@@ -245,6 +274,10 @@ def scenario_from_dict(data: dict, source: str = "<scenario>") -> Scenario:
     data = dict(data)
     modules = _parse_modules(data.pop("modules"), source) if "modules" in data else None
     sc = from_dict(Scenario, data, source=source)
+    if sc.shared_command.enabled and sc.target.motion not in SHARED_COMMAND_MOTIONS:
+        raise ConfigError(source, "shared_command.enabled", "false for target.motion = "
+                          f"{sc.target.motion!r} (a shared command needs one of "
+                          f"{list(SHARED_COMMAND_MOTIONS)})", True)
     if modules is not None:
         try:
             sc = replace(sc, modules=modules)

@@ -60,6 +60,25 @@ class TargetTrajectory:
             st[3:] = 0.0
         return st[:2], rot2(st[2]) @ st[3:5], st[2], st[5]
 
+    def accel_body(self, t: float) -> np.ndarray:
+        """Prescribed acceleration (a_x, a_y [m/s^2] in the target frame B_t, alpha
+        [rad/s^2]) at time ``t`` [s]: the second derivative of the ``static`` /
+        ``sine`` / ``circle`` path (heading held), what the target would command."""
+        m = self.motion
+        psi = self.state0[2]
+        if m.motion == "static":
+            return np.zeros(3)
+        w = 2.0 * np.pi / m.period_s
+        if m.motion == "sine":
+            a = np.asarray(m.amplitude_m, dtype=np.float64)
+            a_w = -a * w**2 * np.sin(w * t + np.radians(m.phase_deg))
+        elif m.motion == "circle":
+            a_w = -m.radius_m * w**2 * np.array([np.cos(w * t), np.sin(w * t)])
+        else:
+            raise ValueError(f"accel_body: no prescribed acceleration for motion "
+                             f"{m.motion!r}")
+        return np.r_[rot2(psi).T @ a_w, 0.0]
+
     def state(self, t: float) -> np.ndarray:
         """Target state (6,) at time ``t`` [s]."""
         p, v, psi, r = self._world(t)
@@ -96,7 +115,9 @@ class ControlledTarget:
         self.bank = ThrusterBank(actuators, plant.B.shape[1], thrust_max)
         self.every = max(1, int(round(controller.period_s / 1e-3)))
         self.k = 0
-        self.bank.command(self.ctrl.update(0.0, self.x, self.ref), 0.0)
+        self.cmd = np.asarray(self.ctrl.update(0.0, self.x, self.ref), dtype=np.float64)
+        self.cmd_t = 0.0            # time of the latest command (the shared command's)
+        self.bank.command(self.cmd, 0.0)
 
     def state(self, t: float) -> np.ndarray:
         """Current state (6,) (the target integrates forward only)."""
@@ -108,5 +129,8 @@ class ControlledTarget:
         self.x = self.plant.step(self.x, thrust, dt)
         self.k += 1
         if abs(t_next - round(t_next / self.ctrl.period_s) * self.ctrl.period_s) < 0.5 * dt:
-            self.bank.command(self.ctrl.update(t_next, self.x, self.ref), t_next)
+            self.cmd = np.asarray(self.ctrl.update(t_next, self.x, self.ref),
+                                  dtype=np.float64)
+            self.cmd_t = t_next
+            self.bank.command(self.cmd, t_next)
         return self.x.copy()
