@@ -220,13 +220,18 @@ class ClosedLoopRunner:
         filter's next use: a control step or the next epoch's prediction), and the log
         rows written meanwhile get the epoch's detections when it is done: the same
         bits as ``pipeline=False`` (tested).
+    shared_command : SharedCommandLink, optional
+        The target's command shared over the link (``[shared_command]``,
+        :mod:`tpods_vision.closedloop.shared_command`): the control stage hands its
+        latest delivered message to the EKF as the target's known acceleration.
     """
 
     def __init__(self, scenario: Scenario, plant: Plant, actuators, controller_factory,
                  ekf_factory, vision: VisionFactory | None = None, dt_s: float = 1e-3,
                  rng: np.random.Generator | None = None, progress: bool = True,
                  snapshot_every: int = 50, hooks: Hooks | None = None,
-                 pipeline: bool = True, snapshot_images: int = 3):
+                 pipeline: bool = True, snapshot_images: int = 3,
+                 shared_command=None):
         if scenario.sensing.mode == "vision" and vision is None:
             raise ValueError("scenario sensing.mode = 'vision' needs a vision sensor")
         self.sc = scenario
@@ -242,6 +247,9 @@ class ClosedLoopRunner:
         self.snapshot_images = int(snapshot_images)
         self.hooks = hooks if hooks is not None else Hooks()
         self.pipeline = bool(pipeline)
+        # the target's shared command (closedloop.shared_command.SharedCommandLink): its
+        # receive(t) gives the latest delivered target acceleration for the EKF
+        self.shared_command = shared_command
         self._pipe = False              # this run pipelines its vision epochs
         self._job: _VisionJob | None = None
 
@@ -457,7 +465,13 @@ class ClosedLoopRunner:
         ekf = ls.parts.ekf
         if ekf is None:
             return z_true.copy(), np.zeros((7, 7))
-        ekf.predict_thrust(ls.t, known)
+        if self.shared_command is None:
+            ekf.predict_thrust(ls.t, known)
+        else:       # the target's latest shared command as its known input (held)
+            from tpods_vision.estimation.model import observer_accel_from_thrust
+
+            ekf.predict_to(ls.t, observer_accel_from_thrust(ekf.plant, known),
+                           self.shared_command.receive(ls.t))
         z_est = np.asarray(ekf.x, dtype=float)[:7].copy() if ekf.initialised \
             else np.full(7, np.nan)
         return z_est, np.asarray(ekf.P, dtype=float)[:7, :7].copy()
