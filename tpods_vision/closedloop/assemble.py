@@ -152,10 +152,20 @@ def build_runner(sc: Scenario, progress: bool = True,
         hooks = hooks if hooks is not None else Hooks()
         hooks.advance.append(MidRunFailure(sc.thrusters.fail_at_s, sc.thrusters.fails,
                                            sc.thrusters.fault_detect_s))
+    shared = None
+    if sc.shared_command.enabled:   # the target's command over the link (shared_command)
+        from tpods_vision.closedloop.shared_command import SharedCommandLink
+
+        shared = SharedCommandLink(sc.shared_command, plant, mcfg.actuators,
+                                   plant.params.thrust_max_N,
+                                   sc.target.controller_period_s, sc.seed)
+        hooks = hooks if hooks is not None else Hooks()
+        hooks.advance.append(shared)
     return ClosedLoopRunner(sc, plant, mcfg.actuators, controller_factory,
                             lambda: make_filter(ecfg, plant), vision=vision,
                             dt_s=mcfg.sim.dt_s, rng=np.random.default_rng(seeds[0]),
-                            progress=progress, hooks=hooks, pipeline=pipeline)
+                            progress=progress, hooks=hooks, pipeline=pipeline,
+                            shared_command=shared)
 
 
 def execute(sc: Scenario, out: Path | None, progress: bool = True,
@@ -177,6 +187,8 @@ def execute(sc: Scenario, out: Path | None, progress: bool = True,
     if feeds:       # the module's gyro fed the EKF (samples taken, updates accepted)
         outcome.summary["gyro"] = {"samples": feeds[0].samples,
                                    "accepted": feeds[0].accepted}
+    if runner.shared_command is not None:
+        outcome.summary["shared_command"] = runner.shared_command.summary()
     if sc.thrusters.fails and outcome.log:
         from tpods_vision.closedloop.failures import failure_summary
 
