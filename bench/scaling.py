@@ -31,6 +31,13 @@ Usage::
     .venv/bin/python bench/scaling.py                 # N = 2 4 8 16, 1 s simulated
     .venv/bin/python bench/scaling.py --n 2 4 --duration 0.5 --paths projection
     .venv/bin/python bench/scaling.py --json
+    .venv/bin/python bench/scaling.py --paths projection --compare   # + before/after
+
+``--compare``: the projection path also through the runner's reference loop (one EKF
+per track, one ``bank.step`` + ``step_batch`` + contact check per 1 ms step) and the
+fast loop (all tracks in one :class:`~tpods_vision.estimation.batch.BatchRelativeEKF`,
+the fine steps between events in one compiled call), alternating, best of 2: the wall
+time ratio in one run, and the largest relative difference of their summaries.
 """
 
 from __future__ import annotations
@@ -48,8 +55,11 @@ STAGES = ("render", "detect", "pnp", "ekf", "control", "dynamics", "contact")
 GOALS = {"rendered": 0.3, "projection": 20.0}
 
 
-def run_path(n: int, path: str, duration: float, seed: int = 0) -> dict:
-    """One swarm run of ``n`` modules with ``path`` sensing; its cost per stage."""
+def run_path(n: int, path: str, duration: float, seed: int = 0, fast: bool = True) -> dict:
+    """One swarm run of ``n`` modules with ``path`` sensing; its cost per stage.
+    ``fast=False``: the runner's reference path (one filter per track, one bank.step +
+    step_batch + contact check per 1 ms step: what the loop did before the batched EKF
+    and the compiled fine steps)."""
     from tpods_vision.swarm.assemble import build_runner
     from tpods_vision.swarm.scenario import convoy_scenario
     from tpods_vision.vision.sensing.projection import build_projection_swarm
@@ -57,6 +67,8 @@ def run_path(n: int, path: str, duration: float, seed: int = 0) -> dict:
     sc = convoy_scenario(n, mode="vision", duration_s=duration, seed=seed)
     factory = build_projection_swarm(sc) if path == "projection" else None
     runner = build_runner(sc, sensor_factory=factory)
+    if not fast:
+        runner.batch, runner.compiled = None, False
     t0 = time.perf_counter()
     out = runner.run()
     wall = time.perf_counter() - t0
@@ -67,7 +79,39 @@ def run_path(n: int, path: str, duration: float, seed: int = 0) -> dict:
     return {"n": n, "cameras": 4 * n, "path": path, "stages_s_per_sim_s": per,
             "total_s_per_sim_s": total, "rtf": float(out.summary["rtf"]),
             "wall_s": wall, "tracks": len(out.summary["tracks"]),
-            "est_rmse_pos_mm_median": float(np.median(rmse)) if rmse else None}
+            "est_rmse_pos_mm_median": float(np.median(rmse)) if rmse else None,
+            "summary": out.summary}
+
+
+def _numbers(d, p=""):
+    for k, v in d.items():
+        if isinstance(v, dict):
+            yield from _numbers(v, p + k + ".")
+        elif isinstance(v, int | float) and not isinstance(v, bool):
+            yield p + k, v
+
+
+def compare(n: int, duration: float, repeats: int = 2) -> dict:
+    """The projection path at ``n`` modules, reference loop (``fast=False``) and fast
+    loop alternating, best of ``repeats`` wall times each; the largest relative
+    difference of the two summaries' figures (timings excluded)."""
+    best = {False: None, True: None}
+    for _ in range(repeats):
+        for fast in (False, True):
+            r = run_path(n, "projection", duration, fast=fast)
+            if best[fast] is None or r["wall_s"] < best[fast]["wall_s"]:
+                best[fast] = r
+    skip = ("time", "rtf", "ms_per", "s_per")
+    a, b = (dict(_numbers(best[f]["summary"])) for f in (False, True))
+    diff = max((abs(a[k] - b[k]) / max(abs(a[k]), 1e-300) for k in a
+                if not any(w in k for w in skip) and a[k] != b[k]), default=0.0)
+    return {"n": n, "reference_wall_s": best[False]["wall_s"],
+            "fast_wall_s": best[True]["wall_s"],
+            "speedup": best[False]["wall_s"] / best[True]["wall_s"],
+            "reference_rtf": best[False]["rtf"], "fast_rtf": best[True]["rtf"],
+            "reference_stages": best[False]["stages_s_per_sim_s"],
+            "fast_stages": best[True]["stages_s_per_sim_s"],
+            "max_rel_summary_diff": diff}
 
 
 def dynamics_cost(n: int, steps: int = 1000) -> dict:
@@ -168,6 +212,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="simulated seconds per run (default 1)")
     ap.add_argument("--paths", nargs="+", default=["rendered", "projection"],
                     choices=["rendered", "projection"])
+    ap.add_argument("--compare", action="store_true",
+                    help="also the projection path's reference loop against the fast one "
+                         "per N (alternating, best of 2)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
     if any(n < 2 for n in args.n):
@@ -183,6 +230,9 @@ def main(argv: list[str] | None = None) -> int:
     for path in args.paths:
         for n in args.n:
             rows.append(run_path(n, path, args.duration))
+    for r in rows:
+        r.pop("summary", None)
+    cmp = [compare(n, args.duration) for n in args.n] if args.compare else []
     dyn = [dynamics_cost(n) for n in args.n]
     truth = [truth_cost(n) for n in args.n]
     base = {}
@@ -195,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     info["load_1min_end"] = os.getloadavg()[0]
     if args.json:
         emit_json({"machine": info, "duration_s": args.duration, "runs": rows,
-                   "dynamics": dyn, "truth": truth})
+                   "dynamics": dyn, "truth": truth, "compare": cmp})
         return 0
     print(f"machine: {info}")
     heads = ["path", "N", "cams"] + [f"{s} s/s" for s in STAGES] + \
@@ -210,6 +260,14 @@ def main(argv: list[str] | None = None) -> int:
                        r["tracks"], r["est_rmse_pos_mm_median"]])
     print(table(heads, body, title=f"tpods scaling: cost per simulated second by stage "
                                    f"({args.duration:g} s simulated per run)"))
+    if cmp:
+        print(table(["N", "reference wall s", "fast wall s", "speedup", "RTF ref", "RTF fast",
+                     "max rel diff"],
+                    [[c["n"], c["reference_wall_s"], c["fast_wall_s"], c["speedup"],
+                      c["reference_rtf"], c["fast_rtf"], c["max_rel_summary_diff"]]
+                     for c in cmp],
+                    title="projection path: reference loop (filter per track, bank.step + "
+                          "step_batch per 1 ms) vs fast loop, alternating, best of 2"))
     print(table(["N", "batched s/s", "per-module s/s", "speedup", "max |diff|"],
                 [[d["n"], d["batched_s_per_sim_s"], d["separate_s_per_sim_s"], d["speedup"],
                   d["max_state_diff"]] for d in dyn],
