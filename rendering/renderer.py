@@ -277,9 +277,6 @@ class Renderer:
     reuse_still: bool = True
     #: draw the next frame's sensor noise ahead at a regular cadence (same bits)
     prefetch_noise: bool = True
-    #: clear only the atlas tiles drawn in a render (the still cameras' are not read;
-    #: same bits; False: the whole atlas)
-    clear_drawn_only: bool = True
 
     def __init__(self, render_cfg: RenderConfig | None = None,
                  module_cfg: ModuleGeometry | str | Path | None = None):
@@ -698,16 +695,9 @@ class Renderer:
         scene_fbo.use()
         ctx.enable_only(mgl.DEPTH_TEST)
         scene_fbo.viewport = (0, 0, size[0], size[1])
-        if self.clear_drawn_only and len(slots) < n_cams and read_fbo is scene_fbo:
-            # only the tiles drawn now (the others are not read: still cameras reuse
-            # their radiance): fewer texels for llvmpipe to clear, the same drawn bits
-            for c in slots:
-                for k in range(blur_n):
-                    scene_fbo.clear(background, background, background, 1.0, depth=1.0,
-                                    viewport=(*origins[c * blur_n + k], tile.width,
-                                              tile.height))
-        else:
-            scene_fbo.clear(background, background, background, 1.0, depth=1.0)
+        # the whole atlas (a clear of the drawn tiles only, by scissor, was measured
+        # slower on llvmpipe: 16 vs 14 ms of its CPU per render of 5 tiles)
+        scene_fbo.clear(background, background, background, 1.0, depth=1.0)
         for prog in (self.prog_scene, self.prog_plane):
             self._set_light(prog, light)
             prog["gray"].value = 0 if color else 1
