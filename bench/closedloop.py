@@ -23,8 +23,12 @@ Usage: ``.venv/bin/python bench/closedloop.py [--duration 10] [--scenario static
 [--compare [--repeat 2]] [--json]``. ``--json`` keeps ``runs.<mode>.rtf`` and
 ``runs.<mode>.ms_per_step``; it adds ``runs.<mode>.cpu_utilisation``,
 ``runs.<mode>.cpu_ms_per_step``, ``gl_renderer`` and, with ``--compare``,
-``runs.vision-sequential``, ``runs.vision-baseline``, ``pipeline_speedup`` and
-``speedup_vs_baseline``.
+``runs.vision-sequential``, ``runs.vision-baseline``, ``runs.vision-uncompiled``
+(the NumPy image formation and tuple-form RK4 step: before they were compiled /
+unrolled), ``runs.vision-observer-cams`` (only the chaser's 4 cameras drawn: the same
+bits, not the 8-camera load), ``pipeline_speedup``, ``speedup_vs_baseline``,
+``compiled_speedup`` and ``observer_cams_speedup`` (each: per-pair RTF ratios, their
+median and whether the logs are the same bits).
 """
 
 from __future__ import annotations
@@ -48,21 +52,34 @@ def cpu_seconds() -> float:
     return t.user + t.system + t.children_user + t.children_system
 
 
-def timed_run(sc, pipeline: bool = True, fast_render: bool = True):
+def timed_run(sc, pipeline: bool = True, fast_render: bool = True, compiled: bool = True,
+              observer_only: bool = False):
     """One run: (outcome, cpu_utilisation over the runner's wall time, CPU seconds).
     ``fast_render`` False: the renderer's still-camera reuse and noise drawn ahead off
-    (``Renderer.reuse_still``, ``Renderer.prefetch_noise``; the same bits)."""
+    (``Renderer.reuse_still``, ``Renderer.prefetch_noise``; the same bits).
+    ``compiled`` False: the NumPy image formation (``rendering.imaging.COMPILED``) and
+    the tuple-form RK4 step (``Plant.unrolled_step``), i.e. before them (same bits).
+    ``observer_only``: only the chaser's 4 cameras drawn after the first epoch
+    (``VisionSensor.observer_cameras_only``; same bits, but not the 8-camera load)."""
+    from tpods_vision.rendering import imaging
     from tpods_vision.rendering.renderer import Renderer
 
-    saved = Renderer.reuse_still, Renderer.prefetch_noise
+    from tpods_vision.closedloop.vision import VisionSensor
+    from tpods_vision.model.dynamics import Plant
+
+    saved = (Renderer.reuse_still, Renderer.prefetch_noise, imaging.COMPILED,
+             Plant.unrolled_step, VisionSensor.observer_cameras_only)
     Renderer.reuse_still = Renderer.prefetch_noise = bool(fast_render)
+    imaging.COMPILED = Plant.unrolled_step = bool(compiled)
+    VisionSensor.observer_cameras_only = bool(observer_only)
     try:
         c0, w0 = cpu_seconds(), time.perf_counter()
         o = execute(sc, None, progress=False, pipeline=pipeline)
         wall = time.perf_counter() - w0
         cpu = cpu_seconds() - c0
     finally:
-        Renderer.reuse_still, Renderer.prefetch_noise = saved
+        (Renderer.reuse_still, Renderer.prefetch_noise, imaging.COMPILED,
+         Plant.unrolled_step, VisionSensor.observer_cameras_only) = saved
     return o, cpu / max(wall, 1e-9), cpu
 
 
@@ -127,13 +144,18 @@ def main(argv: list[str] | None = None) -> int:
                      ms["detect"], ms["pnp"], ms["ekf"], ms["control"], ms["dynamics"]])
 
     if args.compare:
-        kinds = {"vision": (True, True), "vision-sequential": (False, True),
-                 "vision-baseline": (False, False)}
+        # (pipeline, fast_render, compiled, observer_only)
+        kinds = {"vision": (True, True, True, False),
+                 "vision-sequential": (False, True, True, False),
+                 "vision-baseline": (False, False, True, False),
+                 "vision-uncompiled": (True, True, False, False),
+                 "vision-observer-cams": (True, True, True, True)}
         runs: dict[str, list] = {k: [] for k in kinds}
         for _ in range(args.repeat):         # alternating: the load hits all alike
-            for k, (pipe, fast) in kinds.items():
+            for k, (pipe, fast, comp, obs) in kinds.items():
                 runs[k].append(timed_run(scenario("vision"), pipeline=pipe,
-                                         fast_render=fast))
+                                         fast_render=fast, compiled=comp,
+                                         observer_only=obs))
         for k, rs in runs.items():
             record(k, *max(rs, key=lambda r: r[0].summary["rtf"]))
 
@@ -146,6 +168,8 @@ def main(argv: list[str] | None = None) -> int:
 
         out["pipeline_speedup"] = ratios("vision", "vision-sequential")
         out["speedup_vs_baseline"] = ratios("vision", "vision-baseline")
+        out["compiled_speedup"] = ratios("vision", "vision-uncompiled")
+        out["observer_cams_speedup"] = ratios("vision-observer-cams", "vision")
     else:
         record("vision", *timed_run(scenario("vision")))
     for mode in ("mocap", "truth"):
@@ -163,7 +187,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.compare:
         for key, what in (("pipeline_speedup", "pipelined / sequential"),
                           ("speedup_vs_baseline", "all on / baseline (pipeline, still-camera "
-                                                  "reuse, noise ahead off)")):
+                                                  "reuse, noise ahead off)"),
+                          ("compiled_speedup", "all on / uncompiled (NumPy image "
+                                               "formation, tuple RK4)"),
+                          ("observer_cams_speedup", "chaser's 4 cameras only / all 8")):
             sp = out[key]
             print(f"{what} vision RTF per pair: "
                   + ", ".join(f"{r:.2f}" for r in sp["per_pair"])

@@ -39,7 +39,8 @@ def test_closedloop_json_layout(capsys):
     assert _bench("closedloop").main(["--duration", "0.3", "--compare", "--repeat", "1",
                                       "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert set(out["runs"]) == {"vision", "vision-sequential", "vision-baseline", "mocap",
+    assert set(out["runs"]) == {"vision", "vision-sequential", "vision-baseline",
+                                "vision-uncompiled", "vision-observer-cams", "mocap",
                                 "truth"}
     for r in out["runs"].values():
         assert r["rtf"] > 0 and 0 < r["cpu_utilisation"] < 64
@@ -47,8 +48,10 @@ def test_closedloop_json_layout(capsys):
                                          "dynamics"}
     assert out["runs"]["vision"]["ms_per_step"]["render"] > 0
     assert out["gl_renderer"]
-    sp = out["pipeline_speedup"]
-    assert sp["same_bits"] is True and len(sp["per_pair"]) == 1
+    for key in ("pipeline_speedup", "speedup_vs_baseline", "compiled_speedup",
+                "observer_cams_speedup"):
+        sp = out[key]
+        assert sp["same_bits"] is True and len(sp["per_pair"]) == 1, key
 
 
 def test_memory_json(capsys):

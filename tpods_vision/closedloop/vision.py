@@ -73,6 +73,12 @@ class VisionSensor:
     (:class:`~tpods_vision.closedloop.runner.ClosedLoopRunner`, ``pipeline``).
     """
 
+    #: after the first epoch, ask the source for the observer's cameras only (a source
+    #: whose ``frames_at`` takes ``cameras=``, as the renderer's: the same bits for
+    #: each image, and nothing else of the frame set is read here); False: every
+    #: camera of every module is drawn each epoch (the default)
+    observer_cameras_only: bool = False
+
     def __init__(self, source: FrameSource, estimator: PoseEstimator, observer: int,
                  keep_images: bool = True):
         self.source = source
@@ -80,6 +86,7 @@ class VisionSensor:
         self.observer = observer
         self.keep_images = keep_images
         self._worker: ThreadPoolExecutor | None = None
+        self._observer_cams: tuple[str, ...] | None = None
 
     def __call__(self, t: float, predicted: Mapping[int, np.ndarray] | None = None
                  ) -> tuple[list[PoseMeasurement], VisionInfo]:
@@ -90,7 +97,12 @@ class VisionSensor:
         """The frame set at ``t`` and the wall time it took [s] (the frame source's
         thread: a GL renderer stays on the thread that owns its context)."""
         t0 = time.perf_counter()
-        fs = self.source.frames_at(t)
+        if self._observer_cams and self.observer_cameras_only:
+            fs = self.source.frames_at(t, cameras=self._observer_cams)
+        else:
+            fs = self.source.frames_at(t)
+            if self._observer_cams is None and self.observer_cameras_only:
+                self._observer_cams = _subset_names(self.source, fs, self.observer)
         return fs, time.perf_counter() - t0
 
     def process(self, fs: FrameSet, predicted: Mapping[int, np.ndarray] | None = None,
@@ -127,6 +139,18 @@ class VisionSensor:
         if self._worker is not None:
             self._worker.shutdown(wait=True)
             self._worker = None
+
+
+def _subset_names(source, fs: FrameSet, observer: int) -> tuple[str, ...]:
+    """The observer's camera names, if ``source.frames_at`` takes ``cameras=`` (else
+    an empty tuple: every camera is drawn)."""
+    import inspect
+
+    try:
+        takes = "cameras" in inspect.signature(source.frames_at).parameters
+    except (TypeError, ValueError):
+        takes = False
+    return tuple(f.camera for f in fs.for_module(observer)) if takes else ()
 
 
 def _corner_sq(fs, dets) -> tuple[float, ...]:

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 
@@ -41,6 +41,8 @@ class Plant:
     params: ModuleParams = field(default_factory=ModuleParams)
     thrusters: ThrusterConfig = field(default_factory=x_config)
     kinematics: Kinematics = "rotated"
+    #: the unrolled single-module RK4 (False: its tuple-form reference; same bits)
+    unrolled_step: ClassVar[bool] = True
 
     def __post_init__(self) -> None:
         if self.kinematics not in ("rotated", "paper"):
@@ -83,6 +85,8 @@ class Plant:
         s = np.asarray(state, dtype=np.float64)
         w = self.wrench(thrust)
         if s.ndim == 1:
+            if not self.unrolled_step:
+                return self._step_single_reference(s, w, dt)
             return self._step_single(s, w, dt)
         k1 = self.f_wrench(s, w)
         k2 = self.f_wrench(s + 0.5 * dt * k1, w)
