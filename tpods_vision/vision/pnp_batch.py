@@ -222,11 +222,33 @@ def _ippe_batch(obs: list[TagObservation]) -> tuple[list[int], list[np.ndarray]]
     return owner, list(T_o_c @ T_c_g @ T_g_t)
 
 
+def _lm_compiled(b: _Batch, T0: np.ndarray, max_iterations: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_lm` compiled per candidate (``tpods_vision.vision._pnp_kernels``: the same
+    steps, sums and the 6 x 6 solve in another order, so equal to rounding)."""
+    from tpods_vision.vision._pnp_kernels import lm_batch
+
+    n = len(T0)
+    T = np.empty((n, 4, 4))
+    r = np.empty((n, 8))
+    J = np.empty((n, 8, 6))
+    Kc = np.array([b.K[0, 0], b.K[1, 1], b.K[0, 2], b.K[1, 2]], dtype=np.float64)
+    D = np.zeros(5)
+    d = np.asarray(b.D, dtype=np.float64).reshape(-1)
+    D[:min(5, d.size)] = d[:5]
+    lm_batch(np.ascontiguousarray(b.P, dtype=np.float64),
+             np.ascontiguousarray(b.Z, dtype=np.float64),
+             np.ascontiguousarray(b.T_c_o, dtype=np.float64),
+             np.ascontiguousarray(T0, dtype=np.float64), Kc, D, int(max_iterations), T, r, J)
+    return T, r, J
+
+
 def solve_single_batch(obs: Sequence[TagObservation], cfg: PnpConfig | None = None,
-                       t: float = 0.0, targets: Sequence[int] | None = None
-                       ) -> list[PoseMeasurement]:
+                       t: float = 0.0, targets: Sequence[int] | None = None,
+                       compiled: bool = False) -> list[PoseMeasurement]:
     """``[solve_single(o, cfg, t, target) for o, target in zip(obs, targets)]``,
-    batched (module docstring)."""
+    batched (module docstring). ``compiled``: the LM per candidate in numba
+    (:func:`_lm_compiled`, equal to rounding) instead of numpy over all candidates."""
     cfg = cfg or PnpConfig()
     obs = list(obs)
     targets = list(targets) if targets is not None else [-1] * len(obs)
@@ -244,7 +266,7 @@ def solve_single_batch(obs: Sequence[TagObservation], cfg: PnpConfig | None = No
     Z = np.array([np.asarray(obs[i].corners_px, dtype=np.float64) for i in owner])
     T_c_o = invert(np.array([obs[i].T_o_c for i in owner]))
     b = _Batch(P, Z, T_c_o, intr.K, intr.D)
-    T, r, J = _lm(b, np.array(T0), cfg.max_iterations)
+    T, r, J = (_lm_compiled if compiled else _lm)(b, np.array(T0), cfg.max_iterations)
     A = np.swapaxes(J, 1, 2) @ J
     try:
         cov6 = np.linalg.inv(A)

@@ -158,6 +158,10 @@ class ProjectionConfig:
         together (:func:`tpods_vision.vision.pnp_batch.solve_single_batch`: the same
         solve, batched; tested against ``solve_single``); false: the pose stage's
         ``solve`` one target at a time.
+    compiled_pnp : bool
+        The batched solve's Levenberg-Marquardt compiled per candidate
+        (``solve_single_batch(compiled=True)``: the same steps, equal to rounding; tested
+        in tests/test_pnp_batch_compiled.py); false: numpy over all candidates.
     """
 
     corner_sigma_px: float | None = field(default=None, metadata=bounds(0.0, 100.0))
@@ -168,6 +172,7 @@ class ProjectionConfig:
     occlusion: bool = True
     rolling_shutter: bool = True
     batched_pnp: bool = True
+    compiled_pnp: bool = True
 
     def __post_init__(self) -> None:
         for k in ("corner_sigma_px", "min_side_px", "max_view_angle_deg", "near_m"):
@@ -804,7 +809,8 @@ class ProjectionSwarmSensor:
         if batch:
             est0 = self.estimators[batch[0][0]]
             ms = solve_single_batch([b[2] for b in batch], est0.cfg.pnp, t,
-                                    [b[1] for b in batch])
+                                    [b[1] for b in batch],
+                                    compiled=self.projector.cfg.compiled_pnp)
             for (o, _, _), m in zip(batch, ms, strict=True):
                 if self.estimators[o].cfg.max_ambiguity >= 1.0 \
                         or m.ambiguity_ratio <= self.estimators[o].cfg.max_ambiguity:
