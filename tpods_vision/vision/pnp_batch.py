@@ -243,6 +243,16 @@ def _lm_compiled(b: _Batch, T0: np.ndarray, max_iterations: int
     return T, r, J
 
 
+def warm_up_compiled() -> None:
+    """Load (or compile) the compiled LM's kernel without solving anything (an empty
+    batch): its one-time cost outside a loop."""
+    from tpods_vision.vision._pnp_kernels import lm_batch
+
+    lm_batch(np.zeros((0, 4, 3)), np.zeros((0, 4, 2)), np.zeros((0, 4, 4)),
+             np.zeros((0, 4, 4)), np.zeros(4), np.zeros(5), 1, np.zeros((0, 4, 4)),
+             np.zeros((0, 8)), np.zeros((0, 8, 6)))
+
+
 def solve_single_batch(obs: Sequence[TagObservation], cfg: PnpConfig | None = None,
                        t: float = 0.0, targets: Sequence[int] | None = None,
                        compiled: bool = False) -> list[PoseMeasurement]:

@@ -759,6 +759,10 @@ class ProjectionSwarmSensor:
         self.allowed = {int(k): set(v) for k, v in allowed.items()}
         self.sigma_px, self.seed = float(sigma_px), seed
         self.cams = [i for i, c in enumerate(projector.cameras) if c.module in self.estimators]
+        if projector.cfg.batched_pnp and projector.cfg.compiled_pnp:
+            from tpods_vision.vision.pnp_batch import warm_up_compiled
+
+            warm_up_compiled()          # numba's one-time load, before the loop
 
     def __call__(self, t: float, predicted=None):
         from tpods_vision.swarm.sensors import SwarmSensing
