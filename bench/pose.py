@@ -131,6 +131,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ranges", help="comma-separated ranges [m] (default 0.25..2.0)")
     ap.add_argument("--headings", help="comma-separated headings [deg] (default 0,20,40,-45)")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--before", action="store_true",
+                    help="the whole-tag fit's settings before issue 20's second pass "
+                         "(sub-sample spacing 0.13 cell, stop 1e-3 px, no coarse steps: the "
+                         "same corners as then, tests/test_detect_speed.py), to compare")
     ap.add_argument("--out", help="also write the rows as JSON to this file")
     ap.add_argument("--plot", help="write a PNG of error and bound against range")
     ap.add_argument("--replot", nargs="+", metavar="JSON",
@@ -167,6 +171,10 @@ def main(argv: list[str] | None = None) -> int:
         print("error: --ranges must be finite and > 0, --headings finite, --frames >= 1",
               file=sys.stderr)
         return 2
+    if args.before:
+        from tpods_vision.vision.detection import refine
+
+        refine.use_previous_fit_settings()
     cfg = PoseConfig(detector=DetectorConfig(backend=args.backend))
     all_rows = []
     render_s = 0.0
@@ -196,6 +204,7 @@ def main(argv: list[str] | None = None) -> int:
                                                                       1e-9)
         all_rows.extend(rows)
     doc = {"machine": machine_info(), "backend": args.backend, "ranges_m": ranges,
+           "fit_settings": "before" if args.before else "now",
            "headings_deg": headings, "frames_per_condition": frames, "rows": all_rows}
     if args.out:
         from tpods_vision.io import to_jsonable, write_json

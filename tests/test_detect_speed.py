@@ -78,8 +78,8 @@ def test_compiled_fit_matches_reference_path(cases) -> None:
 
 
 def test_default_stop_close_to_convergence(cases) -> None:
-    """The default stop (no corner moving more than 1e-3 px) leaves the corners within
-    2e-3 px of the converged ones."""
+    """The default stop (no corner moving more than refine.MODEL_TOL_PX = 5e-3 px; the
+    steps shrink ~5x a step) leaves the corners within 2e-3 px of the converged ones."""
     for img, d, _ in cases:
         a = _fit(img, d, True)
         b = _fit(img, d, True, iterations=30, tol_px=1e-7)
@@ -173,3 +173,65 @@ def test_model_start_validated(tmp_path) -> None:
     p.write_text('[pose.detector]\nmodel_start = "edge"\n')
     assert load_pose_config(p).detector.model_start == "edge"
     assert load_pose_config().detector.model_start == "apriltag"
+
+
+def test_coarse_steps_keep_the_fixed_point(cases, monkeypatch) -> None:
+    """The coarse steps (pixel centres only) only start the fine ones closer: iterated to
+    1e-7 px, the corners with and without them agree within 1e-5 px, on the compiled and
+    on the reference path (both use them)."""
+    for fast in (True, False):
+        for img, d, _ in cases[:: (1 if fast else 3)]:
+            kw = {"iterations": 30, "tol_px": 1e-7, "subsamples": 4}
+            monkeypatch.setattr(refine, "MODEL_COARSE_STEPS", 3)
+            a = _fit(img, d, fast, **kw)
+            monkeypatch.setattr(refine, "MODEL_COARSE_STEPS", 0)
+            b = _fit(img, d, fast, **kw)
+            assert not np.array_equal(a, d.corners_px)
+            assert np.max(np.abs(a - b)) < 1e-5, (fast, np.max(np.abs(a - b)))
+
+
+def test_subsample_spacing_accuracy_against_truth(cases, monkeypatch) -> None:
+    """The default sub-sampling (spacing <= refine.MODEL_SPACING_CELLS = 0.2 cell) against
+    the previous 0.13 cell on independent renders (6x supersampled, 1 DN noise, 0.35-0.8
+    m, up to 50 deg): corner RMS against the exact corners below 0.05 px and at most 15 %
+    above the finer sampling's (measured: rendered QVGA 0.0357 against 0.0347 px)."""
+    def rms(spacing: float) -> float:
+        monkeypatch.setattr(refine, "MODEL_SPACING_CELLS", spacing)
+        e = [np.sum((_fit(img, d, True) - tc) ** 2, axis=1) for img, d, tc in cases]
+        return float(np.sqrt(np.mean(e)))
+
+    now, fine = rms(0.2), rms(0.13)
+    assert now < 0.05 and now < 1.15 * fine, (now, fine)
+
+
+def test_fit_samples_same_as_numpy() -> None:
+    """The compiled gathering of the fit's pixels and sub-samples (_kernels.fit_samples)
+    gives the bits of its NumPy form."""
+    rng = np.random.default_rng(3)
+    gray = rng.integers(0, 256, (60, 80), dtype=np.uint8)
+    x0, y0, x1, y1, n = 10, 7, 41, 30, 3
+    pu = refine._undistorted_block(INTR, 1, x0, y0, x1, y1).reshape(-1, 2)
+    sub = refine._undistorted_block(INTR, n, x0, y0, x1, y1).reshape(-1, n * n, 2)
+    quad = np.array([[14.0, 9.0], [39.0, 12.0], [37.0, 29.0], [12.0, 27.0]])
+    mid = quad.mean(axis=0)
+    lines = np.empty((4, 4))
+    inside = np.ones(len(pu), dtype=bool)
+    for i in range(4):
+        a, b = quad[i], quad[(i + 1) % 4]
+        dd = (b - a) / np.linalg.norm(b - a)
+        nn = np.array([-dd[1], dd[0]])
+        nn = -nn if nn @ (mid - a) < 0 else nn
+        lines[i] = nn[0], nn[1], a[0], a[1]
+        inside &= (pu[:, 0] - a[0]) * nn[0] + (pu[:, 1] - a[1]) * nn[1] > 0.75
+    c0, s0 = mid, 12.5
+    img, sx, sy, sxc, syc = _kernels.fit_samples(gray, np.ascontiguousarray(pu),
+                                                 np.ascontiguousarray(sub), x0, y0,
+                                                 x1 - x0 + 1, lines, 0.75, c0[0], c0[1], s0)
+    idx = np.flatnonzero(inside)
+    assert 50 < len(idx) < len(pu)
+    bw = x1 - x0 + 1
+    assert np.array_equal(img, gray[y0 + idx // bw, x0 + idx % bw].astype(np.float64))
+    assert np.array_equal(sx, ((sub[idx][:, :, 0] - c0[0]) / s0).ravel())
+    assert np.array_equal(sy, ((sub[idx][:, :, 1] - c0[1]) / s0).ravel())
+    assert np.array_equal(sxc, (pu[idx, 0] - c0[0]) / s0)
+    assert np.array_equal(syc, (pu[idx, 1] - c0[1]) / s0)

@@ -210,16 +210,16 @@ def _corners_of(g, tn_inv, qb):  # pragma: no cover
 
 
 @njit(cache=True, nogil=True)
-def model_fit_loop(tex, sx, sy, nsub, scale, off, img, g0, p0, tn_inv, qb, kk,
-                   iterations, tol, max_move):  # pragma: no cover
-    """The Gauss-Newton iteration of ``fit_tag_model`` (compiled, same steps as its
-    Python form): per step :func:`model_accumulate`, the levels (black level free,
-    blur weights >= 0: :func:`nnls_gram` of the centred normal equations), the
-    residuals, the weight-mixed Jacobian and the 8 x 8 normal equations; stops when no
-    corner moves more than ``tol`` and fails (ok False) when a step is singular, not
-    finite or moves a corner by ``max_move`` or more.
+def _gauss_newton(tex, sx, sy, nsub, scale, off, img, g0, p0, tn_inv, qb, kk,
+                  iterations, tol, max_move):  # pragma: no cover
+    """Gauss-Newton steps of the whole-tag fit on one set of sub-samples (compiled):
+    per step :func:`model_accumulate`, the levels (black level free, blur weights
+    >= 0: :func:`nnls_gram` of the centred normal equations), the residuals, the
+    weight-mixed Jacobian and the 8 x 8 normal equations; stops when no corner moves
+    more than ``tol`` and fails (ok False) when a step is singular, not finite or
+    moves a corner by ``max_move`` or more.
 
-    Returns (corners (4, 2) in ideal pixels, ok).
+    Returns (g (9,), corners (4, 2) in ideal pixels, ok, last step [px]).
     """
     npix = img.shape[0]
     m_buf = np.empty((npix, kk))
@@ -227,6 +227,7 @@ def model_fit_loop(tex, sx, sy, nsub, scale, off, img, g0, p0, tn_inv, qb, kk,
     g = g0.copy()
     p = p0.copy()
     im = img.mean()
+    moved = np.inf
     for _ in range(iterations):
         model_accumulate(tex, g, sx, sy, nsub, scale, off, m_buf, j_buf)
         mm = np.zeros(kk)
@@ -268,18 +269,87 @@ def model_fit_loop(tex, sx, sy, nsub, scale, off, img, g0, p0, tn_inv, qb, kk,
                 jtj[c, e] = jtj[e, c]
         step, ok = _solve_small(jtj, jtr)
         if not ok or not np.all(np.isfinite(step)):
-            return p, False
+            return g, p, False, moved
         g_new = g.copy()
         for c in range(8):
             g_new[c] += step[c]
         p_new, ok = _corners_of(g_new, tn_inv, qb)
         if not ok:
-            return p, False
+            return g, p, False, moved
         moved = np.abs(p_new - p).max()
         if not moved < max_move:
-            return p, False
+            return g, p, False, moved
         g = g_new
         p = p_new
         if moved < tol:
             break
-    return p, True
+    return g, p, True, moved
+
+
+@njit(cache=True, nogil=True)
+def model_fit_loop(tex, sx, sy, nsub, scale, off, img, g0, p0, tn_inv, qb, kk,
+                   iterations, tol, max_move, sx_c, sy_c, nsub_c, coarse_iterations,
+                   coarse_tol):  # pragma: no cover
+    """The Gauss-Newton iteration of ``fit_tag_model`` (compiled, the same steps as its
+    Python form), coarse to fine: first up to ``coarse_iterations`` steps on the coarse
+    sub-samples ``sx_c, sy_c`` (``nsub_c`` a pixel, e.g. the pixel centres), until a
+    step moves no corner more than ``coarse_tol``, then up to ``iterations`` steps on
+    the fine ones (:func:`_gauss_newton`) from where the coarse steps ended (from the
+    start if they failed). The fine steps alone decide the result: the coarse ones only
+    start them closer (a coarse step costs 1 / (N^2 / nsub_c) of a fine one).
+
+    Returns (corners (4, 2) in ideal pixels, ok).
+    """
+    g = g0
+    p = p0
+    if coarse_iterations > 0:
+        gc, pc, okc, _ = _gauss_newton(tex, sx_c, sy_c, nsub_c, scale, off, img, g0, p0,
+                                       tn_inv, qb, kk, coarse_iterations, coarse_tol,
+                                       max_move)
+        if okc:
+            g = gc
+            p = pc
+    g, p, ok, _ = _gauss_newton(tex, sx, sy, nsub, scale, off, img, g, p, tn_inv, qb, kk,
+                                iterations, tol, max_move)
+    return p, ok
+
+
+
+@njit(cache=True, nogil=True)
+def fit_samples(gray, pu, sub, x0, y0, bw, lines, margin, c0x, c0y, s0):  # pragma: no cover
+    """The whole-tag fit's data in one pass over a block of pixels (compiled; the same
+    numbers as the NumPy form it replaced). The block: pixels (x0, y0) + row-major, ``bw``
+    a row; ``pu`` (P, 2) their undistorted centres, ``sub`` (P, nsub, 2) their
+    undistorted sub-samples. A pixel is used when its centre lies more than ``margin``
+    inside all four lines (``lines`` (4, 4): inward unit normal nx, ny and a point ax,
+    ay of each: (p - a) . n > margin). Returns, for the used pixels in block order, their
+    grey levels img (n,), their sub-samples normalised about the tag ((p - c0) / s0),
+    sx, sy (n * nsub,), and their centres normalised, sx_c, sy_c (n,)."""
+    npts = pu.shape[0]
+    nsub = sub.shape[1]
+    keep = np.empty(npts, np.int64)
+    n = 0
+    for i in range(npts):
+        ok = True
+        for k in range(4):
+            d = (pu[i, 0] - lines[k, 2]) * lines[k, 0] + (pu[i, 1] - lines[k, 3]) * lines[k, 1]
+            if not d > margin:
+                ok = False
+                break
+        if ok:
+            keep[n] = i
+            n += 1
+    img = np.empty(n)
+    sx = np.empty(n * nsub)
+    sy = np.empty(n * nsub)
+    sxc = np.empty(n)
+    syc = np.empty(n)
+    for j in range(n):
+        i = keep[j]
+        img[j] = gray[y0 + i // bw, x0 + i % bw]
+        for m in range(nsub):
+            sx[j * nsub + m] = (sub[i, m, 0] - c0x) / s0
+            sy[j * nsub + m] = (sub[i, m, 1] - c0y) / s0
+        sxc[j] = (pu[i, 0] - c0x) / s0
+        syc[j] = (pu[i, 1] - c0y) / s0
+    return img, sx, sy, sxc, syc

@@ -43,11 +43,19 @@ _UGRID_MAX_ENTRIES = 8
 _UGRID_MAX_POINTS = 1_400_000          # per map (QVGA up to N = 4: 22 MB)
 
 
+_OFFSETS: dict[int, np.ndarray] = {}
+
+
 def _subsample_offsets(n: int) -> np.ndarray:
-    """(N * N, 2) offsets of an N x N sub-sample grid in a pixel (x fastest)."""
-    o = (np.arange(n) + 0.5) / n - 0.5
-    ox, oy = np.meshgrid(o, o)
-    return np.column_stack([ox.ravel(), oy.ravel()])
+    """(N * N, 2) offsets of an N x N sub-sample grid in a pixel (x fastest; remembered
+    per N, read-only)."""
+    if n not in _OFFSETS:
+        o = (np.arange(n) + 0.5) / n - 0.5
+        ox, oy = np.meshgrid(o, o)
+        off = np.column_stack([ox.ravel(), oy.ravel()])
+        off.flags.writeable = False
+        _OFFSETS[n] = off
+    return _OFFSETS[n]
 
 
 def _undistorted_block(intr: CameraIntrinsics | None, n: int, x0: int, y0: int, x1: int,
@@ -61,9 +69,9 @@ def _undistorted_block(intr: CameraIntrinsics | None, n: int, x0: int, y0: int, 
     undistortion of every sub-sample was 40 % of the whole-tag fit's time.
     """
     off = _subsample_offsets(n)
-    ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
     if intr is None or not np.any(intr.D) or intr.width * intr.height * n * n \
             > _UGRID_MAX_POINTS:
+        ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
         pts = np.stack([xs, ys], axis=-1).astype(np.float64)[:, :, None, :] + off
         return _normalised(pts.reshape(-1, 2), intr).reshape(pts.shape)
     key = (intr, n)
@@ -75,6 +83,7 @@ def _undistorted_block(intr: CameraIntrinsics | None, n: int, x0: int, y0: int, 
     blk = grid[y0:y1 + 1, x0:x1 + 1]
     miss = np.isnan(blk[:, :, 0, 0])
     if miss.any():
+        ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
         pts = np.stack([xs[miss], ys[miss]], axis=-1).astype(np.float64)[:, None, :] + off
         blk[miss] = _normalised(pts.reshape(-1, 2), intr).reshape(pts.shape)
     return blk
@@ -165,6 +174,31 @@ _MODEL_PAD_CELLS = 1
 _MODEL_PLANES: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
 _MODEL_PLANES_MAX = 32        # tag ids cached (5 MB each)
 _MODEL_TEX: dict[int, np.ndarray] = {}
+#: sub-sample spacing bound [cells] along the tag's shortest side (N = ceil(8 /
+#: (spacing x side)), 2..8 a pixel axis). Rendered QVGA, 0.25-1.0 m, 0-60 deg (110 tags,
+#: /tmp experiment reproduced by bench/detection_speed.py --spacing): corner RMS 0.0347 px
+#: at 0.13 cell, 0.0357 at 0.2, 0.0369 at 0.25, 0.048 at 0.3 (N = 1 on big tags); at
+#: 0.5 m 0.0245 / 0.0254 px. 0.2 cell takes a 20 px tag from 16 to 4 sub-samples a pixel.
+MODEL_SPACING_CELLS = 0.2
+#: the stop [px]: no corner moved more than this in the last step (the steps shrink ~5x
+#: per step, so the corners are within ~1e-3 px of convergence, 4 % of their 0.025 px
+#: error on rendered QVGA tags)
+MODEL_TOL_PX = 5e-3
+#: coarse-to-fine: up to this many Gauss-Newton steps with one sample a pixel (its
+#: centre) before the N x N fine steps, until a step moves no corner more than
+#: MODEL_COARSE_TOL_PX; 0 = fine steps only. The fine steps decide the corners (same
+#: fixed point): the coarse ones cost 1 / N^2 of a step and save about one fine step
+#: from AprilTag's corners (0.15-0.2 px off).
+MODEL_COARSE_STEPS = 3
+MODEL_COARSE_TOL_PX = 0.03
+
+
+def use_previous_fit_settings() -> None:
+    """Set the whole-tag fit's sub-sampling, stop and coarse steps to what they were
+    before (0.13 cell, 1e-3 px, none: the corners of that version, bit for bit,
+    tests/test_detect_speed.py); for benches that compare before and now in one run."""
+    global MODEL_SPACING_CELLS, MODEL_TOL_PX, MODEL_COARSE_STEPS
+    MODEL_SPACING_CELLS, MODEL_TOL_PX, MODEL_COARSE_STEPS = 0.13, 1e-3, 0
 #: the compiled step (:mod:`._kernels`); False: the NumPy / cv2.remap reference
 _FAST_MODEL = True
 # Black square corners TL, TR, BR, BL in model coordinates: cells, x right, y down,
@@ -276,7 +310,7 @@ def fit_tag_model(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
     planes = _model_planes(int(tag_id))
     # Sub-samples per pixel axis: spacing at most 0.13 cell along the shortest side
     # (0.16 cell gave 0.01 px corner biases on oblique flat renders, 0.13 cell 0.002).
-    N = int(subsamples or np.clip(np.ceil(8.0 / (0.13 * sides.min())), 2, 8))
+    N = int(subsamples or np.clip(np.ceil(8.0 / (MODEL_SPACING_CELLS * sides.min())), 2, 8))
     cu = _normalised(c, intrinsics)
     H_img_q = _homography(_Q_BLACK, cu)
     s = 8.0 + 2.0 * MODEL_QUIET_CELLS
@@ -289,28 +323,45 @@ def fit_tag_model(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
     x1, y1 = np.ceil(opd.max(axis=0)).astype(int)
     if x0 < 0 or y0 < 0 or x1 >= w or y1 >= h:
         return c
-    xs, ys = np.meshgrid(np.arange(x0, x1 + 1), np.arange(y0, y1 + 1))
-    pix = np.column_stack([xs.ravel(), ys.ravel()]).astype(np.float64)
     pu = _undistorted_block(intrinsics, 1, x0, y0, x1, y1).reshape(-1, 2)
-    inside = np.ones(len(pix), dtype=bool)
     mid = op.mean(axis=0)
+    lines = np.empty((4, 4))
     for i in range(4):
         a, b = op[i], op[(i + 1) % 4]
         d = (b - a) / np.linalg.norm(b - a)
         n = np.array([-d[1], d[0]])
         if n @ (mid - a) < 0:
             n = -n
-        inside &= (pu - a) @ n > margin_px
-    pix = pix[inside]
-    npix = len(pix)
-    if npix < 64:
-        return c
-    img = gray[pix[:, 1].astype(int), pix[:, 0].astype(int)].astype(np.float64)
-    sub_u = _undistorted_block(intrinsics, N, x0, y0, x1, y1).reshape(-1, N * N, 2)[inside]
+        lines[i] = n[0], n[1], a[0], a[1]
+    sub_all = _undistorted_block(intrinsics, N, x0, y0, x1, y1).reshape(-1, N * N, 2)
     # Sub-sample coordinates normalised about the tag (conditioning of the 8 unknowns).
     c0, s0 = cu.mean(axis=0), 0.5 * float(sides.mean())
+    fast = _FAST_MODEL and _kernels is not None
+    if fast:
+        img, sx, sy, sx_c, sy_c = _kernels.fit_samples(
+            gray, np.ascontiguousarray(pu), np.ascontiguousarray(sub_all), int(x0), int(y0),
+            int(x1 - x0 + 1), lines, float(margin_px), float(c0[0]), float(c0[1]), s0)
+        npix = len(img)
+    else:
+        inside = np.ones(len(pu), dtype=bool)
+        for nx, ny, ax, ay in lines:
+            inside &= (pu[:, 0] - ax) * nx + (pu[:, 1] - ay) * ny > margin_px
+        idx = np.flatnonzero(inside)
+        npix = len(idx)
+        bw = x1 - x0 + 1                  # pixels of the block, row-major
+        img = gray[y0 + idx // bw, x0 + idx % bw].astype(np.float64)
+        sub_u = sub_all[idx]
+        sx = ((sub_u[:, :, 0] - c0[0]) / s0).ravel()
+        sy = ((sub_u[:, :, 1] - c0[1]) / s0).ravel()
+        pc = pu[idx]
+        sx_c = (pc[:, 0] - c0[0]) / s0
+        sy_c = (pc[:, 1] - c0[1]) / s0
+    if npix < 64:
+        return c
     Tn = np.array([[1.0 / s0, 0.0, -c0[0] / s0], [0.0, 1.0 / s0, -c0[1] / s0], [0, 0, 1.0]])
-    sx, sy = ((sub_u.reshape(-1, 2) - c0) / s0).T
+    # the coarse steps' samples: the pixel centres (they pay from N = 3: at N = 2 a
+    # coarse step costs about what the fine step it saves does)
+    coarse = MODEL_COARSE_STEPS if N > 2 else 0
     shape = (npix, N * N)
     G = np.linalg.inv(Tn @ H_img_q)   # normalised image -> model cells
     G = G / G[2, 2]
@@ -320,7 +371,7 @@ def fit_tag_model(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
         H = np.linalg.inv(Tn) @ np.linalg.inv(G)
         return cv2.perspectiveTransform(_Q_BLACK.reshape(-1, 1, 2), H).reshape(-1, 2)
 
-    def sample(G: np.ndarray):
+    def sample(G: np.ndarray, sx: np.ndarray, sy: np.ndarray, shape: tuple):
         den = G[2, 0] * sx + G[2, 1] * sy + 1.0
         qx = (G[0, 0] * sx + G[0, 1] * sy + G[0, 2]) / den
         qy = (G[1, 0] * sx + G[1, 1] * sy + G[1, 2]) / den
@@ -335,20 +386,43 @@ def fit_tag_model(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
                                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                                for i in range(0, mx.shape[0], step)], axis=0)
 
-    fast = _FAST_MODEL and _kernels is not None
     if fast:
         # the same iteration compiled (_kernels.model_fit_loop)
         p, ok = _kernels.model_fit_loop(
-            _model_texture(int(tag_id)), np.ascontiguousarray(sx), np.ascontiguousarray(sy),
-            N * N, float(R), float(off), np.ascontiguousarray(img),
+            _model_texture(int(tag_id)), sx, sy, N * N, float(R), float(off), img,
             np.ascontiguousarray(G, dtype=np.float64).ravel(), np.ascontiguousarray(cu),
             np.linalg.inv(Tn), _Q_BLACK, len(planes), int(iterations),
-            float(tol_px if tol_px is not None else 1e-3), float(max_move_px))
+            float(tol_px if tol_px is not None else MODEL_TOL_PX), float(max_move_px),
+            sx_c, sy_c, 1, int(coarse), float(MODEL_COARSE_TOL_PX))
         if not ok:
             return c
         iterations = 0
-    for _ in range(iterations):          # the reference path (NumPy / cv2.remap)
-        den, qx, qy, mx, my = sample(G)
+    # the reference path (NumPy / cv2.remap): coarse steps, then fine ones
+    fine = (sx, sy, shape)
+    stages = [((sx_c, sy_c, (npix, 1)), coarse, MODEL_COARSE_TOL_PX, True),
+              (fine, iterations, tol_px if tol_px is not None else 1e-4, False)]
+    for (sx, sy, shape), n_steps, tol, soft in stages if iterations else ():
+        G0, p0 = G, p
+        G, p, ok = _reference_steps(sample, remap, corners, planes, img, G, p, sx, sy,
+                                    shape, n_steps, tol, max_move_px)
+        if not ok:
+            if not soft:
+                return c
+            G, p = G0, p0          # a failed coarse stage: the fine steps from the start
+    out = _distort(p, intrinsics)
+    if not np.all(np.isfinite(out)) or np.max(np.linalg.norm(out - c, axis=1)) > max_move_px:
+        return c
+    return out
+
+
+def _reference_steps(sample, remap, corners, planes, img, G, p, sx, sy, shape, iterations,
+                     tol, max_move_px):
+    """Gauss-Newton steps of :func:`fit_tag_model`'s reference path (NumPy / cv2.remap)
+    on one set of sub-samples; returns (G, corners, ok)."""
+    npix, nsub = shape
+    R = MODEL_PX_PER_CELL
+    for _ in range(iterations):
+        den, qx, qy, mx, my = sample(G, sx, sy, shape)
         M = np.column_stack([remap(p[0], mx, my).mean(axis=1, dtype=np.float64)
                              for p in planes])
         # black level free, blur weights >= 0 (a mixture of blurs: unconstrained
@@ -363,23 +437,20 @@ def fit_tag_model(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
         ex, ey = gx / den, gy / den
         J = np.column_stack([ex * sx, ex * sy, ex, ey * sx, ey * sy, ey,
                              -(ex * qx + ey * qy) * sx, -(ex * qx + ey * qy) * sy])
-        J = J.reshape(npix, N * N, 8).mean(axis=1)
+        J = J.reshape(npix, nsub, 8).mean(axis=1)
         step = np.linalg.lstsq(J, r, rcond=None)[0]
         if not np.all(np.isfinite(step)):
-            return c
+            return G, p, False
         try:
             G_new = G + np.append(step, 0.0).reshape(3, 3)
             p_new = corners(G_new)
         except np.linalg.LinAlgError:
-            return c
+            return G, p, False
         moved = float(np.max(np.abs(p_new - p)))
         if not moved < max_move_px:
-            return c
+            return G, p, False
         G = G_new
         p = p_new
-        if moved < (tol_px if tol_px is not None else 1e-4):
+        if moved < tol:
             break
-    out = _distort(p, intrinsics)
-    if not np.all(np.isfinite(out)) or np.max(np.linalg.norm(out - c, axis=1)) > max_move_px:
-        return c
-    return out
+    return G, p, True
