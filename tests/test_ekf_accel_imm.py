@@ -155,11 +155,12 @@ def test_imm_50_runs_consistent(name, ratio):
 
 @pytest.mark.slow
 def test_imm_50_runs_steps_tracked():
-    """The abrupt starts and stops: no divergence, no re-initialisation, under 1 % gated.
-    Known limitation: the IMM's mean NEES (3.97 over 50 runs) is just above the 95 % band
-    (3.72): neither mode models a step in acceleration; the bound below is that figure's."""
+    """The abrupt starts and stops: no divergence, no re-initialisation, under 1 % gated,
+    mean NEES inside its 95 % band (3.05 in 2.36-3.72 over 50 runs with steps.toml's
+    manoeuvring mode tau = 2 s, sigma = 7 mm/s^2; the sinusoid's tau = 10 s / 6 mm/s^2
+    gave 3.97: its acceleration lagged each step for seconds)."""
     sc = load_scenario(str(EST_DIR / "steps.toml"))
     r = run_montecarlo(replace(sc, estimator=replace(sc.estimator, target_model="imm")), 50)
     assert r.diverged == 0 and r.reinit == 0
     assert r.gated < 0.01 * r.accepted
-    assert r.nees_mean < 4.2
+    assert r.nees_bounds[0] <= r.nees_mean <= r.nees_bounds[1]
