@@ -166,3 +166,25 @@ def test_refuses_what_it_does_not_model_and_late_measurements():
         v.predict_thrust(0.5, np.zeros(4))
     with pytest.raises(ValueError, match="observer_accel"):
         b.predict_to([0], 2.0, np.array([[np.nan, 0.0, 0.0]]))
+
+
+def test_van_loan_batch_equals_van_loan():
+    """The term-by-term series against model.van_loan's block exponential, over the
+    Taylor range (several term counts) and the expm range."""
+    from tpods_vision.estimation.batch import jac_cont_batch, van_loan_batch
+    from tpods_vision.estimation.model import jac_cont, q_cont, van_loan
+
+    cfg = EstimatorConfig(q_target_accel=1e-5, q_target_alpha=1e-4)
+    rng = np.random.default_rng(9)
+    x = rng.normal(size=(30, 7)) * [0.5, 0.5, 2, 0.05, 0.05, 0.5, 0.5]
+    u = rng.normal(size=(30, 3)) * 0.01
+    ut = np.zeros((30, 3))
+    h = np.concatenate([np.full(10, 0.05), np.full(10, 1e-4), np.full(10, 0.9)])
+    x[20:, 5] = 3.0                                    # ||M|| > 0.5: expm rows
+    A = jac_cont_batch(x, u, ut)
+    Qc = q_cont(cfg)
+    got = van_loan_batch(A, Qc, h)
+    for r in range(30):
+        np.testing.assert_array_equal(A[r], jac_cont(x[r], u[r], ut[r]))
+        ref = van_loan(A[r], Qc, h[r])
+        np.testing.assert_allclose(got[r], ref, rtol=1e-12, atol=1e-14 * np.abs(ref).max())

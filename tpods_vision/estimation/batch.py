@@ -116,39 +116,54 @@ def rk4_step_batch(x: np.ndarray, u: np.ndarray, ut: np.ndarray, h: np.ndarray
 
 
 def van_loan_batch(A: np.ndarray, Qc: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """:func:`~tpods_vision.estimation.model.van_loan` over rows: A (K, n, n), one Qc
-    (n, n), h (K,) -> Q_d (K, n, n); each row's Taylor series has that row's number of
-    terms (the same rule), rows with ||M||_1 > 0.5 use ``scipy.linalg.expm``."""
+    """Q_d = int_0^h e^{A s} Qc e^{A^T s} ds over rows: A (K, n, n), one Qc (n, n),
+    h (K,) -> (K, n, n).
+
+    The integrand's Taylor series integrated term by term,
+    Q_d = sum_k Q_k h^(k+1) / (k+1)!, Q_0 = Qc, Q_k = A Q_(k-1) + Q_(k-1) A^T (the k-th
+    derivative of e^{A s} Qc e^{A^T s} at 0): the series of
+    :func:`~tpods_vision.estimation.model.van_loan`'s block exponential
+    [[-A, Qc], [0, A^T]] h, whose Q_d = E_22^T E_12 has these terms, with n x n products
+    instead of 2n x 2n ones. Each row has the number of terms m that rule gives for its
+    block (||M||_1 <= 0.5, remainder below 1e-17); rows with ||M||_1 > 0.5 use van_loan's
+    ``scipy.linalg.expm``. Equal to van_loan to rounding (tests)."""
     K, n, _ = A.shape
     hm = h[:, None, None]
-    M = np.zeros((K, 2 * n, 2 * n))
-    M[:, :n, :n] = -A * hm
-    M[:, :n, n:] = Qc[None] * hm
-    M[:, n:, n:] = np.swapaxes(A, 1, 2) * hm
-    nrm = np.abs(M).sum(axis=1).max(axis=1)
-    terms = np.zeros(K, dtype=np.int64)
-    for r in range(K):
-        if nrm[r] <= 0.5:
-            m, bound = 1, float(nrm[r])
-            while m < 12 and bound * nrm[r] / (m + 1) > 1e-17:
-                m += 1
-                bound *= nrm[r] / m
-            terms[r] = m
-    E = np.broadcast_to(np.eye(2 * n), M.shape).copy()
-    taylor = terms > 0
+    # ||M||_1 of the block matrix: its column sums, left block columns |A| h, right
+    # block columns |Qc| h + |A^T| h
+    absA = np.abs(A)
+    left = absA.sum(axis=1) * h[:, None]
+    right = (np.abs(Qc).sum(axis=0)[None, :] + absA.sum(axis=2)) * h[:, None]
+    nrm = np.maximum(left.max(axis=1), right.max(axis=1))
+    terms = np.ones(K, dtype=np.int64)
+    bound = nrm.copy()
+    grow = np.ones(K, dtype=bool)
+    for m in range(1, 12):                  # van_loan's rule, row by row
+        grow &= bound * nrm / (m + 1) > 1e-17
+        if not grow.any():
+            break
+        terms[grow] += 1
+        bound = np.where(grow, bound * nrm / (m + 1), bound)
+    Qd = np.zeros((K, n, n))
+    taylor = nrm <= 0.5
     if taylor.any():
-        Mt = M[taylor]
-        mt = terms[taylor]
-        Et = E[taylor]
-        term = Et.copy()
+        At, ht, mt = A[taylor], hm[taylor], terms[taylor]
+        Qk = np.broadcast_to(Qc, At.shape).copy()
+        coef = ht.copy()                    # h^(k+1) / (k+1)!
+        acc = Qk * coef
         for k in range(1, int(mt.max()) + 1):
-            term = term @ Mt * (1.0 / k)
-            use = (mt >= k)[:, None, None]
-            Et = np.where(use, Et + term, Et)
-        E[taylor] = Et
+            AQ = At @ Qk
+            Qk = AQ + np.swapaxes(AQ, 1, 2)
+            coef = coef * ht / (k + 1)
+            acc = np.where((mt >= k)[:, None, None], acc + Qk * coef, acc)
+        Qd[taylor] = acc
     for r in np.flatnonzero(~taylor):
-        E[r] = scipy.linalg.expm(M[r])
-    Qd = np.swapaxes(E[:, n:, n:], 1, 2) @ E[:, :n, n:]
+        M = np.zeros((2 * n, 2 * n))
+        M[:n, :n] = -A[r] * h[r]
+        M[:n, n:] = Qc * h[r]
+        M[n:, n:] = A[r].T * h[r]
+        E = scipy.linalg.expm(M)
+        Qd[r] = E[n:, n:].T @ E[:n, n:]
     return 0.5 * (Qd + np.swapaxes(Qd, 1, 2))
 
 
