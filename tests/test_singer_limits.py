@@ -80,3 +80,15 @@ def test_gated_by_mode_for_the_imm_only(capsys):
     assert main(["estimate", "--scenario", str(EST_DIR / "steps.toml"), "--runs", "1",
                  "--model", "imm"]) == 0
     assert "gated by mode" in capsys.readouterr().out
+
+
+def test_relative_ekf_refuses_the_imm_config():
+    """A single RelativeEKF built from an "imm" config would silently run one mode:
+    refused, with make_filter named; make_filter builds the IMM."""
+    from tpods_vision.estimation.filter import RelativeEKF
+    from tpods_vision.estimation.imm import IMMRelativeEKF, make_filter
+
+    cfg = EstimatorConfig(target_model="imm")
+    with pytest.raises(ValueError, match="make_filter"):
+        RelativeEKF(cfg)
+    assert isinstance(make_filter(cfg), IMMRelativeEKF)

@@ -68,6 +68,11 @@ class RelativeEKF(TrackManager, EventReplay):
 
     def __init__(self, cfg: EstimatorConfig | None = None, plant: Plant | None = None):
         self.cfg = cfg or EstimatorConfig()
+        if self.cfg.target_model == "imm":
+            # one filter is one model: silently running the manoeuvring mode alone would
+            # not be the IMM the config asks for
+            raise ValueError("RelativeEKF runs one target model; target_model = 'imm' is "
+                             "estimation.imm.make_filter (IMMRelativeEKF)")
         self.plant = plant or Plant()
         n = self.cfg.dim_x
         self._kf = _FilterpyEKF(dim_x=n, dim_z=3)
