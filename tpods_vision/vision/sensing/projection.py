@@ -162,6 +162,9 @@ class ProjectionConfig:
         The batched solve's Levenberg-Marquardt compiled per candidate
         (``solve_single_batch(compiled=True)``: the same steps, equal to rounding; tested
         in tests/test_pnp_batch_compiled.py); false: numpy over all candidates.
+    compiled_occlusion : bool
+        The occlusion ray casts compiled (:func:`segments_blocked_compiled`, the same
+        booleans); false: :func:`segments_blocked_batch` in numpy.
     """
 
     corner_sigma_px: float | None = field(default=None, metadata=bounds(0.0, 100.0))
@@ -173,6 +176,7 @@ class ProjectionConfig:
     rolling_shutter: bool = True
     batched_pnp: bool = True
     compiled_pnp: bool = True
+    compiled_occlusion: bool = True
 
     def __post_init__(self) -> None:
         for k in ("corner_sigma_px", "min_side_px", "max_view_angle_deg", "near_m"):
@@ -324,6 +328,26 @@ def segments_blocked_batch(origins_w: np.ndarray, points_w: np.ndarray,
     return out
 
 
+def segments_blocked_compiled(origins_w: np.ndarray, points_w: np.ndarray,
+                              boxes_T_b_w: np.ndarray, box_ok: np.ndarray, half: float,
+                              eps: float = 1e-6) -> np.ndarray:
+    """:func:`segments_blocked_batch` compiled (``_projection_kernels``: the same broad
+    phase and slab test per segment and box, the first blocking box ends a segment;
+    tested to give the same booleans)."""
+    from tpods_vision.vision.sensing._projection_kernels import segments_blocked
+
+    o_w = np.ascontiguousarray(origins_w, dtype=np.float64).reshape(-1, 3)
+    q_w = np.ascontiguousarray(points_w, dtype=np.float64).reshape(-1, 3)
+    T = np.ascontiguousarray(boxes_T_b_w, dtype=np.float64).reshape(-1, 4, 4)
+    out = np.zeros(len(q_w), dtype=bool)
+    if len(q_w) == 0 or len(T) == 0:
+        return out
+    centres = np.ascontiguousarray(invert(T)[:, :3, 3])
+    segments_blocked(o_w, q_w, T, centres, np.ascontiguousarray(box_ok, dtype=np.bool_),
+                     float(half), float(eps), out)
+    return out
+
+
 @dataclass(frozen=True)
 class ProjectedTags:
     """Tags in view of a set of cameras at one instant (one row per camera-tag pair).
@@ -394,6 +418,9 @@ class CornerProjector:
                                     for s in self.tags])                      # (T, 9, 4)
         self._T_b_c = np.array([c.T_b_c for c in self.cameras])
         self.r_max = monotonic_radius(intrinsics.dist)
+        if self.cfg.occlusion and self.cfg.compiled_occlusion:     # numba's one-time load
+            segments_blocked_compiled(np.zeros((1, 3)), np.ones((1, 3)),
+                                      np.eye(4)[None], np.ones((1, 1), dtype=bool), 0.05)
 
     def project(self, states: np.ndarray, cameras: Sequence[int] | None = None
                 ) -> ProjectedTags:
@@ -442,8 +469,10 @@ class CornerProjector:
             # boxes: every module but the observer (whose cameras look away from it)
             box_ok = np.repeat(self.cam_module[cams][ci][:, None]
                                != np.arange(self.n)[None, :], 9, axis=0)
-            blocked = segments_blocked_batch(origins, samples_w.reshape(-1, 3),
-                                             invert(T_w_b), box_ok, self.edge_m / 2.0)
+            cast = segments_blocked_compiled if cfg.compiled_occlusion \
+                else segments_blocked_batch
+            blocked = cast(origins, samples_w.reshape(-1, 3), invert(T_w_b), box_ok,
+                           self.edge_m / 2.0)
             occluded = blocked.reshape(-1, 9).any(axis=1)
         detected = ~occluded & (side >= cfg.min_side_px)
         angle = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
