@@ -36,9 +36,17 @@ def _dedupe(dets: list[Detection]) -> list[Detection]:
 
 
 class _RoiDetector:
-    """Shared full-frame / ROI logic; subclasses implement ``_detect_gray``."""
+    """Shared full-frame / ROI logic; subclasses implement ``_detect_gray``.
+
+    ``fit_only`` (None: every tag, the default): with ``model_refine``, the whole-tag
+    fit runs only for these tag ids; the others keep their edge-fit corners (or
+    AprilTag's with ``edge_refine`` off), as tags bigger than ``model_max_side_px`` do.
+    A per-detector budget for callers that need the fit's accuracy for some tags only
+    (the swarm's ``fit = "goal"``: the tags of the targets a module's control uses).
+    """
 
     cfg: DetectorConfig
+    fit_only: frozenset[int] | None = None
 
     def _detect_gray(self, gray: np.ndarray, camera: str) -> list[Detection]:
         raise NotImplementedError
@@ -92,8 +100,10 @@ class _RoiDetector:
             # the whole-tag fit starts from AprilTag's corners (it converges to the same
             # corners, within 1e-3 px, tests/test_detect_speed.py); the edge fit runs
             # only for the tags it does not fit: big ones and failures
-            big = [d for d in dets if _max_side_px(d) > self.cfg.model_max_side_px]
-            dets = [d for d in dets if _max_side_px(d) <= self.cfg.model_max_side_px]
+            big = [d for d in dets if _max_side_px(d) > self.cfg.model_max_side_px
+                   or (self.fit_only is not None and d.tag_id not in self.fit_only)]
+            dets = [d for d in dets if _max_side_px(d) <= self.cfg.model_max_side_px
+                    and (self.fit_only is None or d.tag_id in self.fit_only)]
             out = []
             for d in dets:
                 c = _safe_model_fit(gray, d, intrinsics)
@@ -105,8 +115,10 @@ class _RoiDetector:
         if self.cfg.edge_refine:
             dets = [self._edge(gray, d, intrinsics) for d in dets]
         # bounded work per tag: big tags keep their edge-fit corners (model_max_side_px)
-        big = [d for d in dets if _max_side_px(d) > self.cfg.model_max_side_px]
-        dets = [d for d in dets if _max_side_px(d) <= self.cfg.model_max_side_px]
+        big = [d for d in dets if _max_side_px(d) > self.cfg.model_max_side_px
+               or (self.fit_only is not None and d.tag_id not in self.fit_only)]
+        dets = [d for d in dets if _max_side_px(d) <= self.cfg.model_max_side_px
+                and (self.fit_only is None or d.tag_id in self.fit_only)]
         if self.cfg.model_psf:
             dets = [x for x in (_psf_fit(gray, d, intrinsics, self.cfg) for d in dets)
                     if x is not None]
