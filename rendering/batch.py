@@ -14,6 +14,21 @@ renderer's own truth). Each rendered image is the same bits as in the full rende
 instants); a culled camera would have given no detection except a false one (the
 detector never decodes a tag id in an image without tags), so it is a simulation-cost
 option for swarm studies, not a sensor effect. Default "none".
+
+``cull = "no-modules"`` skips only cameras whose view provably holds no other module:
+at every exposure instant the renderer draws (its own motion-blur / rolling-shutter
+instants), each other module's bounding sphere lies wholly beyond one of the tile's
+side planes or the near plane (the test of the renderer's still-camera reuse), so the
+tile holds the table alone. Such an image has no tag in it; a detector that finds no
+tag in a table-only image (tests/test_swarm_render_speed.py checks the shipped swarm
+scenarios and the convoys: every culled camera's real image gives no detection) then
+gives the same (empty) result on the placeholder. Not with distractors on the table
+(they are drawn into table-only tiles): then nothing is culled.
+
+With ``placeholders`` (:meth:`BatchRenderer.render`), a culled camera still appears in
+the frame set, with a uniform (flat) image: a detector returns nothing for it at once
+and a per-camera search schedule (the ROI tracker's full-search counter) advances as
+with the real image, so downstream state is the same bits.
 """
 
 from __future__ import annotations
@@ -24,12 +39,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from tpods_vision.geometry import invert
 from tpods_vision.vision.frames import CameraFrame, FrameSet
 
 from .renderer import Renderer
-from .scene import ModuleState, SceneConfig
+from .scene import ModuleState, SceneConfig, module_pose, propagate_planar
 
-CULL = ("none", "no-tags")
+CULL = ("none", "no-tags", "no-modules")
 
 
 @dataclass(frozen=True)
@@ -44,6 +60,8 @@ class BatchFrames:
         The rendered frames of module k at index k.
     rendered : int
         Cameras drawn (4N without culling).
+    culled : tuple of str
+        Cameras not drawn (placeholders in the frame set, if asked for).
     render_s : float
         Wall time of the call [s].
     """
@@ -52,6 +70,7 @@ class BatchFrames:
     by_module: tuple[tuple[CameraFrame, ...], ...]
     rendered: int
     render_s: float
+    culled: tuple[str, ...] = ()
 
 
 class BatchRenderer:
@@ -63,7 +82,7 @@ class BatchRenderer:
         Created once; its configuration (resolution, sensor, optics) applies.
     scene : SceneConfig
         Table, light, seed; its module list is replaced by the states of each call.
-    cull : {"none", "no-tags"}
+    cull : {"none", "no-tags", "no-modules"}
         See the module docstring.
     """
 
@@ -75,6 +94,7 @@ class BatchRenderer:
         self.cull = cull
         self._projector = None
         self._n = -1
+        self._flat: np.ndarray | None = None
 
     def _scene(self, states: np.ndarray) -> SceneConfig:
         if len(self.scene.modules) != len(states):
@@ -97,29 +117,107 @@ class BatchRenderer:
         cams = self._projector.cameras
         return [cams[i].name for i in sorted(set(pt.camera[~pt.occluded].tolist()))]
 
+    def _cameras_without_modules(self, states: np.ndarray, names: list[str] | None
+                                 ) -> set[str]:
+        """Names of the cameras (of ``names``; None: all) whose tile provably holds no
+        other module at any exposure instant the renderer will draw (module
+        docstring). Empty with distractors on the table."""
+        r = self.renderer
+        scene = self._scene(states)
+        if getattr(scene, "distractors", ()):
+            return set()
+        cams = r.cameras(scene)
+        want = [i for i, c in enumerate(cams) if names is None or c.name in set(names)]
+        if not want or len(states) < 2:
+            return {cams[i].name for i in want} if len(states) < 2 else set()
+        edge = r.module.edge_m
+        T_w_b = np.array([module_pose(st, edge) for st in states])
+        if r.cfg.optics.rolling_shutter.enabled:
+            offsets = r._rs_instants(scene, cams)[0]
+        else:
+            offsets = r._blur_instants(scene, cams, T_w_b)
+        T_sub = np.array([[module_pose(propagate_planar(st, dt)[0], edge) for st in states]
+                          for dt in offsets])                    # (n_blur, K, 4, 4)
+        x0, x1, y0, y1 = r._optics_for(r.intrinsics)[2]
+        planes = np.array([[1.0, 0.0, -x0], [-1.0, 0.0, x1], [0.0, 1.0, -y0],
+                           [0.0, -1.0, y1]])
+        planes /= np.linalg.norm(planes, axis=1, keepdims=True)
+        radius = 0.5 * np.sqrt(3.0) * edge * 1.02 + 1e-3     # cube, tags, LEDs inside
+        near = r.cfg.near_m
+        K = len(states)
+        out = set()
+        for i in want:
+            cam = cams[i]
+            # camera frame <- world at each instant, applied to every module centre
+            T_c_w = np.array([invert(T_sub[k, cam.module] @ cam.T_b_c_true)
+                              for k in range(len(offsets))])
+            p = np.einsum("kij,kmj->kmi", T_c_w[:, :3, :3], T_sub[:, :, :3, 3]) \
+                + T_c_w[:, None, :3, 3]                             # (n_blur, K, 3)
+            beyond = (p[..., 2] < near - radius) | np.any(p @ planes.T < -radius, axis=-1)
+            others = np.arange(K) != cam.module
+            if np.all(beyond[:, others]):
+                out.add(cam.name)
+        return out
+
     def render(self, states: np.ndarray, t: float, cameras: Sequence[str] | None = None,
-               truth: bool = True) -> BatchFrames:
+               truth: bool = True, placeholders: bool = False) -> BatchFrames:
         """Render every (or every non-culled) camera at time ``t`` [s] with the module
         states (N, 6) (x, y, psi [rad], u, v, r [rad/s]). ``cameras``: only these
-        (and, with culling, only those of them in view of a tag); each image the same
-        bits as in the render of all cameras. ``truth`` False: no ground truth
-        (``frameset.truth`` None; same images)."""
+        (and, with culling, only those not culled); each image the same bits as in the
+        render of all cameras. ``truth`` False: no ground truth (``frameset.truth``
+        None; same images). ``placeholders``: culled cameras appear with a flat image
+        (module docstring), in the renderer's camera order."""
         states = np.asarray(states, dtype=np.float64).reshape(-1, 6)
         t0 = time.perf_counter()
-        cams = None if cameras is None else list(cameras)
+        asked = None if cameras is None else list(cameras)
+        cams = asked
+        culled: list[str] = []
         if self.cull == "no-tags":
-            seen = self._visible_cameras(states)
-            cams = seen if cams is None else [c for c in cams if c in set(seen)]
+            seen = set(self._visible_cameras(states))
+            every = [c.name for c in self.renderer.cameras(self._scene(states))] \
+                if asked is None else asked
+            cams = [c for c in every if c in seen]
+            culled = [c for c in every if c not in seen]
+        elif self.cull == "no-modules":
+            empty = self._cameras_without_modules(states, asked)
+            if empty:
+                every = [c.name for c in self.renderer.cameras(self._scene(states))] \
+                    if asked is None else asked
+                cams = [c for c in every if c not in empty]
+                culled = [c for c in every if c in empty]
         if cams is not None and not cams:
             fs = FrameSet(float(t), (), None)
         else:
             fs = self.renderer.render(self._scene(states), float(t), cameras=cams,
                                       truth=truth).frameset
+        rendered = len(fs.frames)
+        if placeholders and culled:
+            fs = self._with_placeholders(fs, states, float(t), set(culled))
         by = [[] for _ in range(len(states))]
         for f in fs.frames:
             by[f.module].append(f)
-        return BatchFrames(fs, tuple(tuple(b) for b in by), len(fs.frames),
-                           time.perf_counter() - t0)
+        return BatchFrames(fs, tuple(tuple(b) for b in by), rendered,
+                           time.perf_counter() - t0, tuple(culled))
+
+    def _with_placeholders(self, fs: FrameSet, states: np.ndarray, t: float,
+                           culled: set[str]) -> FrameSet:
+        r = self.renderer
+        intr = r.intrinsics
+        if self._flat is None or self._flat.shape[:2] != (intr.height, intr.width):
+            shape = (intr.height, intr.width) if r.cfg.sensor.color == "gray" \
+                else (intr.height, intr.width, 3)
+            self._flat = np.zeros(shape, dtype=np.uint8)
+            self._flat.flags.writeable = False
+        have = {f.camera: f for f in fs.frames}
+        frames = []
+        for cam in r.cameras(self._scene(states)):
+            if cam.name in have:
+                frames.append(have[cam.name])
+            elif cam.name in culled:
+                frames.append(CameraFrame(module=cam.module, camera=cam.name,
+                                          image=self._flat, t=t, intrinsics=intr,
+                                          T_b_c=cam.T_b_c_nominal.copy()))
+        return FrameSet(fs.t, tuple(frames), fs.truth)
 
 
 class BatchFrameSource:
@@ -144,5 +242,6 @@ class BatchFrameSource:
                              f"got shape {states.shape}")
         if not np.all(np.isfinite(states)):
             raise ValueError(f"scene poses at t={t!r} s: non-finite module state {states}")
-        self.last = self.batch.render(states, float(t), cameras=cameras, truth=self.truth)
+        self.last = self.batch.render(states, float(t), cameras=cameras, truth=self.truth,
+                                      placeholders=True)
         return self.last.frameset

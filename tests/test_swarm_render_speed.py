@@ -150,3 +150,127 @@ def test_reserve_model_cache_grows_only():
     assert (refine._MODEL_PLANES_MAX, refine._UGRID_MAX_POINTS) == (n0 + 7, p0 + 11)
     refine.reserve_model_cache(1, grid_points=1)
     assert (refine._MODEL_PLANES_MAX, refine._UGRID_MAX_POINTS) == (n0 + 7, p0 + 11)
+
+
+def test_cull_no_modules_same_bits(convoy4, plain):
+    """cull = "no-modules" (table-only cameras not drawn, flat placeholders): the
+    measurements and detection counts are the plain path's bits, and cameras were
+    culled (the convoy's side cameras see no module)."""
+    s = _sensor(convoy4, workers=2, cull="no-modules")
+    try:
+        assert _measure(s) == plain
+        assert len(s.source.last.culled) >= 6
+        assert s.source.last.rendered + len(s.source.last.culled) == 16
+    finally:
+        s.close()
+
+
+def _scenario(name):
+    from tpods_vision.resources import config_path
+    from tpods_vision.swarm.scenario import load_swarm
+
+    return load_swarm(config_path("scenarios", f"{name}.toml"))
+
+
+@pytest.mark.parametrize("case", ["convoy-16", "formation-4", "handoff", "relay-3",
+                                  "assemble-3"])
+def test_culled_cameras_real_images_have_no_detection(case):
+    """The premise of "no-modules": every camera it culls would have shown the table
+    alone, and the detector finds nothing in those real images (at the scenario's
+    start and moved; full-frame search, as the ROI tracker's full search)."""
+    from tpods_vision.rendering.batch import BatchRenderer
+
+    from tpods_vision.vision.detection import make_detector
+
+    sc = convoy_scenario(16, mode="vision") if case == "convoy-16" else _scenario(case)
+    s = _sensor(sc, workers=1)
+    b = s.source.batch
+    cull = BatchRenderer(b.renderer, b.scene, cull="no-modules")
+    det = make_detector(s.estimators[min(s.estimators)].cfg.detector)
+    st0 = initial_states(sc)
+    checked = 0
+    for k, t in enumerate((0.0, 0.3)):
+        st = st0.copy()
+        st[:, 2] += 0.15 * k * np.sin(np.arange(len(st)))      # turned a little
+        culled = cull._cameras_without_modules(st, None)
+        full = b.render(st, t, truth=False).frameset
+        for f in full.frames:
+            if f.camera in culled:
+                assert det.detect(f.image, f.camera, intrinsics=f.intrinsics) == [], f.camera
+                checked += 1
+    assert checked >= (20 if case == "convoy-16" else 1)
+
+
+def test_goal_targets():
+    """The goal frame, or for a goal via a neighbour that neighbour, and the sharer's
+    track of the goal frame; passive modules and table goals: none."""
+    from tpods_vision.swarm.assemble import goal_targets
+
+    relay = _scenario("relay-3")
+    g = goal_targets(relay)
+    a, b, c = (relay.index(x) for x in ("A", "B", "C"))
+    assert g[a] == {b} and g[b] == {c} and g[c] == set()
+    conv = convoy_scenario(4)
+    assert goal_targets(conv) == {0: {1}, 1: {2}, 2: {3}, 3: set()}
+    f4 = _scenario("formation-4")
+    hub = f4.index("hub")
+    assert all(v == {hub} for k, v in goal_targets(f4).items() if k != hub)
+
+
+def test_fit_goal_changes_only_other_tracks(convoy4, plain):
+    """fit = "goal": the goal tracks' measurements keep the plain path's bits (the
+    detections of other tags never enter a goal track's solve); the other tracks'
+    change (edge-fit corners), and stay within 1 mm of the plain ones here."""
+    from tpods_vision.swarm.assemble import goal_targets
+
+    goals = goal_targets(convoy4)
+    s = _sensor(convoy4, workers=2, fit="goal")
+    try:
+        got = _measure(s)
+        assert s.estimators[0].detector.fit_only == frozenset(
+            tid for tid, (mod, _) in s.estimators[0].tag_map.items() if mod == 1)
+    finally:
+        s.close()
+    ms_p = [m for m in plain if len(m) == 7]
+    ms_g = [m for m in got if len(m) == 7]
+    assert [m[:5] for m in ms_p] == [m[:5] for m in ms_g]
+    changed = 0
+    for a, b in zip(ms_p, ms_g, strict=True):
+        if a[1] in goals[a[0]]:
+            assert a == b
+        else:
+            ta = np.frombuffer(a[5][0]).reshape(4, 4)
+            tb = np.frombuffer(b[5][0]).reshape(4, 4)
+            assert np.linalg.norm(ta[:3, 3] - tb[:3, 3]) < 1e-3
+            changed += a != b
+    assert changed >= 1
+
+
+def test_fit_validated(convoy4):
+    with pytest.raises(ValueError, match="fit"):
+        build_vision(convoy4, fit="some")
+
+
+def test_detector_fit_only(convoy4):
+    """fit_only: listed tags get the default (whole-tag fit) corners, the others those of
+    the detector with model_refine off (edge fit), bit for bit; None = every tag."""
+    from dataclasses import replace
+
+    from tpods_vision.vision.detection import DetectorConfig
+    from tpods_vision.vision.detection.backends import AprilTagDetector
+
+    s = _sensor(convoy4, workers=1)
+    f = s.source.frames_at(0.0, cameras=["m0/+x"]).frames[0]
+    base = AprilTagDetector().detect(f.image, intrinsics=f.intrinsics)
+    edge = AprilTagDetector(replace(DetectorConfig(), model_refine=False)).detect(
+        f.image, intrinsics=f.intrinsics)
+    assert base and [d.tag_id for d in base] == [d.tag_id for d in edge]
+    ids = {d.tag_id for d in base}
+    for only, want in ((frozenset(ids), base), (frozenset(), edge), (None, base)):
+        det = AprilTagDetector()
+        det.fit_only = only
+        got = det.detect(f.image, intrinsics=f.intrinsics)
+        assert [d.tag_id for d in got] == [d.tag_id for d in want]
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(a.corners_px, b.corners_px)
+    assert not np.array_equal(base[0].corners_px, edge[0].corners_px)

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from tpods_vision.swarm.runner import SensorFactory, SwarmOutcome, SwarmRunner
-from tpods_vision.swarm.scenario import SwarmScenario
+from tpods_vision.swarm.scenario import TABLE, SwarmScenario
 from tpods_vision.swarm.sensors import MocapSwarmSensor, RenderedSwarmSensor
 
 #: threads of the observers' pose stages (RenderedSwarmSensor ``workers``; the results
@@ -22,8 +22,29 @@ from tpods_vision.swarm.sensors import MocapSwarmSensor, RenderedSwarmSensor
 POSE_WORKERS = max(1, min(4, os.cpu_count() or 1))
 
 
+#: which tags get the whole-tag fit in swarm runs (``build_vision(fit=...)``)
+FIT = ("all", "goal")
+
+
+def goal_targets(sc: SwarmScenario) -> dict[int, set[int]]:
+    """Per module, the targets its control depends on: its goal's frame (or, for a goal
+    ``via`` a neighbour, that neighbour), and the targets whose estimate it shares to a
+    module whose goal goes through it."""
+    out: dict[int, set[int]] = {i: set() for i in range(len(sc.modules))}
+    for i, m in enumerate(sc.modules):
+        g = m.goal
+        if not g.relative_to or g.relative_to == TABLE:
+            continue
+        if g.via:
+            out[i].add(sc.index(g.via))
+            out[sc.index(g.via)].add(sc.index(g.relative_to))
+        else:
+            out[i].add(sc.index(g.relative_to))
+    return out
+
+
 def build_vision(sc: SwarmScenario, workers: int | None = None,
-                 cull: str = "none") -> SensorFactory:
+                 cull: str = "none", fit: str = "all") -> SensorFactory:
     """The rendered sensor of a swarm scenario: one renderer over all modules (the
     module config's rig and camera at ``sensing.resolution``), one pose stage per
     observer (the two-module path's settings, closedloop.assemble.build_vision), run in
@@ -34,7 +55,10 @@ def build_vision(sc: SwarmScenario, workers: int | None = None,
     :class:`~tpods_vision.rendering.batch.BatchRenderer` call per epoch without the
     renderer's ground truth (the loop never reads it; same images). ``cull``: the
     batch renderer's culling ("none", or "no-tags": cameras with no other module's tag
-    in view are not rendered, see rendering.batch)."""
+    in view are not rendered, see rendering.batch). ``fit``: "all" (every detected tag
+    gets the whole-tag fit, as the two-module path) or "goal" (only the tags of the
+    observer's :func:`goal_targets`; its other tracks, e.g. neighbours seen for
+    keep-out, get edge-fit corners: ``_RoiDetector.fit_only``)."""
     from tpods_vision.module_config import load_module_config, load_section
     from tpods_vision.rendering.batch import BatchFrameSource, BatchRenderer
     from tpods_vision.rendering.renderer import RenderConfig, Renderer
@@ -58,6 +82,9 @@ def build_vision(sc: SwarmScenario, workers: int | None = None,
     n_workers = POSE_WORKERS if workers is None else int(workers)
     if n_workers < 1:
         raise ValueError(f"workers: expected at least 1, got {workers!r}")
+    if fit not in FIT:
+        raise ValueError(f"fit: expected one of {FIT}, got {fit!r}")
+    goals = goal_targets(sc)
 
     def factory(truth_at, allowed: dict[int, set[int]]) -> RenderedSwarmSensor:
         renderer = Renderer(rcfg, mcfg)
@@ -72,6 +99,9 @@ def build_vision(sc: SwarmScenario, workers: int | None = None,
             if w:       # this worker's own native detectors (see RenderedSwarmSensor)
                 est.tracker = make_tracker(pcfg.detector, pcfg.roi, instance=w)
                 est.detector = est.tracker.detector
+            if fit == "goal":
+                est.detector.fit_only = frozenset(
+                    tid for tid, (mod, _) in tag_map.items() if mod in goals[o])
             ests[o] = est
         cams = [f"m{o}/{face}" for o in sorted(allowed) for face in SIDE_FACES]
         return RenderedSwarmSensor(source, ests, cams, allowed, workers=n_workers)

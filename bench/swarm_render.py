@@ -1,0 +1,229 @@
+"""The rendered N-module sensor's cost, before and now, alternating (issue 14).
+
+Runs ``convoy_scenario(N)`` (bench/scaling.py's swarm) with rendered sensing under
+several sensor configurations, each in its own process (cold caches, as a fresh run),
+alternating configurations ``--repeats`` times, and prints per configuration the best
+wall time per simulated second of each stage, the process CPU time per simulated
+second, the real-time factor and a digest of every measurement the sensor produced
+(the same digest = the same bits):
+
+* ``plain``: the sensor as before this bench (one thread, RenderedFrameSource with the
+  renderer's ground truth, the whole-tag fit's default cache sizes);
+* ``now``: the shipped sensor (pose stages in ``POSE_WORKERS`` threads, batched frame
+  source without ground truth, caches sized for the scenario);
+* ``now-1``: the same in one thread (what the threads add);
+* ``cull``: ``now`` with ``cull = "no-modules"`` (cameras whose view provably holds
+  no other module are not rendered; a flat placeholder keeps the search schedule; see
+  rendering.batch): the same bits;
+* ``goal``: ``now`` with ``fit = "goal"`` (the whole-tag fit only for the tags of the
+  targets each module's control uses; other tracks get edge-fit corners): changes those
+  tracks' measurements; ``goal-cull``: both.
+
+Each row also gives the per-measurement position error against ground truth [mm]
+(median, 95th percentile; of the candidate nearest the truth, as the filter picks it
+with a good prediction), for the goal tracks and the other tracks apart.
+``--scenario NAME`` runs a shipped swarm scenario (e.g. formation-4) instead of the
+convoy.
+
+Usage::
+
+    .venv/bin/python bench/swarm_render.py --n 16 --duration 1 --repeats 2
+    .venv/bin/python bench/swarm_render.py --n 4 --configs plain now --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from tpods_vision.report import emit_json, machine_info, table
+
+#: config -> (workers (None: POSE_WORKERS), cull, fit)
+CONFIGS = {"plain": (1, "none", "all"), "now": (None, "none", "all"),
+           "now-1": (1, "none", "all"), "cull": (None, "no-modules", "all"),
+           "goal": (None, "none", "goal"), "goal-cull": (None, "no-modules", "goal")}
+STAGES = ("render", "detect", "pnp", "ekf", "control", "dynamics", "contact")
+
+
+def _digest(h, res) -> None:
+    for o in sorted(res.measurements):
+        for m in res.measurements[o]:
+            h.update(f"{o} {m.target} {m.kind} {m.n_tags} {m.cameras}".encode())
+            for c in m.candidates:
+                h.update(np.ascontiguousarray(c.T_o_t).tobytes())
+                h.update(np.ascontiguousarray(c.cov6).tobytes())
+
+
+def _pos_err_mm(truth_at, edge, res) -> list[tuple[int, int, float]]:
+    from tpods_vision.rendering.scene import module_pose
+
+    from tpods_vision.geometry import invert
+
+    if not res.measurements:
+        return []
+    st = truth_at(res.t_capture)
+    T = [module_pose(x, edge) for x in st]
+    out = []
+    for o in sorted(res.measurements):
+        for m in res.measurements[o]:
+            true = (invert(T[o]) @ T[m.target])[:2, 3]
+            e = min(float(np.linalg.norm(c.T_o_t[:2, 3] - true)) for c in m.candidates)
+            out.append((o, m.target, 1e3 * e))
+    return out
+
+
+def run_one(config: str, n: int, duration: float, seed: int = 0,
+            scenario: str | None = None) -> dict:
+    """One run with sensor ``config`` (in this process): the convoy of ``n`` modules,
+    or the shipped swarm scenario ``scenario`` cut to ``duration``."""
+    import dataclasses
+
+    from tpods_vision.swarm import assemble
+    from tpods_vision.swarm.scenario import convoy_scenario
+
+    if scenario:
+        from tpods_vision.resources import config_path
+        from tpods_vision.swarm.scenario import load_swarm
+
+        sc = load_swarm(config_path("scenarios", f"{scenario}.toml"))
+        sc = dataclasses.replace(sc, duration_s=duration)
+    else:
+        sc = convoy_scenario(n, mode="vision", duration_s=duration, seed=seed)
+    workers, cull, fit = CONFIGS[config]
+    if config == "plain":
+        from tpods_vision.rendering.source import RenderedFrameSource
+
+        from tpods_vision.vision.detection import refine
+
+        refine.reserve_model_cache = lambda *a, **k: None     # the default cache sizes
+        inner = assemble.build_vision(sc, workers=1)
+
+        def factory(truth_at, allowed):
+            s = inner(truth_at, allowed)
+            b = s.source.batch
+            s.source = RenderedFrameSource.from_poses(b.renderer, b.scene, truth_at)
+            return s
+    else:
+        factory = assemble.build_vision(sc, workers=workers, cull=cull, fit=fit)
+    goals = assemble.goal_targets(sc)
+    h = hashlib.sha256()
+    errs: list[tuple[int, int, float]] = []
+    edge = 0.10
+
+    def wrapped(truth_at, allowed):
+        s = factory(truth_at, allowed)
+
+        def call(t, predicted=None):
+            res = s(t, predicted)
+            _digest(h, res)
+            res.t_capture = t
+            errs.extend(_pos_err_mm(truth_at, edge, res))
+            return res
+
+        call.workers = s.workers
+        return call
+
+    runner = assemble.build_runner(sc, sensor_factory=wrapped)
+    c0, t0 = time.process_time(), time.perf_counter()
+    out = runner.run()
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    per = {k: float(out.summary["s_per_sim_s"].get(k, 0.0)) for k in STAGES}
+
+    def stats(sel):
+        e = np.array([x[2] for x in errs if sel(x)])
+        return {"n": int(e.size), "median_mm": float(np.median(e)) if e.size else None,
+                "p95_mm": float(np.percentile(e, 95)) if e.size else None}
+
+    return {"config": config, "scenario": sc.name, "n": len(sc.modules),
+            "cameras": 4 * len(sc.modules), "stages_s_per_sim_s": per,
+            "total_s_per_sim_s": sum(per.values()), "wall_s_per_sim_s": wall / duration,
+            "cpu_s_per_sim_s": cpu / duration, "rtf": float(out.summary["rtf"]),
+            "workers": runner.sensor.workers, "digest": h.hexdigest()[:16],
+            "err_goal": stats(lambda x: x[1] in goals[x[0]]),
+            "err_other": stats(lambda x: x[1] not in goals[x[0]]),
+            "load_1min": os.getloadavg()[0]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=16, help="modules (default 16)")
+    ap.add_argument("--duration", type=float, default=1.0, help="simulated s (default 1)")
+    ap.add_argument("--repeats", type=int, default=2, help="alternating rounds (default 2)")
+    ap.add_argument("--configs", nargs="+", default=["plain", "now", "cull", "goal-cull"],
+                    choices=list(CONFIGS))
+    ap.add_argument("--scenario", default=None,
+                    help="a shipped swarm scenario (e.g. formation-4) instead of the convoy")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--one", choices=list(CONFIGS), help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.n < 2:
+        print("swarm_render: error: --n: expected at least 2 modules", file=sys.stderr)
+        return 2
+    if not (np.isfinite(args.duration) and args.duration > 0):
+        print(f"swarm_render: error: --duration: expected a positive number of seconds, "
+              f"got {args.duration}", file=sys.stderr)
+        return 2
+    if args.repeats < 1:
+        print("swarm_render: error: --repeats: expected at least 1", file=sys.stderr)
+        return 2
+    if args.one:
+        print(json.dumps(run_one(args.one, args.n, args.duration, scenario=args.scenario)))
+        return 0
+    info = machine_info()
+    runs: dict[str, list[dict]] = {c: [] for c in args.configs}
+    for _ in range(args.repeats):
+        for c in args.configs:      # alternating, each in a fresh process
+            extra = ["--scenario", args.scenario] if args.scenario else []
+            p = subprocess.run([sys.executable, __file__, "--one", c, "--n", str(args.n),
+                                "--duration", repr(args.duration)] + extra,
+                               capture_output=True, text=True, check=False)
+            if p.returncode != 0:
+                print(f"swarm_render: error: config {c!r} failed:\n{p.stderr[-2000:]}",
+                      file=sys.stderr)
+                return 1
+            runs[c].append(json.loads(p.stdout.strip().splitlines()[-1]))
+    best = {c: min(rs, key=lambda r: r["wall_s_per_sim_s"]) for c, rs in runs.items()}
+    ref = best.get("plain")
+    rows = []
+    for c, b in best.items():
+        digests = sorted({r["digest"] for r in runs[c]})
+        rows.append(dict(b, repeats=len(runs[c]), digests=digests,
+                         same_bits_as_plain=(None if ref is None
+                                             else digests == [ref["digest"]]),
+                         speedup_vs_plain=(None if ref is None
+                                           else ref["wall_s_per_sim_s"]
+                                           / b["wall_s_per_sim_s"])))
+    info["load_1min_end"] = os.getloadavg()[0]
+    if args.json:
+        emit_json({"machine": info, "n": args.n, "scenario": args.scenario,
+                   "duration_s": args.duration, "configs": rows})
+        return 0
+    print(f"machine: {info}")
+    heads = ["config", "workers"] + [f"{s} s/s" for s in STAGES[:3]] + \
+        ["stages s/s", "wall s/s", "cpu s/s", "RTF", "vs plain", "same bits",
+         "goal err med/p95 mm", "other err med/p95 mm", "load"]
+
+    def err(e):
+        return "-" if not e["n"] else f"{e['median_mm']:.3g} / {e['p95_mm']:.3g} ({e['n']})"
+
+    body = [[r["config"], r["workers"]] + [r["stages_s_per_sim_s"][s] for s in STAGES[:3]]
+            + [r["total_s_per_sim_s"], r["wall_s_per_sim_s"], r["cpu_s_per_sim_s"], r["rtf"],
+               r["speedup_vs_plain"], r["same_bits_as_plain"], err(r["err_goal"]),
+               err(r["err_other"]), r["load_1min"]]
+            for r in rows]
+    what = args.scenario or f"convoy of {args.n}"
+    print(table(heads, body, title=f"rendered swarm sensor, {what} ({rows[0]['cameras']} "
+                                   f"cameras), {args.duration:g} s simulated, best of "
+                                   f"{args.repeats} alternating (wall); CPU of the same run"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
