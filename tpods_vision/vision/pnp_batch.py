@@ -287,8 +287,11 @@ def solve_single_batch(obs: Sequence[TagObservation], cfg: PnpConfig | None = No
     rms = np.sqrt(np.mean(r ** 2, axis=1) * 2.0)
     pl, c3 = _planar_batch(T, cov6)
     out = []
+    # owner is ascending (candidates appended tag by tag): each tag's candidates are a
+    # contiguous run
+    starts = np.searchsorted(owner_a, np.arange(len(obs) + 1))
     for i, o in enumerate(obs):
-        ks = np.flatnonzero(owner_a == i)
+        ks = np.arange(starts[i], starts[i + 1])
         if len(ks) == 0:
             out.append(solve_single(o, cfg, t, targets[i]))
             continue

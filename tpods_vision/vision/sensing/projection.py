@@ -803,13 +803,19 @@ class ProjectionSwarmSensor:
         key = _capture_key(t)
         obs: dict[int, dict[int, list[TagObservation]]] = {o: {} for o in self.estimators}
         dets: dict[str, int] = {}
+        det = np.flatnonzero(pt.detected)
+        det = det[np.argsort(pt.camera[det], kind="stable")]      # rows grouped by camera
+        cam_of = pt.camera[det]
+        cov = np.eye(8) * max(self.sigma_px, 1e-6) ** 2
         for c in self.cams:
             cam = pr.cameras[c]
-            rows = np.flatnonzero((pt.camera == c) & pt.detected)
+            lo, hi = np.searchsorted(cam_of, c, "left"), np.searchsorted(cam_of, c, "right")
+            rows = det[lo:hi]
+            dets[cam.name] = len(rows)
+            if not len(rows):          # no draws from a camera without detections
+                continue
             noisy = noisy_corners(pt.corners_px[rows], self.sigma_px,
                                   pr.noise_rng(self.seed, c, key))
-            dets[cam.name] = len(rows)
-            cov = np.eye(8) * max(self.sigma_px, 1e-6) ** 2
             for r, z in zip(rows, noisy, strict=True):
                 spec = pr.tags[pt.tag[r]]
                 obs[cam.module].setdefault(int(pr.tag_module[pt.tag[r]]), []).append(
