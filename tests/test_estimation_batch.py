@@ -188,3 +188,17 @@ def test_van_loan_batch_equals_van_loan():
         np.testing.assert_array_equal(A[r], jac_cont(x[r], u[r], ut[r]))
         ref = van_loan(A[r], Qc, h[r])
         np.testing.assert_allclose(got[r], ref, rtol=1e-12, atol=1e-14 * np.abs(ref).max())
+
+
+def test_bad_candidate_covariance_is_the_per_track_error():
+    b = BatchRelativeEKF(EstimatorConfig(init_confirm=1))
+    v = b.new_track()
+    v.update(meas(0.0, 0, [[0.5, 0.0, 0.0]]))
+    bad = PoseMeasurement(0.1, 0, "single", (PoseCandidate(
+        np.eye(4), np.eye(6), np.array([0.5, 0.0, 0.0]), np.full((3, 3), np.nan), 0.1),), 1)
+    with pytest.raises(ValueError, match="cov3 must be a finite"):
+        v.update(bad)
+    bad2 = PoseMeasurement(0.1, 0, "single", (PoseCandidate(
+        np.eye(4), np.eye(6), np.array([0.5, 0.0, 0.0]), np.eye(2), 0.1),), 1)
+    with pytest.raises(ValueError, match="cov3 must be a finite"):
+        v.update(bad2)

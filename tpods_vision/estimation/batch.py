@@ -373,25 +373,36 @@ class BatchRelativeEKF:
                                                     Reason.NO_CANDIDATES))
                 out[where[j]] = UpdateResult(False, math.nan, Reason.NO_CANDIDATES)
                 continue
-            cands = [(np.asarray(c.planar, dtype=np.float64).reshape(3), _cov3(c.cov3))
-                     for c in m.candidates]
             if not self.initialised[r]:
+                cands = [(np.asarray(c.planar, dtype=np.float64).reshape(3), _cov3(c.cov3))
+                         for c in m.candidates]
                 out[where[j]] = self._try_init(r, m, cands)
                 continue
-            upd.append((j, r, m, cands))
+            upd.append((j, r, m, None))
         if upd:
             self._update_pose(upd, out, where)
 
     def _update_pose(self, upd, out, where) -> None:
         K = len(upd)
         rows = np.array([u[1] for u in upd], dtype=np.int64)
-        nc = max(len(u[3]) for u in upd)
+        counts = [len(u[2].candidates) for u in upd]
+        nc = max(counts)
+        flat = [c for u in upd for c in u[2].candidates]
+        zf = np.array([np.asarray(c.planar, dtype=np.float64).reshape(3) for c in flat])
+        try:
+            Rf = np.array([np.asarray(c.cov3, dtype=np.float64) for c in flat])
+        except ValueError:
+            Rf = None
+        if Rf is None or Rf.shape != (len(flat), 3, 3) or not np.all(np.isfinite(Rf)):
+            for c in flat:                  # the per-track filter's error
+                _cov3(c.cov3)
+        Rf = 0.5 * (Rf + np.swapaxes(Rf, 1, 2))
+        a_of = np.repeat(np.arange(K), counts)
+        c_of = np.concatenate([np.arange(k) for k in counts])
         Z = np.zeros((K, nc, 3))
         R = np.broadcast_to(np.eye(3), (K, nc, 3, 3)).copy()
         have = np.zeros((K, nc), dtype=bool)
-        for a, (_, _, _, cands) in enumerate(upd):
-            for c, (z, Rc) in enumerate(cands):
-                Z[a, c], R[a, c], have[a, c] = z, Rc, True
+        Z[a_of, c_of], R[a_of, c_of], have[a_of, c_of] = zf, Rf, True
         x = self.x[rows]
         P = self.P[rows]
         hx = x[:, :3]
