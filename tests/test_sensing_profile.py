@@ -23,7 +23,10 @@ def write(tmp_path, text):
 def test_shipped_profiles_load():
     ideal = load_profile("ideal")
     assert ideal.ideal and ideal == load_profile(None)
-    assert ideal == SensingProfile(profile="ideal", description=ideal.description)
+    # every camera effect neutral; the pose stage's covariance from each tag's fit
+    assert ideal == SensingProfile(profile="ideal", description=ideal.description,
+                                   pose={"corner_covariance": "fit",
+                                         "corner_floor_px": 0.02})
     omv = load_profile("openmv-h7")
     assert not omv.ideal and omv.on_camera
     # the 240 x 240 window of the QVGA readout (75 fps), the Teensy's planar solve
@@ -99,3 +102,24 @@ def test_window_240_fits_and_256_does_not(tmp_path):
 def test_unknown_profile_name():
     with pytest.raises(ValueError, match="no shipped sensing profile"):
         load_profile("gopro")
+
+
+def test_pose_overrides_are_validated(tmp_path):
+    from tpods_vision.vision.pose import PoseConfig
+    from tpods_vision.vision.sensing.profile import pose_overrides
+
+    p = write(tmp_path, '[sensing]\nprofile = "mine"\n[sensing.pose]\n'
+                        'corner_covariance = "guess"\n')
+    with pytest.raises(ConfigError, match="sensing.pose.corner_covariance"):
+        load_profile(p)
+    p = write(tmp_path, '[sensing]\nprofile = "mine"\n[sensing.pose]\ncorner_floor_px = nan\n')
+    with pytest.raises(ConfigError, match="sensing.pose.corner_floor_px"):
+        load_profile(p)
+    p = write(tmp_path, '[sensing]\nprofile = "mine"\n[sensing.pose.pnp]\nbogus = 1\n')
+    with pytest.raises(ConfigError, match="sensing.pose.pnp.bogus"):
+        load_profile(p)
+    base = PoseConfig()
+    out = pose_overrides(load_profile("ideal"), base)
+    assert out.corner_covariance == "fit" and out.corner_floor_px == 0.02
+    assert out.pnp == base.pnp and out.detector == base.detector
+    assert pose_overrides(load_profile("openmv-h7"), base) is base

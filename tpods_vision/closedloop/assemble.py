@@ -47,9 +47,11 @@ def build_vision(sc: Scenario, module_cfg_path: str | None) -> VisionFactory:
         pcfg.detector, backend=sc.sensing.detector))
     mods = tuple(ModuleState(m.state[0], m.state[1], m.state[2]) for m in sc.modules)
     scene = SceneConfig(seed=sc.seed, modules=mods)
-    from tpods_vision.vision.sensing.profile import load_profile
+    from tpods_vision.vision.sensing.profile import load_profile, pose_overrides
 
     profile = load_profile(sc.sensing.profile)
+    # the profile's measurement model of the central pose stage ([sensing.pose])
+    pcfg = pose_overrides(profile, pcfg, source=str(sc.sensing.profile))
     if not profile.ideal:
         return _build_profile_vision(sc, profile, mcfg, rcfg, pcfg, scene)
 

@@ -21,19 +21,21 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from tpods_vision.config import bounds, choices
 from tpods_vision.geometry import invert
+from tpods_vision.vision.corner_cov import fit_covariance
 from tpods_vision.vision.detection import (
     Detection,
     DetectorConfig,
     RoiConfig,
     make_tracker,
 )
+from tpods_vision.vision.detection.records import as_gray
 from tpods_vision.vision.frames import CameraFrame, FrameSet
 from tpods_vision.vision.measurement import PoseMeasurement
 from tpods_vision.vision.pnp import (
@@ -70,6 +72,21 @@ class PoseConfig:
         Single-tag measurements whose IPPE ambiguity ratio (reprojection error of the
         best solution over the other's) exceeds this are dropped (PhotonVision rejects
         above 0.2); 1 keeps all (the filter then chooses between the two candidates).
+    corner_covariance : str
+        "fixed": each detection keeps its detector's corner covariance (none for the
+        whole-tag fit: PnP then uses ``pnp.corner_sigma_px``); "fit": a detection
+        without one gets the covariance of the whole-tag fit at its corners, from the
+        fit's own residuals and Jacobian (:func:`tpods_vision.vision.corner_cov.
+        fit_covariance`: pixel noise and unexplained image, tag size, view angle and
+        range through the Jacobian) plus ``corner_floor_px``, and PnP weights every
+        tag by it (``pnp.covariance = "measured"``; the tag count enters through the
+        joint solve). Tags bigger than ``detector.model_max_side_px`` (no whole-tag
+        fit) and tags the formula cannot take keep ``pnp.corner_sigma_px``.
+    corner_floor_px : float
+        With "fit": corner noise floor [px] added to the fit's covariance, for the bias
+        the residuals cannot show (common to every noise realisation: the renderer's
+        rasterisation and the model's error; measured on supersampled planar renders
+        at 0.35-0.8 m, 0-40 deg: 0.003-0.022 px per corner, tests/test_corner_cov.py).
     """
 
     solver: str = field(default="rig", metadata=choices("rig", "multi", "single"))
@@ -79,6 +96,8 @@ class PoseConfig:
     roi: RoiConfig = field(default_factory=RoiConfig)
     pnp: PnpConfig = field(default_factory=PnpConfig)
     max_ambiguity: float = field(default=1.0, metadata=bounds(0.0, 1.0))
+    corner_covariance: str = field(default="fixed", metadata=choices("fixed", "fit"))
+    corner_floor_px: float = field(default=0.015, metadata=bounds(0.0, 10.0))
 
 
 def load_pose_config(path: str | Path | None = None) -> PoseConfig:
@@ -139,6 +158,8 @@ class PoseEstimator:
 
     def __init__(self, cfg: PoseConfig | None = None, tag_map: Mapping | None = None):
         self.cfg = cfg or PoseConfig()
+        if self.cfg.corner_covariance == "fit" and self.cfg.pnp.covariance != "measured":
+            self.cfg = replace(self.cfg, pnp=replace(self.cfg.pnp, covariance="measured"))
         self.tag_map = _normalise_tag_map(tag_map if tag_map is not None else build_tag_map(4))
         self.tracker = make_tracker(self.cfg.detector, self.cfg.roi)
         self.detector = self.tracker.detector
@@ -201,15 +222,30 @@ class PoseEstimator:
         """Detections grouped by target module as PnP observations."""
         by_cam = {f.camera: f for f in frames}
         out: dict[int, list[TagObservation]] = {}
+        fit = self.cfg.corner_covariance == "fit"
         for cam, dets in detections.items():
             f = by_cam[cam]
+            gray = as_gray(f.image) if fit and dets else None
             for d in dets:
                 mod, spec = self.tag_map[d.tag_id]
+                cov = d.corner_cov
+                if cov is None and gray is not None:
+                    cov = self._fit_cov(gray, d, f)
                 out.setdefault(mod, []).append(TagObservation(
                     d.tag_id, cam, d.corners_px, f.intrinsics,
                     np.asarray(f.T_b_c, dtype=np.float64), spec.T_b_g, spec.edge_m,
-                    corner_cov=d.corner_cov))
+                    corner_cov=cov))
         return out
+
+    def _fit_cov(self, gray: np.ndarray, d: Detection, f: CameraFrame) -> np.ndarray | None:
+        """The whole-tag fit's corner covariance of ``d`` (``corner_covariance = "fit"``),
+        None for a tag the fit does not take."""
+        c = np.asarray(d.corners_px, dtype=np.float64)
+        if np.max(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)) \
+                > self.cfg.detector.model_max_side_px:
+            return None
+        fc = fit_covariance(gray, c, d.tag_id, f.intrinsics, self.cfg.corner_floor_px)
+        return None if fc is None else fc.corner_cov
 
     def solve(self, obs_by_target: Mapping[int, list[TagObservation]], t: float,
               solver: str | None = None) -> list[PoseMeasurement]:

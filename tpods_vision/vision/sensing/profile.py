@@ -339,7 +339,10 @@ class SensingProfile:
     """``[sensing]``: one camera system, from photons to the Teensy's filter.
 
     ``render_sensor`` holds overrides of ``[render.sensor]`` keys (validated by the
-    command layer, :func:`render_sensor_overrides`).
+    command layer, :func:`render_sensor_overrides`); ``pose`` overrides of the module
+    config's ``[pose]`` keys for central processing (``processing = "host"``; the
+    measurement model of that path, e.g. ``corner_covariance = "fit"``: validated
+    against ``tpods_vision.vision.pose.PoseConfig`` by :func:`pose_overrides`).
     """
 
     profile: str = "ideal"
@@ -350,11 +353,12 @@ class SensingProfile:
     camera: OnCameraConfig = field(default_factory=OnCameraConfig)
     link: LinkConfig = field(default_factory=LinkConfig)
     imu: ImuFeed = field(default_factory=ImuFeed)
+    pose: dict[str, Any] = field(default_factory=dict)
 
     @property
     def ideal(self) -> bool:
-        """Whether every camera effect is neutral (the original vision path,
-        bit-identical; ``imu`` is wired by the closed loop's assembly either way)."""
+        """Whether every camera effect is neutral (the original vision path: ``imu``
+        and the ``pose`` overrides are applied by the closed loop's assembly on it)."""
         return (self.camera.processing == "host" and self.link.model == "fixed"
                 and not self.optics.active and not self.render_sensor
                 and self.sensor == SensorSpec())
@@ -384,6 +388,10 @@ class SensingProfile:
 def _validate(p: SensingProfile, source: str) -> None:
     if not p.profile:
         raise ConfigError(source, "sensing.profile", "a profile name", p.profile)
+    if p.pose:
+        from tpods_vision.vision.pose import PoseConfig
+
+        from_dict(PoseConfig, p.pose, source=source, prefix="sensing.pose")
     if p.sensor.max_pixels > 0:
         w, h = p.sensor.image_size
         if w * h > p.sensor.max_pixels:
@@ -458,3 +466,14 @@ def render_sensor_overrides(profile: SensingProfile, base, source: str = "<sensi
     if profile.on_camera and "exposure_s" not in profile.render_sensor:
         out = replace(out, exposure_s=profile.sensor.exposure_s)
     return out
+
+
+def pose_overrides(profile: SensingProfile, base, source: str = "<sensing>"):
+    """``base`` (a ``PoseConfig``) with the profile's ``[sensing.pose]`` overrides
+    (errors name the file and ``sensing.pose.<key>``)."""
+    if not is_dataclass(base):
+        raise TypeError("base must be a PoseConfig dataclass")
+    if not profile.pose:
+        return base
+    return from_dict(type(base), profile.pose, source=source, prefix="sensing.pose",
+                     base=base)
