@@ -366,6 +366,16 @@ class SwarmRunner:
         return (np.asarray(tr.ekf.x, dtype=float)[:7].copy(),
                 np.asarray(tr.ekf.P, dtype=float)[:7, :7].copy())
 
+    def _own_pose(self, o: int, tg: int) -> np.ndarray | None:
+        """Module o's own estimate of module tg's relative pose (3,) (as ``_own``'s
+        first three entries), or None."""
+        if self.sensor is None:      # truth mode
+            return relative_state(self.states[o], self.states[tg])[:3]
+        tr = self.tracks.get((o, tg))
+        if tr is None or not tr.ekf.initialised:
+            return None
+        return np.asarray(tr.ekf.relative_pose(), dtype=float)
+
     def _table_estimate(self, o: int) -> tuple[np.ndarray, np.ndarray]:
         """The table origin seen from module o, from the motion capture of o's pose."""
         s = self.sc.sensing
@@ -408,6 +418,17 @@ class SwarmRunner:
         if self.active:          # every active module's command, latched at t together
             self.bank.command(self.commands[self.active], self.t)
         self.times["control"] += time.perf_counter() - t0
+        if self.batch is not None and self.tracks:     # every track's row at once
+            trs = list(self.tracks.values())
+            rows = np.array([tr.ekf.row for tr in trs])
+            ok = self.batch.initialised[rows]
+            ZE = np.where(ok[:, None], self.batch.x[rows, :3], np.nan)
+            P3s = np.where(ok[:, None, None], self.batch.P[rows, :3, :3], np.nan)
+            V3 = np.diagonal(P3s, axis1=1, axis2=2).copy()
+            for a, ((o, tg), tr) in enumerate(self.tracks.items()):
+                zt = relative_state(self.states[o], self.states[tg])[:3]
+                tr.rows.append((t, zt, ZE[a], V3[a], P3s[a]))
+            return
         for (o, tg), tr in self.tracks.items():
             zt = relative_state(self.states[o], self.states[tg])[:3]
             if tr.ekf.initialised:
@@ -469,9 +490,9 @@ class SwarmRunner:
                 for k in range(self.n):
                     if k in (i, j) or self._planned(i, k, self.t):
                         continue            # a docking partner is no obstacle
-                    zk = self._own(i, k)
+                    zk = self._own_pose(i, k)
                     if zk is not None:
-                        obstacles.append(goal_frame_position(z, zk[0]))
+                        obstacles.append(goal_frame_position(z, zk))
                 if j >= 0 and not (g.dock and self.t >= g.start_s):
                     obstacles.append(np.zeros(2))
                 sp = keepout_setpoint(sp, x_ctrl[:2], obstacles, self.sc.contact.keepout_m)
