@@ -33,11 +33,12 @@ Usage::
     .venv/bin/python bench/scaling.py --json
     .venv/bin/python bench/scaling.py --paths projection --compare   # + before/after
 
-``--compare``: the projection path also through the runner's reference loop (one EKF
-per track, one ``bank.step`` + ``step_batch`` + contact check per 1 ms step) and the
-fast loop (all tracks in one :class:`~tpods_vision.estimation.batch.BatchRelativeEKF`,
-the fine steps between events in one compiled call), alternating, best of 2: the wall
-time ratio in one run, and the largest relative difference of their summaries.
+``--compare``: the projection path also through the reference loop (one EKF per
+track, one ``bank.step`` + ``step_batch`` + contact check per 1 ms step, numpy LM and
+occlusion test in the sensor) and the fast loop (all tracks in one
+:class:`~tpods_vision.estimation.batch.BatchRelativeEKF`, the fine steps between events
+in one compiled call, compiled LM and occlusion), alternating, best of 2: the wall time
+ratio in one run, and the largest relative difference of their summaries.
 """
 
 from __future__ import annotations
@@ -57,15 +58,19 @@ GOALS = {"rendered": 0.3, "projection": 20.0}
 
 def run_path(n: int, path: str, duration: float, seed: int = 0, fast: bool = True) -> dict:
     """One swarm run of ``n`` modules with ``path`` sensing; its cost per stage.
-    ``fast=False``: the runner's reference path (one filter per track, one bank.step +
-    step_batch + contact check per 1 ms step: what the loop did before the batched EKF
-    and the compiled fine steps)."""
+    ``fast=False``: the reference path (one filter per track, one bank.step +
+    step_batch + contact check per 1 ms step, the projection sensor's numpy LM and
+    occlusion test: what the loop did before the batched EKF and the compiled parts)."""
     from tpods_vision.swarm.assemble import build_runner
     from tpods_vision.swarm.scenario import convoy_scenario
     from tpods_vision.vision.sensing.projection import build_projection_swarm
 
     sc = convoy_scenario(n, mode="vision", duration_s=duration, seed=seed)
-    factory = build_projection_swarm(sc) if path == "projection" else None
+    from tpods_vision.vision.sensing.projection import ProjectionConfig
+
+    cfg = ProjectionConfig() if fast else ProjectionConfig(compiled_pnp=False,
+                                                           compiled_occlusion=False)
+    factory = build_projection_swarm(sc, cfg) if path == "projection" else None
     runner = build_runner(sc, sensor_factory=factory)
     if not fast:
         runner.batch, runner.compiled = None, False
