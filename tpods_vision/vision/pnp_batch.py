@@ -272,8 +272,9 @@ def solve_single_batch(obs: Sequence[TagObservation], cfg: PnpConfig | None = No
     if not owner:
         return [solve_single(o, cfg, t, tg) for o, tg in zip(obs, targets, strict=True)]
     owner_a = np.array(owner)
-    P = np.array([obs[i].points_t for i in owner])
-    Z = np.array([np.asarray(obs[i].corners_px, dtype=np.float64) for i in owner])
+    # per tag once, then per candidate (both of a tag's candidates share them)
+    P = np.array([o.points_t for o in obs])[owner_a]
+    Z = np.array([np.asarray(o.corners_px, dtype=np.float64) for o in obs])[owner_a]
     T_c_o = invert(np.array([obs[i].T_o_c for i in owner]))
     b = _Batch(P, Z, T_c_o, intr.K, intr.D)
     T, r, J = (_lm_compiled if compiled else _lm)(b, np.array(T0), cfg.max_iterations)
