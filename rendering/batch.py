@@ -16,14 +16,15 @@ detector never decodes a tag id in an image without tags), so it is a simulation
 option for swarm studies, not a sensor effect. Default "none".
 
 ``cull = "no-modules"`` skips only cameras whose view provably holds no other module:
-at every exposure instant the renderer draws (its own motion-blur / rolling-shutter
-instants), each other module's bounding sphere lies wholly beyond one of the tile's
-side planes or the near plane (the test of the renderer's still-camera reuse), so the
-tile holds the table alone. Such an image has no tag in it; a detector that finds no
-tag in a table-only image (tests/test_swarm_render_speed.py checks the shipped swarm
-scenarios and the convoys: every culled camera's real image gives no detection) then
-gives the same (empty) result on the placeholder. Not with distractors on the table
-(they are drawn into table-only tiles): then nothing is culled.
+at every instant of the exposure, each other module's bounding sphere lies wholly
+beyond one of the tile's side planes or the near plane (the test of the renderer's
+still-camera reuse, with the sphere grown by the most the module can move relative to
+the camera in half an exposure), so the tile holds the table alone. Such an image has
+no tag in it; a detector that finds no tag in a table-only image
+(tests/test_swarm_render_speed.py checks the shipped swarm scenarios and the convoys:
+every culled camera's real image gives no detection) then gives the same (empty)
+result on the placeholder. Not with distractors on the table (they are drawn into
+table-only tiles) nor the rolling shutter: then nothing is culled.
 
 With ``placeholders`` (:meth:`BatchRenderer.render`), a culled camera still appears in
 the frame set, with a uniform (flat) image: a detector returns nothing for it at once
@@ -43,7 +44,7 @@ from tpods_vision.geometry import invert
 from tpods_vision.vision.frames import CameraFrame, FrameSet
 
 from .renderer import Renderer
-from .scene import ModuleState, SceneConfig, module_pose, propagate_planar
+from .scene import ModuleState, SceneConfig, module_pose
 
 CULL = ("none", "no-tags", "no-modules")
 
@@ -120,42 +121,49 @@ class BatchRenderer:
     def _cameras_without_modules(self, states: np.ndarray, names: list[str] | None
                                  ) -> set[str]:
         """Names of the cameras (of ``names``; None: all) whose tile provably holds no
-        other module at any exposure instant the renderer will draw (module
-        docstring). Empty with distractors on the table."""
+        other module at any exposure instant (module docstring). The instants lie
+        within ``h`` = exposure / 2 of the frame time (the renderer's midpoint rule);
+        in that time a module moving at constant body velocities travels at most
+        ``h |(u, v)|``, and in the observer's body frame (where its cameras' frusta are
+        fixed) another module's centre moves at most ``h (s_m + s_o) + h |r_o| (d +
+        h (s_m + s_o))`` (``s`` speeds, ``r_o`` the observer's yaw rate, ``d`` their
+        distance): the bounding sphere at the frame time, grown by that, must lie wholly
+        beyond a side plane of the tile or the near plane. Empty with distractors on
+        the table or the rolling shutter on (its instants span the readout)."""
         r = self.renderer
         scene = self._scene(states)
-        if getattr(scene, "distractors", ()):
+        if getattr(scene, "distractors", ()) or r.cfg.optics.rolling_shutter.enabled:
             return set()
         cams = r.cameras(scene)
-        want = [i for i, c in enumerate(cams) if names is None or c.name in set(names)]
-        if not want or len(states) < 2:
-            return {cams[i].name for i in want} if len(states) < 2 else set()
+        sel = None if names is None else set(names)
+        want = [i for i, c in enumerate(cams) if sel is None or c.name in sel]
+        K = len(states)
+        if not want or K < 2:
+            return {cams[i].name for i in want}
         edge = r.module.edge_m
         T_w_b = np.array([module_pose(st, edge) for st in states])
-        if r.cfg.optics.rolling_shutter.enabled:
-            offsets = r._rs_instants(scene, cams)[0]
-        else:
-            offsets = r._blur_instants(scene, cams, T_w_b)
-        T_sub = np.array([[module_pose(propagate_planar(st, dt)[0], edge) for st in states]
-                          for dt in offsets])                    # (n_blur, K, 4, 4)
+        h = 0.5 * max(float(r.cfg.sensor.exposure_s), 0.0)
+        speed = np.hypot(states[:, 3], states[:, 4])
         x0, x1, y0, y1 = r._optics_for(r.intrinsics)[2]
         planes = np.array([[1.0, 0.0, -x0], [-1.0, 0.0, x1], [0.0, 1.0, -y0],
                            [0.0, -1.0, y1]])
         planes /= np.linalg.norm(planes, axis=1, keepdims=True)
         radius = 0.5 * np.sqrt(3.0) * edge * 1.02 + 1e-3     # cube, tags, LEDs inside
         near = r.cfg.near_m
-        K = len(states)
+        centres = T_w_b[:, :3, 3]
         out = set()
         for i in want:
             cam = cams[i]
-            # camera frame <- world at each instant, applied to every module centre
-            T_c_w = np.array([invert(T_sub[k, cam.module] @ cam.T_b_c_true)
-                              for k in range(len(offsets))])
-            p = np.einsum("kij,kmj->kmi", T_c_w[:, :3, :3], T_sub[:, :, :3, 3]) \
-                + T_c_w[:, None, :3, 3]                             # (n_blur, K, 3)
-            beyond = (p[..., 2] < near - radius) | np.any(p @ planes.T < -radius, axis=-1)
-            others = np.arange(K) != cam.module
-            if np.all(beyond[:, others]):
+            o = cam.module
+            T_c_w = invert(T_w_b[o] @ cam.T_b_c_true)
+            p = centres @ T_c_w[:3, :3].T + T_c_w[:3, 3]               # (K, 3)
+            d = np.linalg.norm(centres[:, :2] - centres[o, :2], axis=1)
+            move = h * (speed + speed[o])
+            grow = radius + move + h * abs(float(states[o, 5])) * (d + move) + 1e-6
+            beyond = (p[:, 2] < near - grow) | np.any(p @ planes.T < -grow[:, None],
+                                                      axis=1)
+            beyond[o] = True
+            if np.all(beyond):
                 out.add(cam.name)
         return out
 

@@ -274,3 +274,65 @@ def test_detector_fit_only(convoy4):
         for a, b in zip(got, want, strict=True):
             np.testing.assert_array_equal(a.corners_px, b.corners_px)
     assert not np.array_equal(base[0].corners_px, edge[0].corners_px)
+
+
+def _exact_empty(batch, states):
+    """Cameras whose tile holds no other module at every instant the renderer draws
+    (its own motion-blur instants and poses; the reference for the grown-sphere test)."""
+    from tpods_vision.rendering.scene import module_pose, propagate_planar
+
+    from tpods_vision.geometry import invert
+
+    r = batch.renderer
+    scene = batch._scene(states)
+    cams = r.cameras(scene)
+    edge = r.module.edge_m
+    T_w_b = np.array([module_pose(s, edge) for s in states])
+    offsets = r._blur_instants(scene, cams, T_w_b)
+    T_sub = np.array([[module_pose(propagate_planar(s, dt)[0], edge) for s in states]
+                      for dt in offsets])
+    x0, x1, y0, y1 = r._optics_for(r.intrinsics)[2]
+    planes = np.array([[1.0, 0.0, -x0], [-1.0, 0.0, x1], [0.0, 1.0, -y0], [0.0, -1.0, y1]])
+    planes /= np.linalg.norm(planes, axis=1, keepdims=True)
+    radius = 0.5 * np.sqrt(3.0) * edge * 1.02 + 1e-3
+    out = set()
+    for cam in cams:
+        clear = True
+        for k in range(len(offsets)):
+            T_c_w = invert(T_sub[k, cam.module] @ cam.T_b_c_true)
+            for m in range(len(states)):
+                if m == cam.module:
+                    continue
+                p = T_c_w[:3, :3] @ T_sub[k, m][:3, 3] + T_c_w[:3, 3]
+                if not (p[2] < r.cfg.near_m - radius or np.any(planes @ p < -radius)):
+                    clear = False
+        if clear:
+            out.add(cam.name)
+    return out
+
+
+def test_cull_no_modules_within_exact_instants(convoy4):
+    """The grown-sphere test culls a subset of the cameras the exact per-instant test
+    (the renderer's own instants) finds empty, also with fast moving, turning modules;
+    and most of them at the scenario's speeds."""
+    from tpods_vision.rendering.batch import BatchRenderer
+
+    sc = convoy_scenario(8, mode="vision")
+    s = _sensor(sc, workers=1)
+    b = BatchRenderer(s.source.batch.renderer, s.source.batch.scene, cull="no-modules")
+    rng = np.random.default_rng(5)
+    st0 = initial_states(sc)
+    total = 0
+    for trial in range(6):
+        st = st0.copy()
+        st[:, 2] += rng.uniform(-0.6, 0.6, len(st))
+        scale = 0.0 if trial == 0 else (0.05 if trial < 3 else 2.0)   # m/s; rad/s
+        st[:, 3:5] = rng.uniform(-scale, scale, (len(st), 2))
+        st[:, 5] = rng.uniform(-scale, scale, len(st)) * 3
+        got = b._cameras_without_modules(st, None)
+        exact = _exact_empty(b, st)
+        assert got <= exact, sorted(got - exact)
+        if scale <= 0.05:
+            assert len(got) >= len(exact) - 2
+        total += len(got)
+    assert total >= 30
