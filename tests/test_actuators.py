@@ -195,3 +195,39 @@ def test_instant_valve_gives_ideal_pwm(model):
     cfg = ActuatorConfig(valve_model=model, valve_open_s=0.0, valve_close_s=0.0)
     for f in (10.0, 20.0, 50.0):
         np.testing.assert_allclose(thrust_vs_duty(f, DUTIES, cfg), DUTIES, atol=1e-12)
+
+
+@pytest.mark.parametrize("cfg", [ActuatorConfig(), ActuatorConfig(valve_model="ramp"),
+                                 ActuatorConfig(valve_model="first-order"),
+                                 ActuatorConfig(pwm_sync="restart"),
+                                 ActuatorConfig(pwm_hz=20.0), ActuatorConfig(pwm_lag=True)])
+@pytest.mark.parametrize("failed", [(), (1,)])
+def test_lean_step_is_the_former_bits(cfg, failed):
+    """ThrusterBank.lean_step (the event-free step without NumPy's wrappers and the
+    failure masks when nothing failed) gives the bits of the former path: mean thrusts,
+    impulse, valve time, opening, clock; random commands, uneven steps, a failure
+    mid-run."""
+    from tpods_vision.model.actuators import ThrusterBank
+
+    res = []
+    saved = ThrusterBank.lean_step
+    try:
+        for lean in (False, True):
+            ThrusterBank.lean_step = lean
+            g = np.random.default_rng(2)
+            b = ThrusterBank(cfg, 4, 0.025, failed=failed)
+            outs = []
+            for k in range(1500):
+                if k % 37 == 0:
+                    b.command(g.uniform(-0.005, 0.03, 4), b.t)
+                if k == 700 and not failed:
+                    b.fail([3])
+                outs.append(b.step(1e-3 if k % 5 else 7e-4))
+            res.append((np.array(outs), b.impulse_Ns, b.valve_open_s, b.opening, b.t))
+    finally:
+        ThrusterBank.lean_step = saved
+    (a, ia, va, oa, ta), (c, ic, vc, oc, tc) = res
+    for x, y in ((a, c), (ia, ic), (va, vc), (oa, oc)):
+        np.testing.assert_array_equal(x, y)
+    assert ta == tc
+    assert np.all(ia > 0) if not failed else ia[0] == 0.0

@@ -61,12 +61,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
 from tpods_vision.config import bounds, choices
 
 _EPS_T = 1e-12  # time tolerance [s] for event coincidence
+_MIN = np.minimum.reduce       # what ndarray.min() calls, without its Python wrapper
+_ALL = np.logical_and.reduce   # ndarray.all(), likewise
 _GRID_TOL = 1e-7  # a command this close after a PWM boundary [s] joins that period
 
 
@@ -208,6 +211,11 @@ class ThrusterBank:
     [N s] and equivalent fully-open valve time [s] (integral of the opening,
     proportional to air used) are kept per thruster.
     """
+
+    #: the event-free step without NumPy's per-call wrappers and, with no thruster
+    #: failed, without the failure masks (the same bits, tests/test_actuators.py);
+    #: False: the former code path
+    lean_step: ClassVar[bool] = True
 
     def __init__(self, config: ActuatorConfig, n: int, thrust_max: float,
                  failed: Sequence[int] = (), batch: tuple[int, ...] = (), t0: float = 0.0):
@@ -409,7 +417,19 @@ class ThrusterBank:
         tau = cfg.lag_tau_s if cfg.uses_lag else 0.0
         if cfg.mode != "pwm":
             return self._step_continuous(dt, t_end, tau)
-        if tau <= 0 and self._pend_t >= t_end - _EPS_T and min(
+        if self.lean_step:
+            lim = t_end - _EPS_T
+            if tau <= 0 and self._pend_t >= lim and min(
+                    _MIN(self._next_bd, axis=None), _MIN(self._next_off, axis=None),
+                    _MIN(self._next_valve, axis=None)) >= lim:
+                # the fast path below, without NumPy's per-call wrappers: the same
+                # reductions and products (the same bits)
+                if cfg.valve_model == "delay":
+                    x_int = self._x * dt
+                else:
+                    x_int = self._segment(np.full(self.shape, dt))
+                return self._finish(x_int, x_int, t_end, dt)
+        elif tau <= 0 and self._pend_t >= t_end - _EPS_T and min(
                 self._next_bd.min(), self._next_off.min(),
                 self._next_valve.min()) >= t_end - _EPS_T:
             # fast path: no event inside the step, one closed-form segment
@@ -470,6 +490,13 @@ class ThrusterBank:
     def _finish(self, x_int: np.ndarray, f_int: np.ndarray, t_end: float, dt: float
                 ) -> np.ndarray:
         """Accumulate a step's opening and thrust integrals; return the mean thrust."""
+        if self.lean_step and _ALL(self._alive, axis=None):
+            # nothing failed: the masks below select everything (the same values)
+            impulse = f_int * self.thrust_max
+            self._impulse += impulse
+            self._open_s += x_int
+            self.t = t_end
+            return impulse / dt
         self._x = np.where(self._alive, self._x, 0.0)
         impulse = np.where(self._alive, f_int * self.thrust_max, 0.0)
         self._impulse += impulse
