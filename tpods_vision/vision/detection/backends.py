@@ -43,10 +43,14 @@ class _RoiDetector:
     AprilTag's with ``edge_refine`` off), as tags bigger than ``model_max_side_px`` do.
     A per-detector budget for callers that need the fit's accuracy for some tags only
     (the swarm's ``fit = "goal"``: the tags of the targets a module's control uses).
+    ``others_edge`` (True, the default): those other tags get the edge fit (if
+    ``edge_refine``); False: AprilTag's own corners (no refinement at all; with
+    ``model_start = "apriltag"``, else the edge fit runs before the choice).
     """
 
     cfg: DetectorConfig
     fit_only: frozenset[int] | None = None
+    others_edge: bool = True
 
     def _detect_gray(self, gray: np.ndarray, camera: str) -> list[Detection]:
         raise NotImplementedError
@@ -100,10 +104,15 @@ class _RoiDetector:
             # the whole-tag fit starts from AprilTag's corners (it converges to the same
             # corners, within 1e-3 px, tests/test_detect_speed.py); the edge fit runs
             # only for the tags it does not fit: big ones and failures
+            fo = self.fit_only
+            plain = [] if fo is None or self.others_edge else \
+                [d for d in dets if d.tag_id not in fo]
+            if plain:
+                dets = [d for d in dets if d.tag_id in fo]
             big = [d for d in dets if _max_side_px(d) > self.cfg.model_max_side_px
-                   or (self.fit_only is not None and d.tag_id not in self.fit_only)]
+                   or (fo is not None and d.tag_id not in fo)]
             dets = [d for d in dets if _max_side_px(d) <= self.cfg.model_max_side_px
-                    and (self.fit_only is None or d.tag_id in self.fit_only)]
+                    and (fo is None or d.tag_id in fo)]
             out = []
             for d in dets:
                 c = _safe_model_fit(gray, d, intrinsics)
@@ -111,7 +120,7 @@ class _RoiDetector:
                     out.append(replace(d, corners_px=c))
                 elif self.cfg.model_failure == "keep":
                     out.append(self._edge(gray, d, intrinsics))
-            return _dedupe(out + [self._edge(gray, d, intrinsics) for d in big])
+            return _dedupe(out + [self._edge(gray, d, intrinsics) for d in big] + plain)
         if self.cfg.edge_refine:
             dets = [self._edge(gray, d, intrinsics) for d in dets]
         # bounded work per tag: big tags keep their edge-fit corners (model_max_side_px)
