@@ -17,7 +17,8 @@ second, the real-time factor and a digest of every measurement the sensor produc
   rendering.batch): the same bits;
 * ``goal``: ``now`` with ``fit = "goal"`` (the whole-tag fit only for the tags of the
   targets each module's control uses; other tracks get edge-fit corners): changes those
-  tracks' measurements; ``goal-cull``: both.
+  tracks' measurements; ``goal-cull``: both; ``goal-apriltag-cull``: the other tracks
+  with AprilTag's own corners (no edge fit either).
 
 Each row also gives the per-measurement position error against ground truth [mm]
 (median, 95th percentile; of the candidate nearest the truth, as the filter picks it
@@ -48,7 +49,8 @@ from tpods_vision.report import emit_json, machine_info, table
 #: config -> (workers (None: POSE_WORKERS), cull, fit)
 CONFIGS = {"plain": (1, "none", "all"), "now": (None, "none", "all"),
            "now-1": (1, "none", "all"), "cull": (None, "no-modules", "all"),
-           "goal": (None, "none", "goal"), "goal-cull": (None, "no-modules", "goal")}
+           "goal": (None, "none", "goal"), "goal-cull": (None, "no-modules", "goal"),
+           "goal-apriltag-cull": (None, "no-modules", "goal-apriltag")}
 STAGES = ("render", "detect", "pnp", "ekf", "control", "dynamics", "contact")
 
 

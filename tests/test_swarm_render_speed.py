@@ -336,3 +336,26 @@ def test_cull_no_modules_within_exact_instants(convoy4):
             assert len(got) >= len(exact) - 2
         total += len(got)
     assert total >= 30
+
+
+def test_detector_others_apriltag(convoy4):
+    """others_edge False: tags outside fit_only keep AprilTag's own corners (those of
+    the detector with edge_refine and model_refine off), listed ones the default's."""
+    from dataclasses import replace
+
+    from tpods_vision.vision.detection import DetectorConfig
+    from tpods_vision.vision.detection.backends import AprilTagDetector
+
+    s = _sensor(convoy4, workers=1)
+    f = s.source.frames_at(0.0, cameras=["m0/+x"]).frames[0]
+    raw = AprilTagDetector(replace(DetectorConfig(), model_refine=False,
+                                   edge_refine=False)).detect(f.image, intrinsics=f.intrinsics)
+    base = AprilTagDetector().detect(f.image, intrinsics=f.intrinsics)
+    ids = frozenset(d.tag_id for d in base)
+    for only, want in ((frozenset(), raw), (ids, base)):
+        det = AprilTagDetector()
+        det.fit_only, det.others_edge = only, False
+        got = det.detect(f.image, intrinsics=f.intrinsics)
+        assert [d.tag_id for d in got] == [d.tag_id for d in want]
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(a.corners_px, b.corners_px)

@@ -23,7 +23,7 @@ POSE_WORKERS = max(1, min(4, os.cpu_count() or 1))
 
 
 #: which tags get the whole-tag fit in swarm runs (``build_vision(fit=...)``)
-FIT = ("all", "goal")
+FIT = ("all", "goal", "goal-apriltag")
 
 
 def goal_targets(sc: SwarmScenario) -> dict[int, set[int]]:
@@ -53,12 +53,15 @@ def build_vision(sc: SwarmScenario, workers: int | None = None,
     camera's undistortion maps up to 8 x 8 sub-samples (refine.reserve_model_cache:
     only the cost changes). The observers' cameras are rendered in one
     :class:`~tpods_vision.rendering.batch.BatchRenderer` call per epoch without the
-    renderer's ground truth (the loop never reads it; same images). ``cull``: the
-    batch renderer's culling ("none", or "no-tags": cameras with no other module's tag
-    in view are not rendered, see rendering.batch). ``fit``: "all" (every detected tag
-    gets the whole-tag fit, as the two-module path) or "goal" (only the tags of the
-    observer's :func:`goal_targets`; its other tracks, e.g. neighbours seen for
-    keep-out, get edge-fit corners: ``_RoiDetector.fit_only``)."""
+    renderer's ground truth (the loop never reads it; same images).
+
+    ``cull``: the batch renderer's culling ("none"; "no-modules": cameras whose view
+    provably holds no other module are not drawn, same bits; "no-tags": see
+    rendering.batch). ``fit``: "all" (every detected tag gets the whole-tag fit, as the
+    two-module path), "goal" (only the tags of the observer's :func:`goal_targets`; its
+    other tracks, e.g. neighbours seen for keep-out, get edge-fit corners:
+    ``_RoiDetector.fit_only``) or "goal-apriltag" (those other tracks get AprilTag's
+    own corners: ``_RoiDetector.others_edge`` False)."""
     from tpods_vision.module_config import load_module_config, load_section
     from tpods_vision.rendering.batch import BatchFrameSource, BatchRenderer
     from tpods_vision.rendering.renderer import RenderConfig, Renderer
@@ -99,9 +102,10 @@ def build_vision(sc: SwarmScenario, workers: int | None = None,
             if w:       # this worker's own native detectors (see RenderedSwarmSensor)
                 est.tracker = make_tracker(pcfg.detector, pcfg.roi, instance=w)
                 est.detector = est.tracker.detector
-            if fit == "goal":
+            if fit != "all":
                 est.detector.fit_only = frozenset(
                     tid for tid, (mod, _) in tag_map.items() if mod in goals[o])
+                est.detector.others_edge = fit == "goal"
             ests[o] = est
         cams = [f"m{o}/{face}" for o in sorted(allowed) for face in SIDE_FACES]
         return RenderedSwarmSensor(source, ests, cams, allowed, workers=n_workers)
