@@ -23,12 +23,13 @@ Usage: ``.venv/bin/python bench/closedloop.py [--duration 10] [--scenario static
 [--compare [--repeat 2]] [--json]``. ``--json`` keeps ``runs.<mode>.rtf`` and
 ``runs.<mode>.ms_per_step``; it adds ``runs.<mode>.cpu_utilisation``,
 ``runs.<mode>.cpu_ms_per_step``, ``gl_renderer`` and, with ``--compare``,
+``runs.<kind>.cpu_ms_per_step_best`` (the least over the repeats),
 ``runs.vision-sequential``, ``runs.vision-baseline``, ``runs.vision-uncompiled``
-(the NumPy image formation and tuple-form RK4 step: before they were compiled /
-unrolled), ``runs.vision-observer-cams`` (only the chaser's 4 cameras drawn: the same
-bits, not the 8-camera load), ``pipeline_speedup``, ``speedup_vs_baseline``,
-``compiled_speedup`` and ``observer_cams_speedup`` (each: per-pair RTF ratios, their
-median and whether the logs are the same bits).
+(the NumPy image formation, tuple-form RK4 step and former thruster step: before
+they were compiled / unrolled / leaned), ``runs.vision-observer-cams`` (only the
+chaser's 4 cameras drawn: the same bits, not the 8-camera load), ``pipeline_speedup``,
+``speedup_vs_baseline``, ``compiled_speedup`` and ``observer_cams_speedup`` (each:
+per-pair RTF ratios, their median and whether the logs are the same bits).
 """
 
 from __future__ import annotations
@@ -57,20 +58,22 @@ def timed_run(sc, pipeline: bool = True, fast_render: bool = True, compiled: boo
     """One run: (outcome, cpu_utilisation over the runner's wall time, CPU seconds).
     ``fast_render`` False: the renderer's still-camera reuse and noise drawn ahead off
     (``Renderer.reuse_still``, ``Renderer.prefetch_noise``; the same bits).
-    ``compiled`` False: the NumPy image formation (``rendering.imaging.COMPILED``) and
-    the tuple-form RK4 step (``Plant.unrolled_step``), i.e. before them (same bits).
+    ``compiled`` False: the NumPy image formation (``rendering.imaging.COMPILED``), the
+    tuple-form RK4 step (``Plant.unrolled_step``) and the former thruster step
+    (``ThrusterBank.lean_step``), i.e. before them (same bits).
     ``observer_only``: only the chaser's 4 cameras drawn after the first epoch
     (``VisionSensor.observer_cameras_only``; same bits, but not the 8-camera load)."""
     from tpods_vision.rendering import imaging
     from tpods_vision.rendering.renderer import Renderer
 
     from tpods_vision.closedloop.vision import VisionSensor
+    from tpods_vision.model.actuators import ThrusterBank
     from tpods_vision.model.dynamics import Plant
 
     saved = (Renderer.reuse_still, Renderer.prefetch_noise, imaging.COMPILED,
-             Plant.unrolled_step, VisionSensor.observer_cameras_only)
+             Plant.unrolled_step, ThrusterBank.lean_step, VisionSensor.observer_cameras_only)
     Renderer.reuse_still = Renderer.prefetch_noise = bool(fast_render)
-    imaging.COMPILED = Plant.unrolled_step = bool(compiled)
+    imaging.COMPILED = Plant.unrolled_step = ThrusterBank.lean_step = bool(compiled)
     VisionSensor.observer_cameras_only = bool(observer_only)
     try:
         c0, w0 = cpu_seconds(), time.perf_counter()
@@ -79,7 +82,7 @@ def timed_run(sc, pipeline: bool = True, fast_render: bool = True, compiled: boo
         cpu = cpu_seconds() - c0
     finally:
         (Renderer.reuse_still, Renderer.prefetch_noise, imaging.COMPILED,
-         Plant.unrolled_step, VisionSensor.observer_cameras_only) = saved
+         Plant.unrolled_step, ThrusterBank.lean_step, VisionSensor.observer_cameras_only) = saved
     return o, cpu / max(wall, 1e-9), cpu
 
 
@@ -158,6 +161,10 @@ def main(argv: list[str] | None = None) -> int:
                                          observer_only=obs))
         for k, rs in runs.items():
             record(k, *max(rs, key=lambda r: r[0].summary["rtf"]))
+            n_steps = max(1, round(rs[0][0].summary["sim_time_s"] / 0.1))
+            # the least CPU per step over the repeats (the load inflates it less than
+            # the wall time, but it does: cache and frequency sharing)
+            out["runs"][k]["cpu_ms_per_step_best"] = 1000 * min(r[2] for r in rs) / n_steps
 
         def ratios(a: str, b: str) -> dict:
             per = [x[0].summary["rtf"] / y[0].summary["rtf"]
@@ -185,6 +192,9 @@ def main(argv: list[str] | None = None) -> int:
                 title=f"closed loop {args.scenario}, 2 modules / 8 cameras {args.resolution}, "
                       f"{args.duration:g} s simulated (ms per 0.1 s controller step)"))
     if args.compare:
+        print("least CPU ms per step over the repeats: " + ", ".join(
+            f"{k} {r['cpu_ms_per_step_best']:.1f}" for k, r in out["runs"].items()
+            if "cpu_ms_per_step_best" in r))
         for key, what in (("pipeline_speedup", "pipelined / sequential"),
                           ("speedup_vs_baseline", "all on / baseline (pipeline, still-camera "
                                                   "reuse, noise ahead off)"),
