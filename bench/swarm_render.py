@@ -9,16 +9,18 @@ second, the real-time factor and a digest of every measurement the sensor produc
 
 * ``plain``: the sensor as before this bench (one thread, RenderedFrameSource with the
   renderer's ground truth, the whole-tag fit's default cache sizes);
-* ``now``: the shipped sensor (pose stages in ``POSE_WORKERS`` threads, batched frame
-  source without ground truth, caches sized for the scenario);
+* ``now``: the same-bits speed-ups (pose stages in ``POSE_WORKERS`` threads, batched
+  frame source without ground truth, caches sized for the scenario), culling and
+  fitting as ``plain``;
 * ``now-1``: the same in one thread (what the threads add);
 * ``cull``: ``now`` with ``cull = "no-modules"`` (cameras whose view provably holds
   no other module are not rendered; a flat placeholder keeps the search schedule; see
   rendering.batch): the same bits;
 * ``goal``: ``now`` with ``fit = "goal"`` (the whole-tag fit only for the tags of the
   targets each module's control uses; other tracks get edge-fit corners): changes those
-  tracks' measurements; ``goal-cull``: both; ``goal-apriltag-cull``: the other tracks
-  with AprilTag's own corners (no edge fit either).
+  tracks' measurements; ``goal-cull``: both (the shipped default of
+  ``swarm.assemble.build_vision``); ``goal-apriltag-cull``: the other tracks with
+  AprilTag's own corners (no edge fit either).
 
 Each row also gives the per-measurement position error against ground truth [mm]
 (median, 95th percentile; of the candidate nearest the truth, as the filter picks it
@@ -105,7 +107,7 @@ def run_one(config: str, n: int, duration: float, seed: int = 0,
         from tpods_vision.vision.detection import refine
 
         refine.reserve_model_cache = lambda *a, **k: None     # the default cache sizes
-        inner = assemble.build_vision(sc, workers=1)
+        inner = assemble.build_vision(sc, workers=1, cull="none", fit="all")
 
         def factory(truth_at, allowed):
             s = inner(truth_at, allowed)

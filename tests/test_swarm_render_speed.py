@@ -46,7 +46,10 @@ def _measure(sensor, epochs=4):
 
 
 def _sensor(sc, **kw):
+    """The rendered sensor of ``sc`` (every module observing every other); culling and
+    fit policy as the plain path unless given."""
     allowed = {i: set(range(len(sc.modules))) - {i} for i in range(len(sc.modules))}
+    kw = {"cull": "none", "fit": "all", **kw}
     return build_vision(sc, **kw)(_truth_fn(sc, []), allowed)
 
 
@@ -359,3 +362,21 @@ def test_detector_others_apriltag(convoy4):
         assert [d.tag_id for d in got] == [d.tag_id for d in want]
         for a, b in zip(got, want, strict=True):
             np.testing.assert_array_equal(a.corners_px, b.corners_px)
+
+
+def test_shipped_defaults(convoy4, plain):
+    """build_vision's defaults: culling no-modules, fit goal, POSE_WORKERS threads; on
+    the convoy the goal tracks keep the plain path's bits."""
+    from tpods_vision.swarm.assemble import POSE_WORKERS, goal_targets
+
+    allowed = {i: set(range(4)) - {i} for i in range(4)}
+    s = build_vision(convoy4)(_truth_fn(convoy4, []), allowed)
+    try:
+        assert s.source.batch.cull == "no-modules" and s.workers == POSE_WORKERS
+        assert s.estimators[0].detector.fit_only is not None
+        goals = goal_targets(convoy4)
+        got = [m for m in _measure(s) if len(m) == 7 and m[1] in goals[m[0]]]
+        want = [m for m in plain if len(m) == 7 and m[1] in goals[m[0]]]
+        assert got == want and len(got) >= 3
+    finally:
+        s.close()

@@ -44,7 +44,7 @@ def goal_targets(sc: SwarmScenario) -> dict[int, set[int]]:
 
 
 def build_vision(sc: SwarmScenario, workers: int | None = None,
-                 cull: str = "none", fit: str = "all") -> SensorFactory:
+                 cull: str = "no-modules", fit: str = "goal") -> SensorFactory:
     """The rendered sensor of a swarm scenario: one renderer over all modules (the
     module config's rig and camera at ``sensing.resolution``), one pose stage per
     observer (the two-module path's settings, closedloop.assemble.build_vision), run in
