@@ -3,7 +3,10 @@
 Prints module-steps per second of the batch forms ``Plant.step_batch`` and
 ``Plant.step`` on (N, 6) states for N = 1, 100 and 10 000, of a Python loop over
 N = 10 000 single modules (``Plant.step`` on (6,), its scalar fast path), the
-speed-up per module, the actuated step (ThrusterBank + RK4), and the machine.
+speed-up per module, the actuated step (ThrusterBank + RK4), the closed loop's
+single-module hot path before / now (``Plant.unrolled_step``, ``ThrusterBank.lean_step``
+off / on: thread CPU per 1 ms step, best of 5 interleaved, with a same-bits check),
+and the machine.
 Usage: ``.venv/bin/python bench/dynamics.py [--json]``.
 """
 
@@ -106,6 +109,33 @@ def main(argv: list[str] | None = None) -> int:
         r = _rate(actuated, n_act * args.steps)
         results[f"actuated_N{n_act}"] = r
         rows.append(["bank + step (PWM)", n_act, r, 1e6 / r])
+    # the closed loop's single-module hot path before (tuple-form RK4, former thruster
+    # step) and now (unrolled RK4, lean step; the same bits), as interleaved pairs
+    from tpods_vision.model.actuators import ThrusterBank
+
+    def one_module(lean: bool, steps: int = 2000) -> float:
+        saved = Plant.unrolled_step, ThrusterBank.lean_step
+        Plant.unrolled_step = ThrusterBank.lean_step = lean
+        try:
+            bank, g = cfg.thruster_bank(), np.random.default_rng(5)
+            x = np.zeros(6)
+            t0 = time.thread_time()
+            for k in range(steps):
+                if k % 100 == 0:
+                    bank.command(g.uniform(0, 0.025, size=4), bank.t)
+                x = plant.step(x, bank.step(dt), dt)
+            return (time.thread_time() - t0) / steps, x
+        finally:
+            Plant.unrolled_step, ThrusterBank.lean_step = saved
+
+    pairs = [(one_module(False), one_module(True)) for _ in range(5)]
+    same = all(np.array_equal(a[1], b[1]) for a, b in pairs)
+    before = min(a[0] for a, _ in pairs)
+    now = min(b[0] for _, b in pairs)
+    results["hot_path_us_before"], results["hot_path_us_now"] = 1e6 * before, 1e6 * now
+    results["hot_path_same_bits"] = same
+    rows.append(["bank + step, before", 1, 1 / before, 1e6 * before])
+    rows.append(["bank + step, now", 1, 1 / now, 1e6 * now])
     machine = {"platform": platform.platform(), "cpu_count": os.cpu_count(),
                "python": sys.version.split()[0], "numpy": np.__version__}
     if args.json:
@@ -117,6 +147,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nstep_batch vs Python loop at N = 10 000: {speedup:.0f}x faster per module "
           f"(median of 7 interleaved pairs; best-of timings: {speedup_best:.0f}x; "
           "goal >= 50x)")
+    print(f"closed-loop hot path (one module, ThrusterBank.step + Plant.step per 1 ms, "
+          f"thread CPU, best of 5 interleaved): before {results['hot_path_us_before']:.1f} "
+          f"us, now {results['hot_path_us_now']:.1f} us "
+          f"({results['hot_path_us_before'] / results['hot_path_us_now']:.2f}x); "
+          f"same bits: {results['hot_path_same_bits']}")
     print("machine: " + ", ".join(f"{k}={v}" for k, v in machine.items()) +
           " (shared, loaded machine: timings are pessimistic)")
     return 0

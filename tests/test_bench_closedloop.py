@@ -60,3 +60,12 @@ def test_memory_json(capsys):
     assert [round(s["t_s"], 6) for s in out["samples"]][:3] == [0.0, 0.2, 0.4]
     assert out["peak_rss_mb"] >= out["rss_end_mb"] > 0
     assert out["log_rows"] == 7 and out["snapshots"] == 1
+
+
+def test_dynamics_bench_hot_path_json(capsys):
+    """bench/dynamics.py --json: the closed loop's single-module hot path before / now,
+    the same bits, now not slower (a loose bound: the machine is shared)."""
+    assert _bench("dynamics").main(["--json", "--steps", "2"]) == 0
+    r = json.loads(capsys.readouterr().out)["module_steps_per_s"]
+    assert r["hot_path_same_bits"] is True
+    assert 0 < r["hot_path_us_now"] < 1.5 * r["hot_path_us_before"]
