@@ -203,3 +203,17 @@ def test_shared_command_off_is_the_old_path(tmp_path):
     assert "shared_command" not in a.summary
     for k in ("track_rms_mm", "est_rmse_pos_mm", "nees_mean", "impulse_Ns"):
         assert a.summary[k] == b.summary[k]
+
+
+@pytest.mark.slow
+def test_pipelined_vision_run_same_bits_with_the_shared_command():
+    """The link's sender is an advance hook (allowed with the pipeline) and its receiver
+    is read in the control stage after the epoch in process is settled: a pipelined
+    vision run of controlled-sine-shared gives the same log as the sequential one."""
+    sc = dataclasses.replace(resolve_scenario("controlled-sine-shared"), duration_s=1.5)
+    a = execute(sc, None, progress=False, plots=False, pipeline=True)
+    b = execute(sc, None, progress=False, plots=False, pipeline=False)
+    ca, cb = a.log.columns(), b.log.columns()
+    for k in ("est_px", "est_py", "est_psi", "true_px", "true_py"):
+        np.testing.assert_array_equal(ca[k], cb[k])
+    assert a.summary["shared_command"] == b.summary["shared_command"]
