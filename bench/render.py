@@ -25,6 +25,7 @@ Usage::
     .venv/bin/python bench/render.py --json
     .venv/bin/python bench/render.py --range    # tag detection range vs tag edge
     .venv/bin/python bench/render.py --optics   # cost of each RenderConfig.optics effect
+    .venv/bin/python bench/render.py --compiled # compiled image formation vs NumPy (CPU)
 
 ``--optics`` rows: QVGA, all sensor effects, quality mode, with no optics, then each
 effect of ``RenderConfig.optics`` alone (base PSF sigma 0.7 px; thin-lens defocus
@@ -42,10 +43,12 @@ margin > 15) returning the right id.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from dataclasses import replace
 
+import numpy as np
 from tpods_vision.rendering.renderer import RenderConfig, Renderer
 from tpods_vision.rendering.scene import load_scene
 
@@ -155,6 +158,61 @@ def detection_range(edges_mm=(56.0, 64.0), resolutions=("QVGA",),
     return out
 
 
+def thread_cpu() -> dict[str, float]:
+    """CPU seconds of this process's threads by kind: "llvmpipe" (Mesa's raster
+    threads, by name) and "python" (every other thread), from /proc/self/task."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out = {"llvmpipe": 0.0, "python": 0.0}
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                comm = f.read().strip()
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                st = f.read().rsplit(")", 1)[1].split()
+        except OSError:         # a thread that ended meanwhile
+            continue
+        out["llvmpipe" if comm.startswith("llvmpipe") else "python"] += \
+            (int(st[11]) + int(st[12])) / tick
+    return out
+
+
+def compiled_ab(blocks: int = 6, per_block: int = 10) -> dict:
+    """The image formation compiled (``rendering.imaging.COMPILED``) against the NumPy
+    path, alternating blocks of renders of the default scene with every camera drawn
+    (still-camera reuse off): the least CPU ms per render of the non-llvmpipe threads
+    (image formation, truth, GL calls) and of llvmpipe, and whether the images are the
+    same bits."""
+    import hashlib
+
+    from tpods_vision.rendering import imaging
+
+    scene = load_scene()
+    rend = Renderer()
+    rend.reuse_still = False
+    rend.render(scene, 0.0)
+    best = {k: {"python": np.inf, "llvmpipe": np.inf} for k in ("numpy", "compiled")}
+    digests: dict[str, list[str]] = {"numpy": [], "compiled": []}
+    saved = imaging.COMPILED
+    try:
+        for b in range(blocks):
+            for kind in ("numpy", "compiled"):
+                imaging.COMPILED = kind == "compiled"
+                h = hashlib.sha1()
+                c0 = thread_cpu()
+                for i in range(per_block):
+                    res = rend.render(scene, 0.1 * (b * per_block + i + 1))
+                    for name in sorted(res.images):
+                        h.update(res.images[name].tobytes())
+                c1 = thread_cpu()
+                digests[kind].append(h.hexdigest())
+                for k in ("python", "llvmpipe"):
+                    best[kind][k] = min(best[kind][k], 1e3 * (c1[k] - c0[k]) / per_block)
+    finally:
+        imaging.COMPILED = saved
+    return {"cpu_ms_per_render": best, "same_bits": digests["numpy"] == digests["compiled"],
+            "renders": blocks * per_block}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer calls per row")
@@ -165,7 +223,26 @@ def main(argv: list[str] | None = None) -> int:
                     "instead of throughput")
     ap.add_argument("--optics", action="store_true", help="throughput with each lens / "
                     "rolling-shutter effect alone (QVGA) instead of the main rows")
+    ap.add_argument("--compiled", action="store_true", help="CPU per render with the "
+                    "compiled image formation against the NumPy path (alternating blocks, "
+                    "same-bits check) instead of the main rows")
     args = ap.parse_args(argv)
+    if args.compiled:
+        r = compiled_ab(3 if args.quick else 6)
+        info = machine_info()
+        if args.json:
+            emit_json({"machine": info, **r})
+            return 0
+        cpu = r["cpu_ms_per_render"]
+        print(table(["image formation", "python threads CPU ms", "llvmpipe CPU ms"],
+                    [[k, v["python"], v["llvmpipe"]] for k, v in cpu.items()],
+                    title="bench/render.py --compiled: default scene, 8 cameras drawn per "
+                          "render (least over blocks of 10)"))
+        print(f"python threads: numpy / compiled = "
+              f"{cpu['numpy']['python'] / cpu['compiled']['python']:.2f}; "
+              f"same bits: {r['same_bits']}; machine: load {info['load_avg_1min']:.2f}, "
+              f"{info['cpus']} cpus (CPU time from /proc, 10 ms ticks)")
+        return 0
     if args.range:
         rows = detection_range()
         if args.json:

@@ -69,3 +69,13 @@ def test_dynamics_bench_hot_path_json(capsys):
     r = json.loads(capsys.readouterr().out)["module_steps_per_s"]
     assert r["hot_path_same_bits"] is True
     assert 0 < r["hot_path_us_now"] < 1.5 * r["hot_path_us_before"]
+
+
+def test_render_bench_compiled_json(capsys):
+    """bench/render.py --compiled --json: CPU per render of both image formation paths
+    and the same bits."""
+    assert _bench("render").main(["--compiled", "--quick", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["same_bits"] is True and out["renders"] == 30
+    for kind in ("numpy", "compiled"):
+        assert out["cpu_ms_per_render"][kind]["python"] >= 0
