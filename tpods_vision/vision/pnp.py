@@ -351,19 +351,26 @@ def information_cov(J: np.ndarray, sigma_px: float) -> np.ndarray:
     return 0.5 * (cov + cov.T)
 
 
-def refine(obs: Sequence[TagObservation], T0: np.ndarray, cfg: PnpConfig,
-           _prob: _Problem | None = None) -> Solve:
-    """Levenberg-Marquardt on SE(3) (right perturbation) from ``T0``.
+def levenberg_marquardt(x0, residuals, update, max_iterations: int, rel_tol: float,
+                        step_tol: float):
+    """Damped Gauss-Newton (Levenberg-Marquardt, Marquardt's diagonal scaling) from
+    ``x0``: the one step loop of :func:`refine` and the Teensy's planar solve.
 
-    Minimises sum |pi(T_c_o T_o_t p_t) - z|^2 over all corners of ``obs``.
+    ``residuals(x, jacobian)`` gives (r, J) at x (J may be None when ``jacobian`` is
+    False: the trial points need only r; a J given anyway is taken as the accepted
+    point's); ``update(x, step)`` the point moved by a step. Per iteration up to ten
+    damping trials: the step solves (J^T J + lam (diag(J^T J) + 1e-12)) step = -J^T r;
+    a trial that lowers the cost |r|^2 is taken (lam / 10, at least 1e-9), else lam x
+    10. Stops after ``max_iterations``, when no trial lowers the cost, or when a taken
+    step lowers it by less than ``rel_tol`` of the cost or is shorter than
+    ``step_tol``. Returns (x, r, J, iterations run).
     """
-    T = np.array(T0, dtype=np.float64)
-    prob = _prob or _problem(obs, cfg)
-    r, J = prob.residuals(T)
+    x = x0
+    r, J = residuals(x, True)
     cost = float(r @ r)
     lam = 1e-3
     it = 0
-    for it in range(1, cfg.max_iterations + 1):  # noqa: B007
+    for it in range(1, max_iterations + 1):  # noqa: B007
         A = J.T @ J
         g = J.T @ r
         improved = converged = False
@@ -373,20 +380,35 @@ def refine(obs: Sequence[TagObservation], T0: np.ndarray, cfg: PnpConfig,
             except np.linalg.LinAlgError:
                 lam *= 10
                 continue
-            T_new = T @ se3_exp(step)
-            r_new, _ = prob.residuals(T_new, jacobian=False)
+            x_new = update(x, step)
+            r_new, J_new = residuals(x_new, False)
             c_new = float(r_new @ r_new)
             if c_new < cost:
                 improved = True
-                converged = (cost - c_new < 1e-6 * cost
-                             or float(np.linalg.norm(step)) < 1e-9)
-                T, r, cost = T_new, r_new, c_new
-                r, J = prob.residuals(T)
+                converged = (cost - c_new < rel_tol * cost
+                             or float(np.linalg.norm(step)) < step_tol)
+                x, cost = x_new, c_new
+                r, J = residuals(x, True) if J_new is None else (r_new, J_new)
                 lam = max(lam / 10, 1e-9)
                 break
             lam *= 10
         if not improved or converged:
             break
+    return x, r, J, it
+
+
+def refine(obs: Sequence[TagObservation], T0: np.ndarray, cfg: PnpConfig,
+           _prob: _Problem | None = None) -> Solve:
+    """Levenberg-Marquardt on SE(3) (right perturbation) from ``T0``
+    (:func:`levenberg_marquardt`; stops at a relative cost decrease below 1e-6 or a
+    step below 1e-9).
+
+    Minimises sum |pi(T_c_o T_o_t p_t) - z|^2 over all corners of ``obs``.
+    """
+    prob = _prob or _problem(obs, cfg)
+    T, r, J, it = levenberg_marquardt(
+        np.array(T0, dtype=np.float64), lambda T, jac: prob.residuals(T, jacobian=jac),
+        lambda T, step: T @ se3_exp(step), cfg.max_iterations, 1e-6, 1e-9)
     return _solution(prob, T, r, J, cfg, it)
 
 

@@ -31,6 +31,7 @@ from tpods_vision.vision.measurement import PoseCandidate, PoseMeasurement
 from tpods_vision.vision.pnp import (
     PnpConfig,
     TagObservation,
+    levenberg_marquardt,
     prepare,
     residuals_and_jacobian,
     se3_exp,
@@ -68,33 +69,14 @@ def refine_planar(obs: Sequence[TagObservation], planar0: np.ndarray, sigma_px: 
 
     Returns (planar (3,), cov3 (3, 3), RMS reprojection error per corner [px]).
     """
-    T = planar_transform(*np.asarray(planar0, dtype=np.float64))
-    r, J = residuals_and_jacobian(obs, T)
-    J3 = J[:, _PLANAR_COLS]
-    cost = float(r @ r)
-    lam = 1e-3
-    for _ in range(max_iterations):
-        A = J3.T @ J3
-        g = J3.T @ r
-        improved = converged = False
-        for _ in range(10):
-            try:
-                step = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
-            except np.linalg.LinAlgError:
-                lam *= 10
-                continue
-            T_new = T @ se3_exp(_twist(step))
-            r_new, J_new = residuals_and_jacobian(obs, T_new)
-            c_new = float(r_new @ r_new)
-            if c_new < cost:
-                improved = True
-                converged = cost - c_new < 1e-9 * cost or float(np.linalg.norm(step)) < 1e-10
-                T, r, J3, cost = T_new, r_new, J_new[:, _PLANAR_COLS], c_new
-                lam = max(lam / 10, 1e-9)
-                break
-            lam *= 10
-        if not improved or converged:
-            break
+    def res(T: np.ndarray, jacobian: bool) -> tuple[np.ndarray, np.ndarray]:
+        # the trial points' Jacobian comes with their residuals (one projection)
+        r, J = residuals_and_jacobian(obs, T)
+        return r, J[:, _PLANAR_COLS]
+
+    T, r, J3, _ = levenberg_marquardt(
+        planar_transform(*np.asarray(planar0, dtype=np.float64)), res,
+        lambda T, step: T @ se3_exp(_twist(step)), max_iterations, 1e-9, 1e-10)
     p = planar_from_transform(T)
     rms = float(np.sqrt(np.mean(r ** 2) * 2.0))
     return p, planar_cov(J3, float(p[2]), sigma_px), rms
