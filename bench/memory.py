@@ -45,13 +45,13 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def growth_mb_per_min(t_s: np.ndarray, rss: np.ndarray) -> float:
+def growth_mb_per_min(t_s: np.ndarray, rss: np.ndarray) -> float | None:
     """Least-squares slope of RSS [MB] over the second half of the samples, per
-    simulated minute (0 with fewer than 3 samples there)."""
+    simulated minute (None with fewer than 3 samples there: no slope to fit, not 0)."""
     half = len(t_s) // 2
     t, r = t_s[half:], rss[half:]
     if len(t) < 3 or np.ptp(t) <= 0:
-        return 0.0
+        return None
     return float(np.polyfit(t, r, 1)[0] * 60.0)
 
 
@@ -101,9 +101,11 @@ def main(argv: list[str] | None = None) -> int:
           f"{sc.name} vision, {args.duration:g} s simulated, RTF {res['rtf']:.2f}")
     print(table(["sim t s", "wall s", "RSS MB"], [list(s) for s in samples],
                 title="resident set size against simulated time"))
+    g = res["growth_mb_per_sim_min"]
+    growth = (f"{g:+.2f} MB per simulated minute" if g is not None else
+              "not measured (fewer than 3 samples in it: lower --every)")
     print(f"RSS before the run {rss0:.1f} MB, after it {samples[-1][2]:.1f} MB, peak "
-          f"{res['peak_rss_mb']:.1f} MB; growth over the second half "
-          f"{res['growth_mb_per_sim_min']:+.2f} MB per simulated minute "
+          f"{res['peak_rss_mb']:.1f} MB; growth over the second half {growth} "
           f"({res['log_rows']} log rows, {res['snapshots']} snapshots, "
           f"{res['snapshots_with_images']} with images)")
     return 0

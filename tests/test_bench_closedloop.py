@@ -6,6 +6,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 
@@ -60,6 +61,16 @@ def test_memory_json(capsys):
     assert [round(s["t_s"], 6) for s in out["samples"]][:3] == [0.0, 0.2, 0.4]
     assert out["peak_rss_mb"] >= out["rss_end_mb"] > 0
     assert out["log_rows"] == 7 and out["snapshots"] == 1
+    # samples at 0, 0.2, 0.4 during the run: 2 in the second half, no slope (not 0)
+    assert out["growth_mb_per_sim_min"] is None
+
+
+def test_memory_growth_slope():
+    bench = _bench("memory")
+    t = np.arange(8.0)
+    assert bench.growth_mb_per_min(t, 100.0 + 0.5 * t) == pytest.approx(30.0)
+    assert bench.growth_mb_per_min(t[:4], np.full(4, 7.0)) is None    # 2 in the half
+    assert bench.growth_mb_per_min(t[:5], np.full(5, 7.0)) == pytest.approx(0.0, abs=1e-9)
 
 
 def test_dynamics_bench_hot_path_json(capsys):
