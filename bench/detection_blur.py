@@ -103,6 +103,7 @@ def rendered(sigmas, scenes: int) -> list[dict]:
         rng = np.random.default_rng(0)
         acc = {k: ([], [], 0.0) for k in dets}
         by_range = {k: {} for k in dets}
+        sides = {k: {} for k in dets}
         n_tags = 0
         for i in range(scenes):
             d = rng.choice([0.25, 0.35, 0.45, 0.6] if sig > 1 else [0.3, 0.45, 0.6, 0.8])
@@ -125,6 +126,8 @@ def rendered(sigmas, scenes: int) -> list[dict]:
                         e.append((_range(found[tid], intr) - r0) / r0 * 1000.0)
                         c_err.append(np.sqrt(np.mean(np.sum((found[tid] - tc) ** 2, axis=1))))
                         by_range[name].setdefault(float(d), []).append(e[-1])
+                        sides[name].setdefault(float(d), []).append(
+                            edge_offsets(found[tid], tc))
                 acc[name] = (e, c_err, tt)
         for name, (e, c_err, tt) in acc.items():
             row = _row("rendered", sig, name, e, c_err, n_tags, tt)
@@ -133,8 +136,30 @@ def rendered(sigmas, scenes: int) -> list[dict]:
                 f"{k:g}": (float(np.mean(v)), float(np.std(v) / np.sqrt(len(v)))
                            if len(v) > 1 else float("nan"), len(v))
                 for k, v in sorted(by_range[name].items())}
+            # mean outward offset of each side of the black square [px] (top, right,
+            # bottom, left in the image) per target distance
+            row["edge_offsets_by_range"] = {
+                f"{k:g}": [float(x) for x in np.mean(v, axis=0)]
+                for k, v in sorted(sides[name].items())}
             rows.append(row)
     return rows
+
+
+def edge_offsets(c: np.ndarray, tc: np.ndarray) -> np.ndarray:
+    """Outward offset [px] of each side of the detected black square ``c`` (4, 2) from
+    the true one ``tc``, for the sides TL-TR, TR-BR, BR-BL, BL-TL (top, right, bottom,
+    left of an upright tag): the mean of its two corners' errors along the true side's
+    outward normal. All four positive: the tag looks bigger (range short)."""
+    cen = tc.mean(axis=0)
+    out = np.empty(4)
+    for i in range(4):
+        a, b = tc[i], tc[(i + 1) % 4]
+        d = (b - a) / np.linalg.norm(b - a)
+        n = np.array([d[1], -d[0]])
+        if n @ (0.5 * (a + b) - cen) < 0:
+            n = -n
+        out[i] = 0.5 * ((c[i] - a) + (c[(i + 1) % 4] - b)) @ n
+    return out
 
 
 def _row(images, sig, name, e, c_err, n, tt) -> dict:
@@ -221,6 +246,16 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  sigma {r['sigma_px']:g} {r['method']:<10s} " + "  ".join(
                 f"{k} m: {m:+.2f} +-{se:.2f} ({n})" for k, (m, se, n) in
                 r["bias_by_range"].items()))
+    print()
+    print("rendered: mean outward offset of the black square's sides, px (top right bottom "
+          "left; the table fixes every tag's height, so the vertical sub-pixel phase of the "
+          "top and bottom edges is the same in every scene and a phase-dependent error does "
+          "not average out there)")
+    for r in rows:
+        if "edge_offsets_by_range" in r:
+            print(f"  sigma {r['sigma_px']:g} {r['method']:<10s} " + "  ".join(
+                f"{k} m: " + " ".join(f"{x:+.3f}" for x in v)
+                for k, v in r["edge_offsets_by_range"].items()))
     print("machine: " + ", ".join(f"{k}={v}" for k, v in machine_info().items()))
     return 0
 

@@ -2,10 +2,13 @@
 
 "before" is the detection as it was: the NumPy / cv2.remap whole-tag fit
 (``refine._FAST_MODEL = False``, the same bits as before, stop at 1e-4 px) started
-from the edge fit's corners (``model_start = "edge"``); "now" is the default (compiled
-fit from AprilTag's corners, stop at 1e-3 px); "apriltag" is pupil-apriltags alone
-(refinements off). All three run alternately on the same frames, so the machine's
-load hits them alike; times are process CPU time and wall time per call.
+from the edge fit's corners (``model_start = "edge"``); "previous" the compiled fit
+from AprilTag's corners with the settings before the second speed pass
+(``refine.use_previous_fit_settings``: sub-sample spacing 0.13 cell, stop 1e-3 px, no
+coarse steps); "now" is the default (spacing 0.2 cell, stop 5e-3 px, coarse steps,
+compiled gathering); "apriltag" is pupil-apriltags alone (refinements off). All run
+alternately on the same frames, so the machine's load hits them alike; times are
+process CPU time and wall time per call.
 
 Frames: QVGA, the observer's +x camera, the target at 0.5 m (headings 0 / 20 deg: one
 tag, 45 deg: two tags), small per-frame motion; detection in search windows around the
@@ -67,8 +70,11 @@ class _Before:
     def __enter__(self):
         self.fast = refine._FAST_MODEL
         self.defaults = DetectorConfig.__init__.__defaults__
+        self.settings = (refine.MODEL_SPACING_CELLS, refine.MODEL_TOL_PX,
+                         refine.MODEL_COARSE_STEPS)
         if self.on:
             refine._FAST_MODEL = False
+            refine.use_previous_fit_settings()
             names = list(inspect.signature(DetectorConfig).parameters)
             d = list(self.defaults)
             d[names.index("model_start") - (len(names) - len(d))] = "edge"
@@ -78,6 +84,8 @@ class _Before:
     def __exit__(self, *exc):
         refine._FAST_MODEL = self.fast
         DetectorConfig.__init__.__defaults__ = self.defaults
+        (refine.MODEL_SPACING_CELLS, refine.MODEL_TOL_PX,
+         refine.MODEL_COARSE_STEPS) = self.settings
 
 
 def per_frame(reps: int) -> dict:
@@ -85,8 +93,11 @@ def per_frame(reps: int) -> dict:
     fr, intr = frames()
     with _Before(True):
         before = make_detector(DetectorConfig())
-    dets = {"before": before, "now": make_detector(DetectorConfig()),
+    dets = {"before": before, "previous": make_detector(DetectorConfig()),
+            "now": make_detector(DetectorConfig()),
             "apriltag": make_detector(DetectorConfig(edge_refine=False, model_refine=False))}
+    now_settings = (refine.MODEL_SPACING_CELLS, refine.MODEL_TOL_PX,
+                    refine.MODEL_COARSE_STEPS)
     rc = RoiConfig()
     dets["now"].detect(fr[0][0], intrinsics=intr)          # load / compile the kernels
     cpu = {k: [] for k in dets}
@@ -97,6 +108,11 @@ def per_frame(reps: int) -> dict:
             boxes = [corners_box(c, rc) for c in truth.values()]
             for name, det in dets.items():
                 refine._FAST_MODEL = name != "before"
+                if name in ("before", "previous"):
+                    refine.use_previous_fit_settings()
+                else:
+                    (refine.MODEL_SPACING_CELLS, refine.MODEL_TOL_PX,
+                     refine.MODEL_COARSE_STEPS) = now_settings
                 c0, w0 = time.process_time(), time.perf_counter()
                 ds = det.detect(img, intrinsics=intr, rois=boxes)
                 cpu[name].append(time.process_time() - c0)
@@ -105,6 +121,7 @@ def per_frame(reps: int) -> dict:
                     sq[name] += [float(np.sum((d.corners_px - truth[d.tag_id]) ** 2)) / 4
                                  for d in ds if d.tag_id in truth]
     refine._FAST_MODEL = True
+    refine.MODEL_SPACING_CELLS, refine.MODEL_TOL_PX, refine.MODEL_COARSE_STEPS = now_settings
     n_tags = sum(len(t) for _, t in fr) / len(fr)
     return {name: {"cpu_ms": 1e3 * float(np.mean(cpu[name])),
                    "wall_ms": 1e3 * float(np.median(wall[name])),
@@ -156,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
                  for k, v in pf.items()],
                 title=f"ROI detection, QVGA at 0.5 m ({pf['now']['tags_per_frame']:.2f} tags "
                       f"a frame), speed-up now vs before: "
-                      f"{pf['before']['cpu_ms'] / pf['now']['cpu_ms']:.1f}x (CPU)", digits=4))
+                      f"{pf['before']['cpu_ms'] / pf['now']['cpu_ms']:.1f}x, now vs previous: "
+                      f"{pf['previous']['cpu_ms'] / pf['now']['cpu_ms']:.2f}x (CPU)", digits=4))
     if "closed_loop" in out:
         cl = out["closed_loop"]
         print("closed loop detect ms per step, before: "
