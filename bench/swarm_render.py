@@ -18,9 +18,10 @@ second, the real-time factor and a digest of every measurement the sensor produc
   rendering.batch): the same bits;
 * ``goal``: ``now`` with ``fit = "goal"`` (the whole-tag fit only for the tags of the
   targets each module's control uses; other tracks get edge-fit corners): changes those
-  tracks' measurements; ``goal-cull``: both (the shipped default of
-  ``swarm.assemble.build_vision``); ``goal-apriltag-cull``: the other tracks with
-  AprilTag's own corners (no edge fit either).
+  tracks' measurements; ``goal-cull``: both; ``goal-apriltag-cull``: the other tracks with
+  AprilTag's own corners (no edge fit either); ``goal-cull-bpnp``: ``goal-cull`` with
+  the single-tag PnP of all observers batched (equal to rounding: the shipped default);
+  a ``-1`` suffix: in one thread.
 
 Each row also gives the per-measurement position error against ground truth [mm]
 (median, 95th percentile; of the candidate nearest the truth, as the filter picks it
@@ -48,11 +49,15 @@ import numpy as np
 
 from tpods_vision.report import emit_json, machine_info, table
 
-#: config -> (workers (None: POSE_WORKERS), cull, fit)
-CONFIGS = {"plain": (1, "none", "all"), "now": (None, "none", "all"),
-           "now-1": (1, "none", "all"), "cull": (None, "no-modules", "all"),
-           "goal": (None, "none", "goal"), "goal-cull": (None, "no-modules", "goal"),
-           "goal-apriltag-cull": (None, "no-modules", "goal-apriltag")}
+#: config -> (workers (None: POSE_WORKERS), cull, fit, batched_pnp)
+CONFIGS = {"plain": (1, "none", "all", False), "now": (None, "none", "all", False),
+           "now-1": (1, "none", "all", False), "cull": (None, "no-modules", "all", False),
+           "goal": (None, "none", "goal", False),
+           "goal-cull": (None, "no-modules", "goal", False),
+           "goal-cull-1": (1, "no-modules", "goal", False),
+           "goal-apriltag-cull": (None, "no-modules", "goal-apriltag", False),
+           "goal-cull-bpnp": (None, "no-modules", "goal", True),
+           "goal-cull-bpnp-1": (1, "no-modules", "goal", True)}
 STAGES = ("render", "detect", "pnp", "ekf", "control", "dynamics", "contact")
 
 
@@ -100,14 +105,15 @@ def run_one(config: str, n: int, duration: float, seed: int = 0,
         sc = dataclasses.replace(sc, duration_s=duration)
     else:
         sc = convoy_scenario(n, mode="vision", duration_s=duration, seed=seed)
-    workers, cull, fit = CONFIGS[config]
+    workers, cull, fit, bpnp = CONFIGS[config]
     if config == "plain":
         from tpods_vision.rendering.source import RenderedFrameSource
 
         from tpods_vision.vision.detection import refine
 
         refine.reserve_model_cache = lambda *a, **k: None     # the default cache sizes
-        inner = assemble.build_vision(sc, workers=1, cull="none", fit="all")
+        inner = assemble.build_vision(sc, workers=1, cull="none", fit="all",
+                                      batched_pnp=False)
 
         def factory(truth_at, allowed):
             s = inner(truth_at, allowed)
@@ -115,7 +121,8 @@ def run_one(config: str, n: int, duration: float, seed: int = 0,
             s.source = RenderedFrameSource.from_poses(b.renderer, b.scene, truth_at)
             return s
     else:
-        factory = assemble.build_vision(sc, workers=workers, cull=cull, fit=fit)
+        factory = assemble.build_vision(sc, workers=workers, cull=cull, fit=fit,
+                                        batched_pnp=bpnp)
     goals = assemble.goal_targets(sc)
     h = hashlib.sha256()
     errs: list[tuple[int, int, float]] = []

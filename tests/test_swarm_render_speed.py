@@ -49,7 +49,7 @@ def _sensor(sc, **kw):
     """The rendered sensor of ``sc`` (every module observing every other); culling and
     fit policy as the plain path unless given."""
     allowed = {i: set(range(len(sc.modules))) - {i} for i in range(len(sc.modules))}
-    kw = {"cull": "none", "fit": "all", **kw}
+    kw = {"cull": "none", "fit": "all", "batched_pnp": False, **kw}
     return build_vision(sc, **kw)(_truth_fn(sc, []), allowed)
 
 
@@ -365,18 +365,44 @@ def test_detector_others_apriltag(convoy4):
 
 
 def test_shipped_defaults(convoy4, plain):
-    """build_vision's defaults: culling no-modules, fit goal, POSE_WORKERS threads; on
-    the convoy the goal tracks keep the plain path's bits."""
+    """build_vision's defaults: culling no-modules, fit goal, batched PnP, POSE_WORKERS
+    threads; on the convoy the goal tracks keep the plain path's detections and, to
+    rounding, its poses."""
     from tpods_vision.swarm.assemble import POSE_WORKERS, goal_targets
 
     allowed = {i: set(range(4)) - {i} for i in range(4)}
     s = build_vision(convoy4)(_truth_fn(convoy4, []), allowed)
     try:
         assert s.source.batch.cull == "no-modules" and s.workers == POSE_WORKERS
-        assert s.estimators[0].detector.fit_only is not None
+        assert s.estimators[0].detector.fit_only is not None and s.batched_pnp
         goals = goal_targets(convoy4)
         got = [m for m in _measure(s) if len(m) == 7 and m[1] in goals[m[0]]]
         want = [m for m in plain if len(m) == 7 and m[1] in goals[m[0]]]
-        assert got == want and len(got) >= 3
+        assert [m[:5] for m in got] == [m[:5] for m in want] and len(got) >= 3
+        for a, b in zip(want, got, strict=True):      # batched PnP: equal to rounding
+            for x, y in zip(a[5] + a[6], b[5] + b[6], strict=True):
+                np.testing.assert_allclose(np.frombuffer(y), np.frombuffer(x), rtol=1e-7,
+                                           atol=1e-9)
     finally:
         s.close()
+
+
+def test_batched_pnp_equal_to_rounding(convoy4, plain):
+    """batched_pnp: the same measurements (targets, kinds, cameras, detection counts)
+    with poses and covariances equal to rounding (the batched solve's own tests hold it
+    to solve_single), for one and two workers."""
+    for workers in (1, 2):
+        s = _sensor(convoy4, workers=workers, batched_pnp=True)
+        try:
+            got = _measure(s)
+        finally:
+            s.close()
+        assert len(got) == len(plain)
+        for a, b in zip(plain, got, strict=True):
+            if len(a) != 7:
+                assert a == b
+                continue
+            assert a[:5] == b[:5]
+            for x, y in zip(a[5] + a[6], b[5] + b[6], strict=True):
+                np.testing.assert_allclose(np.frombuffer(y), np.frombuffer(x), rtol=1e-7,
+                                           atol=1e-9)

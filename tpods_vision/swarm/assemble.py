@@ -44,7 +44,8 @@ def goal_targets(sc: SwarmScenario) -> dict[int, set[int]]:
 
 
 def build_vision(sc: SwarmScenario, workers: int | None = None,
-                 cull: str = "no-modules", fit: str = "goal") -> SensorFactory:
+                 cull: str = "no-modules", fit: str = "goal",
+                 batched_pnp: bool = True) -> SensorFactory:
     """The rendered sensor of a swarm scenario: one renderer over all modules (the
     module config's rig and camera at ``sensing.resolution``), one pose stage per
     observer (the two-module path's settings, closedloop.assemble.build_vision), run in
@@ -61,7 +62,8 @@ def build_vision(sc: SwarmScenario, workers: int | None = None,
     two-module path), "goal" (only the tags of the observer's :func:`goal_targets`; its
     other tracks, e.g. neighbours seen for keep-out, get edge-fit corners:
     ``_RoiDetector.fit_only``) or "goal-apriltag" (those other tracks get AprilTag's
-    own corners: ``_RoiDetector.others_edge`` False)."""
+    own corners: ``_RoiDetector.others_edge`` False). ``batched_pnp``: see
+    :class:`~tpods_vision.swarm.sensors.RenderedSwarmSensor` (equal to rounding)."""
     from tpods_vision.module_config import load_module_config, load_section
     from tpods_vision.rendering.batch import BatchFrameSource, BatchRenderer
     from tpods_vision.rendering.renderer import RenderConfig, Renderer
@@ -108,7 +110,8 @@ def build_vision(sc: SwarmScenario, workers: int | None = None,
                 est.detector.others_edge = fit == "goal"
             ests[o] = est
         cams = [f"m{o}/{face}" for o in sorted(allowed) for face in SIDE_FACES]
-        return RenderedSwarmSensor(source, ests, cams, allowed, workers=n_workers)
+        return RenderedSwarmSensor(source, ests, cams, allowed, workers=n_workers,
+                                   batched_pnp=batched_pnp)
 
     return factory
 

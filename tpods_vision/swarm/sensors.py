@@ -105,17 +105,31 @@ class RenderedSwarmSensor:
         _speed.py). What runs in parallel: the native AprilTag search and the compiled
         whole-tag fit (both release the GIL), OpenCV and NumPy kernels.
 
+    batched_pnp : bool
+        Detection per observer as above, then every observer's single-tag targets in one
+        batched solve (:func:`tpods_vision.vision.pnp_batch.solve_single_batch`, its
+        Levenberg-Marquardt compiled: the same steps as ``solve_single``, equal to
+        rounding, not to the bit) and the other targets through each pose stage's
+        ``solve``; each stage then remembers its poses as ``PoseEstimator.estimate``
+        does. False (default): ``PoseEstimator.estimate`` per observer.
+
     The epoch's ``detect_s`` and ``pnp_s`` are wall time: with ``workers`` > 1, the
     parallel section's elapsed time split in the ratio of the per-observer sums.
     """
 
     def __init__(self, source, estimators: Mapping[int, object], cameras: Sequence[str],
-                 allowed: Mapping[int, set[int]], workers: int = 1):
+                 allowed: Mapping[int, set[int]], workers: int = 1,
+                 batched_pnp: bool = False):
         if int(workers) < 1:
             raise ValueError(f"workers: expected at least 1, got {workers!r}")
         self.source, self.estimators = source, dict(estimators)
         self.cameras, self.allowed = list(cameras), {k: set(v) for k, v in allowed.items()}
         self.workers = int(workers)
+        self.batched_pnp = bool(batched_pnp)
+        if self.batched_pnp:
+            from tpods_vision.vision.pnp_batch import warm_up_compiled
+
+            warm_up_compiled()
         order = sorted(self.estimators)
         self.groups = [order[w::self.workers] for w in range(self.workers)]
         self.groups = [g for g in self.groups if g]
@@ -131,9 +145,56 @@ class RenderedSwarmSensor:
         for o in observers:
             est = self.estimators[o]
             pred = (predicted or {}).get(o) or None
+            if self.batched_pnp:        # detection only (PoseEstimator.estimate's part)
+                frames = fs.for_module(o)
+                t0 = time.perf_counter()
+                dets = est.detect(frames, o, est.prediction(o, pred))
+                obs = est.observations(frames, dets)
+                est.last_detections = dets
+                out.append((o, obs, time.perf_counter() - t0, 0.0,
+                            {cam: len(ds) for cam, ds in dets.items()}, len(frames)))
+                continue
             ms = est.estimate(fs, o, pred)
             out.append((o, ms, est.last_timing.detection_s, est.last_timing.pnp_s,
                         {cam: len(ds) for cam, ds in est.last_detections.items()}))
+        return out
+
+    def _solve_batched(self, results: list, t: float) -> list:
+        """Observations -> measurements for every observer (``batched_pnp``)."""
+        from tpods_vision.vision.pnp_batch import solve_single_batch
+        from tpods_vision.vision.pose import StageTiming
+
+        t0 = time.perf_counter()
+        solved: dict[int, list[PoseMeasurement]] = {}
+        batch: list[tuple[int, int, object]] = []
+        pnp_cfgs = {id(e.cfg.pnp) for e in self.estimators.values()}
+        for o, obs, *_ in results:
+            est = self.estimators[o]
+            if est.cfg.solver not in ("rig", "single") or len(pnp_cfgs) > 1:
+                solved[o] = est.solve(obs, t)
+                continue
+            single = {k for k, v in obs.items() if est.cfg.solver == "single" or len(v) == 1}
+            rest = {k: v for k, v in obs.items() if k not in single}
+            batch += [(o, k, ob) for k in sorted(single) for ob in obs[k]]
+            solved[o] = est.solve(rest, t) if rest else []
+        if batch:
+            cfg = self.estimators[batch[0][0]].cfg
+            ms = solve_single_batch([b[2] for b in batch], cfg.pnp, t, [b[1] for b in batch],
+                                    compiled=True)
+            for (o, _, _), m in zip(batch, ms, strict=True):
+                mx = self.estimators[o].cfg.max_ambiguity
+                if mx >= 1.0 or m.ambiguity_ratio <= mx:      # PoseEstimator.solve's filter
+                    solved[o].append(m)
+        pnp_s = time.perf_counter() - t0
+        n_obs = sum(len(v) for _, obs, *_ in results for v in obs.values()) or 1
+        out = []
+        for o, obs, det_s, _, ncam, n_frames in results:
+            ms = sorted(solved[o], key=lambda m: m.target)
+            share = pnp_s * sum(len(v) for v in obs.values()) / n_obs
+            est = self.estimators[o]
+            est.remember(o, ms)
+            est.last_timing = StageTiming(det_s, share, n_frames)
+            out.append((o, ms, det_s, share, ncam))
         return out
 
     def __call__(self, t: float, predicted: Predicted | None = None) -> SwarmSensing:
@@ -148,9 +209,17 @@ class RenderedSwarmSensor:
             results = [r for f in futs for r in f.result()]
         elapsed = time.perf_counter() - t1
         results.sort(key=lambda r: r[0])
+        pnp_batched = 0.0
+        if self.batched_pnp:
+            t2 = time.perf_counter()
+            results = self._solve_batched(results, float(t))
+            pnp_batched = time.perf_counter() - t2
         det = sum(r[2] for r in results)
         pnp = sum(r[3] for r in results)
-        if self._pool is None:
+        if self.batched_pnp:        # the parallel section detected only
+            out.detect_s = det if self._pool is None else elapsed
+            out.pnp_s = pnp_batched
+        elif self._pool is None:
             out.detect_s, out.pnp_s = det, pnp
         else:       # wall time of the parallel section, split like the per-observer sums
             share = det / (det + pnp) if det + pnp > 0 else 1.0
