@@ -86,3 +86,14 @@ def test_mocap_at_50hz_keeps_the_per_track_filters():
     sc = convoy_scenario(3, mode="mocap", duration_s=0.2, seed=1)
     r = build_runner(sc)
     assert not r.in_order() and r.batch is None
+
+
+def test_relative_poses_same_bits_as_relative_state():
+    from tpods_vision.closedloop.relative import relative_state
+    from tpods_vision.swarm.runner import relative_poses
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(5000, 6)) * [1, 1, 3, 0.1, 0.1, 1]
+    b = rng.normal(size=(5000, 6)) * [1, 1, 3, 0.1, 0.1, 1]
+    ref = np.array([relative_state(x, y)[:3] for x, y in zip(a, b, strict=True)])
+    assert np.array_equal(relative_poses(a, b), ref)

@@ -119,6 +119,16 @@ class SwarmOutcome:
     timings_s: dict[str, float]
 
 
+def relative_poses(chasers: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """``relative_state(chaser, target)[:3]`` of many pairs (K, 6), (K, 6) -> (K, 3): the
+    same operations (R(psi)^T as the transposed stack, its product with the position
+    difference, the wrapped yaw difference), the same bits (tests/test_swarm_speed.py)."""
+    c, s = np.cos(chasers[:, 2]), np.sin(chasers[:, 2])
+    R = np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)
+    p = (np.swapaxes(R, 1, 2) @ (targets[:, :2] - chasers[:, :2])[:, :, None])[:, :, 0]
+    return np.column_stack([p, wrap_angle(targets[:, 2] - chasers[:, 2])])
+
+
 def initial_states(sc: SwarmScenario) -> np.ndarray:
     """Module states (N, 6) in SI units (degrees in the file)."""
     return np.array([np.concatenate([m.state[:2], [np.radians(m.state[2])], m.state[3:5],
@@ -425,9 +435,10 @@ class SwarmRunner:
             ZE = np.where(ok[:, None], self.batch.x[rows, :3], np.nan)
             P3s = np.where(ok[:, None, None], self.batch.P[rows, :3, :3], np.nan)
             V3 = np.diagonal(P3s, axis1=1, axis2=2).copy()
-            for a, ((o, tg), tr) in enumerate(self.tracks.items()):
-                zt = relative_state(self.states[o], self.states[tg])[:3]
-                tr.rows.append((t, zt, ZE[a], V3[a], P3s[a]))
+            keys = np.array(list(self.tracks), dtype=np.intp)
+            ZT = relative_poses(self.states[keys[:, 0]], self.states[keys[:, 1]])
+            for a, tr in enumerate(trs):
+                tr.rows.append((t, ZT[a], ZE[a], V3[a], P3s[a]))
             return
         for (o, tg), tr in self.tracks.items():
             zt = relative_state(self.states[o], self.states[tg])[:3]
