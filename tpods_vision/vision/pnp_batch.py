@@ -203,16 +203,21 @@ def _ippe_batch(obs: list[TagObservation]) -> tuple[list[int], list[np.ndarray]]
     area = 0.5 * np.abs(np.sum(x * np.roll(y, -1, axis=1) - y * np.roll(x, -1, axis=1),
                                axis=1))
     owner, rv, tv = [], [], []
+    corners: dict[float, np.ndarray] = {}        # tag_corners_g per edge, once
+    Zc = Z.reshape(len(obs), 4, 1, 2)
     for i, o in enumerate(obs):
         if area[i] < MIN_TAG_AREA_PX2:
             ippe_pair(o)                              # raises the one-by-one error
+        obj = corners.get(o.edge_m)
+        if obj is None:
+            obj = corners[o.edge_m] = tag_corners_g(o.edge_m)
         n, rvecs, tvecs, _ = cv2.solvePnPGeneric(
-            tag_corners_g(o.edge_m), Z[i].reshape(-1, 1, 2), o.intrinsics.K, o.intrinsics.D,
-            flags=cv2.SOLVEPNP_IPPE_SQUARE)
-        for k in range(int(n)):
-            owner.append(i)
-            rv.append(np.asarray(rvecs[k], dtype=np.float64).reshape(3))
-            tv.append(np.asarray(tvecs[k], dtype=np.float64).reshape(3))
+            obj, Zc[i], o.intrinsics.K, o.intrinsics.D, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        n = int(n)
+        if n:
+            owner.extend([i] * n)
+            rv.extend(np.asarray(rvecs, dtype=np.float64).reshape(n, 3))
+            tv.extend(np.asarray(tvecs, dtype=np.float64).reshape(n, 3))
     if not owner:
         return [], []
     T_c_g = se3_exp_batch(np.column_stack([np.array(rv), np.zeros((len(rv), 3))]))
