@@ -217,3 +217,22 @@ def test_pipelined_vision_run_same_bits_with_the_shared_command():
     for k in ("est_px", "est_py", "est_psi", "true_px", "true_py"):
         np.testing.assert_array_equal(ca[k], cb[k])
     assert a.summary["shared_command"] == b.summary["shared_command"]
+
+
+def test_bench_pairs_off_and_on(capsys):
+    """bench/shared_command.py --json: one off / on pair per model, the link counted
+    only when on (mocap, 0.5 s)."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "shared_command.py"
+    spec = importlib.util.spec_from_file_location("bench_shared_command", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--scenarios", "controlled-sine", "--models", "cv", "--mode", "mocap",
+                     "--duration", "0.5", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["rows"]
+    assert [r["shared"] for r in rows] == [False, True]
+    assert rows[0]["link"] is None and rows[1]["link"]["sent"] >= 5
+    assert all(math.isfinite(r["track_rms_mm"]) for r in rows)
