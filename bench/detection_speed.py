@@ -5,7 +5,7 @@
 from the edge fit's corners (``model_start = "edge"``); "previous" the compiled fit
 from AprilTag's corners with the settings before the second speed pass
 (``refine.use_previous_fit_settings``: sub-sample spacing 0.13 cell, stop 1e-3 px, no
-coarse steps); "now" is the default (spacing 0.2 cell, stop 5e-3 px, coarse steps,
+coarse steps); "now" is the default (spacing 0.2 cell, stop 1e-3 px, coarse steps,
 compiled gathering); "apriltag" is pupil-apriltags alone (refinements off). All run
 alternately on the same frames, so the machine's load hits them alike; times are
 process CPU time and wall time per call.

@@ -78,7 +78,7 @@ def test_compiled_fit_matches_reference_path(cases) -> None:
 
 
 def test_default_stop_close_to_convergence(cases) -> None:
-    """The default stop (no corner moving more than refine.MODEL_TOL_PX = 5e-3 px; the
+    """The default stop (no corner moving more than refine.MODEL_TOL_PX = 1e-3 px; the
     steps shrink ~5x a step) leaves the corners within 2e-3 px of the converged ones."""
     for img, d, _ in cases:
         a = _fit(img, d, True)

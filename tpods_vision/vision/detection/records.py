@@ -65,7 +65,10 @@ class DetectorConfig:
     model_refine : bool
         Then fit the whole tag's known image model to the pixels (:func:`fit_tag_model`;
         compiled, about 10x faster than its NumPy form: 3 against 34 ms CPU a tag at
-        0.5 m QVGA on the loaded 2-core machine): removes the edge fit's code- and
+        0.5 m QVGA on the loaded 2-core machine, and less again with the coarser
+        sub-sampling and coarse steps of refine.MODEL_SPACING_CELLS and
+        MODEL_COARSE_STEPS; bench/detection_speed.py): removes the edge
+        fit's code- and
         view-dependent corner biases
         (0.02-0.1 px at 45 deg on rendered QVGA tags, to 0.002-0.015 px). On by
         default: it makes the multi-tag solve 2.4x better than single tags on rendered

@@ -175,15 +175,19 @@ _MODEL_PLANES: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
 _MODEL_PLANES_MAX = 32        # tag ids cached (5 MB each)
 _MODEL_TEX: dict[int, np.ndarray] = {}
 #: sub-sample spacing bound [cells] along the tag's shortest side (N = ceil(8 /
-#: (spacing x side)), 2..8 a pixel axis). Rendered QVGA, 0.25-1.0 m, 0-60 deg (110 tags,
-#: /tmp experiment reproduced by bench/detection_speed.py --spacing): corner RMS 0.0347 px
-#: at 0.13 cell, 0.0357 at 0.2, 0.0369 at 0.25, 0.048 at 0.3 (N = 1 on big tags); at
-#: 0.5 m 0.0245 / 0.0254 px. 0.2 cell takes a 20 px tag from 16 to 4 sub-samples a pixel.
+#: (spacing x side)), 2..8 a pixel axis). Rendered QVGA, 0.25-1.0 m, 0-60 deg, 110 tags
+#: from AprilTag's corners (a one-off experiment; bench/detection_speed.py gives the 0.5 m
+#: frames' figures): corner RMS 0.0347 px at 0.13 cell, 0.0357 at 0.2, 0.0369 at 0.25,
+#: 0.048 at 0.3 (N = 1 on big tags); at 0.5 m 0.0245 / 0.0254 px. 0.2 cell takes a 20 px
+#: tag from 16 to 4 sub-samples a pixel and a 30 px one from 9 to 4; tags of 31 px and
+#: more (the 0.4 m stand-off of the closed loops) have N = 2 either way.
 MODEL_SPACING_CELLS = 0.2
 #: the stop [px]: no corner moved more than this in the last step (the steps shrink ~5x
-#: per step, so the corners are within ~1e-3 px of convergence, 4 % of their 0.025 px
-#: error on rendered QVGA tags)
-MODEL_TOL_PX = 5e-3
+#: per step, so the corners are within ~3e-4 px of convergence). 5e-3 px was tried: one
+#: step fewer, but the corners then stop short of convergence on the side of AprilTag's
+#: start, and the static-0.5m closed loop's yaw RMSE rose 27 % over seeds 11-18 (0.089
+#: -> 0.113 deg, bench/seeds.py; 7 of 8 seeds worse)
+MODEL_TOL_PX = 1e-3
 #: coarse-to-fine: up to this many Gauss-Newton steps with one sample a pixel (its
 #: centre) before the N x N fine steps, until a step moves no corner more than
 #: MODEL_COARSE_TOL_PX; 0 = fine steps only. The fine steps decide the corners (same
@@ -195,10 +199,14 @@ MODEL_COARSE_TOL_PX = 0.03
 
 def use_previous_fit_settings() -> None:
     """Set the whole-tag fit's sub-sampling, stop and coarse steps to what they were
-    before (0.13 cell, 1e-3 px, none: the corners of that version, bit for bit,
-    tests/test_detect_speed.py); for benches that compare before and now in one run."""
+    before (0.13 cell, 1e-3 px, none); for benches that compare before and now in one
+    run. With them the corners are those of commit 6b8a8d6 bit for bit (checked against
+    that commit's refine.py on 110 rendered tags, compiled and reference paths; the
+    gathering of the pixels and sub-samples changed form, not numbers)."""
     global MODEL_SPACING_CELLS, MODEL_TOL_PX, MODEL_COARSE_STEPS
     MODEL_SPACING_CELLS, MODEL_TOL_PX, MODEL_COARSE_STEPS = 0.13, 1e-3, 0
+
+
 #: the compiled step (:mod:`._kernels`); False: the NumPy / cv2.remap reference
 _FAST_MODEL = True
 # Black square corners TL, TR, BR, BL in model coordinates: cells, x right, y down,
