@@ -23,10 +23,7 @@ def write(tmp_path, text):
 def test_shipped_profiles_load():
     ideal = load_profile("ideal")
     assert ideal.ideal and ideal == load_profile(None)
-    # every camera effect neutral; the pose stage's covariance from each tag's fit
-    assert ideal == SensingProfile(profile="ideal", description=ideal.description,
-                                   pose={"corner_covariance": "fit",
-                                         "corner_floor_px": 0.02})
+    assert ideal == SensingProfile(profile="ideal", description=ideal.description)
     omv = load_profile("openmv-h7")
     assert not omv.ideal and omv.on_camera
     # the 240 x 240 window of the QVGA readout (75 fps), the Teensy's planar solve
@@ -119,7 +116,13 @@ def test_pose_overrides_are_validated(tmp_path):
     with pytest.raises(ConfigError, match="sensing.pose.pnp.bogus"):
         load_profile(p)
     base = PoseConfig()
-    out = pose_overrides(load_profile("ideal"), base)
+    src = config_path("sensing", "ideal.toml").read_text()
+    p = write(tmp_path, src + '\n[sensing.pose]\ncorner_covariance = "fit"\n'
+                              'corner_floor_px = 0.02\n')
+    fit = load_profile(p)
+    assert fit.ideal                     # still the central path, camera effects neutral
+    out = pose_overrides(fit, base)
     assert out.corner_covariance == "fit" and out.corner_floor_px == 0.02
     assert out.pnp == base.pnp and out.detector == base.detector
+    assert pose_overrides(load_profile("ideal"), base) is base
     assert pose_overrides(load_profile("openmv-h7"), base) is base
