@@ -109,6 +109,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    if args.runs < 1:
+        print(f"bench/estimate_floor.py: --runs must be >= 1, got {args.runs}", file=sys.stderr)
+        return 2
     rows = [{"model": k, "params": list(p), "oracle": False,
              **dict(zip(("ratio", "depth", "lateral"), ratio(k, p, args.runs), strict=True))}
             for k, p in GRID]

@@ -22,6 +22,7 @@ import sys
 import time
 from dataclasses import replace
 
+from tpods_vision.config import ConfigError
 from tpods_vision.estimation.montecarlo import load_scenario, run_montecarlo
 from tpods_vision.report import emit_json, machine_info, table
 from tpods_vision.resources import config_dir
@@ -45,7 +46,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--q", type=float, nargs="+", default=[3e-6, 7.2e-6, 2e-5])
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    sc = load_scenario(args.scenario)
+    bad = [f"--taus {v}" for v in args.taus if not (math.isfinite(v) and v > 0)]
+    bad += [f"--q {v}" for v in args.q if not (math.isfinite(v) and v > 0)]
+    if args.runs < 1 or bad:
+        print(f"bench/estimate_sweep.py: --runs must be >= 1 and --taus / --q positive "
+              f"numbers, got --runs {args.runs} {' '.join(bad)}".rstrip(), file=sys.stderr)
+        return 2
+    try:
+        sc = load_scenario(args.scenario)
+    except (ConfigError, OSError, ValueError) as e:
+        print(f"bench/estimate_sweep.py: {e}", file=sys.stderr)
+        return 2
     rows = []
     t0 = time.perf_counter()
     for kw in configs(args.taus, args.q):

@@ -18,12 +18,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import subprocess
 import sys
 import time
 
 from tpods_vision.closedloop.assemble import execute, resolve_scenario
 from tpods_vision.closedloop.scenario import SharedCommand
+from tpods_vision.config import ConfigError
 from tpods_vision.report import emit_json, machine_info, table
 
 
@@ -58,6 +60,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[None])
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        print(f"bench/shared_command.py: --duration must be a positive number, got "
+              f"{args.duration}", file=sys.stderr)
+        return 2
+    try:
+        for name in args.scenarios:
+            resolve_scenario(name)
+    except (ConfigError, OSError, ValueError) as e:
+        print(f"bench/shared_command.py: {e}", file=sys.stderr)
+        return 2
     head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                           text=True).stdout.strip() or None
     rows = [r for name in args.scenarios for model in args.models for seed in args.seeds
