@@ -43,15 +43,12 @@ from scipy.stats import chi2
 
 from tpods_vision.estimation.config import (
     IDX_PSI,
-    IDX_RO,
-    IDX_RT,
-    IDX_VX,
-    IDX_VY,
     EstimatorConfig,
 )
 from tpods_vision.estimation.model import _cov3, _vec3, observer_accel_from_thrust, q_cont
 from tpods_vision.estimation.records import Reason, Rejection, UpdateResult
 from tpods_vision.estimation.replay import EPS_T
+from tpods_vision.estimation.track import initial_state
 from tpods_vision.model.dynamics import Plant, wrap_angle
 from tpods_vision.vision.measurement import PoseMeasurement
 
@@ -491,14 +488,7 @@ class BatchRelativeEKF:
             if len(self.pending[r]) < cfg.init_confirm:
                 return UpdateResult(False, math.nan, Reason.INIT_PENDING)
         z, R = cands[chosen[1]]
-        n = self.n
-        x0 = np.zeros(n)
-        x0[:3] = z
-        x0[IDX_PSI] = wrap_angle(x0[IDX_PSI])
-        P0 = np.zeros((n, n))
-        P0[:3, :3] = R
-        P0[IDX_VX, IDX_VX] = P0[IDX_VY, IDX_VY] = cfg.init_vel_std_mps ** 2
-        P0[IDX_RO, IDX_RO] = P0[IDX_RT, IDX_RT] = cfg.init_rate_std_radps ** 2
+        x0, P0 = initial_state(cfg, z, R)
         self.x[r] = x0
         self.P[r] = P0
         if self.ever_init[r]:

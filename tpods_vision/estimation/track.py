@@ -53,6 +53,33 @@ def nearest_candidate(hx: np.ndarray, HPH: np.ndarray,
     return best
 
 
+
+def initial_state(cfg, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A track's first state and covariance from the pose measurement ``z`` (3,) with
+    covariance ``R`` (3, 3): the pose is ``z`` (yaw wrapped), velocities, rates and any
+    Singer acceleration or gyro bias zero; P is ``R`` on the pose, the configured prior
+    stds on velocities and rates, the Singer acceleration's stationary prior; with pose-bias
+    states, z = p + b + noise with b ~ N(0, Pb) gives P_pp = R + Pb, P_pb = -Pb, P_bb = Pb.
+    The gyro bias's prior (which survives a loss of track) is the caller's."""
+    n = cfg.dim_x
+    x0 = np.zeros(n)
+    x0[:3] = z
+    x0[IDX_PSI] = wrap_angle(x0[IDX_PSI])
+    P0 = np.zeros((n, n))
+    P0[:3, :3] = R
+    if cfg.pose_bias:
+        ib = cfg.bias_index
+        Pb = np.diag([cfg.pose_bias_std_m ** 2] * 2 + [cfg.pose_bias_std_rad ** 2])
+        P0[:3, :3] += Pb
+        P0[:3, ib:ib + 3] = P0[ib:ib + 3, :3] = -Pb
+        P0[ib:ib + 3, ib:ib + 3] = Pb
+    P0[IDX_VX, IDX_VX] = P0[IDX_VY, IDX_VY] = cfg.init_vel_std_mps ** 2
+    P0[IDX_RO, IDX_RO] = P0[IDX_RT, IDX_RT] = cfg.init_rate_std_radps ** 2
+    if cfg.singer:
+        ia = cfg.accel_index
+        P0[ia, ia] = P0[ia + 1, ia + 1] = cfg.singer_accel_std_mps2 ** 2
+    return x0, P0
+
 class TrackManager:
     """Loss and (re)initialisation of the track (mixin of ``RelativeEKF``)."""
 
@@ -98,26 +125,7 @@ class TrackManager:
             if len(self._pending) < cfg.init_confirm:
                 return UpdateResult(False, math.nan, Reason.INIT_PENDING)
         z, R = cands[chosen[1]]
-        n = cfg.dim_x
-        x0 = np.zeros(n)
-        x0[:3] = z
-        x0[IDX_PSI] = wrap_angle(x0[IDX_PSI])
-        P0 = np.zeros((n, n))
-        P0[:3, :3] = R
-        if cfg.pose_bias:
-            # z = p + b + noise with b ~ N(0, Pb): p = z - b - noise, so
-            # P_pp = R + Pb, P_pb = -Pb, P_bb = Pb (b estimate 0)
-            ib = cfg.bias_index
-            Pb = np.diag([cfg.pose_bias_std_m ** 2] * 2 + [cfg.pose_bias_std_rad ** 2])
-            P0[:3, :3] += Pb
-            P0[:3, ib:ib + 3] = P0[ib:ib + 3, :3] = -Pb
-            P0[ib:ib + 3, ib:ib + 3] = Pb
-        P0[IDX_VX, IDX_VX] = P0[IDX_VY, IDX_VY] = cfg.init_vel_std_mps ** 2
-        P0[IDX_RO, IDX_RO] = P0[IDX_RT, IDX_RT] = cfg.init_rate_std_radps ** 2
-        if cfg.singer:
-            # the Singer acceleration starts at its stationary prior N(0, sigma^2)
-            ia = cfg.accel_index
-            P0[ia, ia] = P0[ia + 1, ia + 1] = cfg.singer_accel_std_mps2 ** 2
+        x0, P0 = initial_state(cfg, z, R)
         if cfg.gyro_enabled:
             # keep the bias estimate across a loss of track (it is not relative state)
             if self._ever_init:
