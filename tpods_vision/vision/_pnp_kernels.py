@@ -175,3 +175,230 @@ def lm_batch(P, Z, T_c_o, T0, Kc, D, max_iterations, T_out, r_out, J_out):
             if (not improved) or converged:
                 break
         T_out[c] = T
+
+
+@njit(cache=True, nogil=True)
+def _undistort4(Z, Kc, D, out):
+    """``cv2.undistortPoints(Z, K, D)`` of 4 points (OpenCV's default criteria: 5 fixed
+    iterations of ``x <- (x0 - delta(x)) / (1 + k1 r^2 + k2 r^4 + k3 r^6)``, the
+    normalised start ``x0 = (u - cx) / fx``; a negative inverse factor stops at x0)."""
+    fx, fy, cx, cy = Kc[0], Kc[1], Kc[2], Kc[3]
+    ifx, ify = 1.0 / fx, 1.0 / fy
+    k0, k1, k2, k3, k4 = D[0], D[1], D[2], D[3], D[4]
+    for q in range(4):
+        x = (Z[q, 0] - cx) * ifx
+        y = (Z[q, 1] - cy) * ify
+        x0, y0 = x, y
+        for _ in range(5):
+            r2 = x * x + y * y
+            icdist = 1.0 / (1.0 + ((k4 * r2 + k1) * r2 + k0) * r2)
+            if icdist < 0.0:
+                x, y = x0, y0
+                break
+            dx = 2.0 * k2 * x * y + k3 * (r2 + 2.0 * x * x)
+            dy = k2 * (r2 + 2.0 * y * y) + 2.0 * k3 * x * y
+            x = (x0 - dx) * icdist
+            y = (y0 - dy) * icdist
+        out[q, 0] = x
+        out[q, 1] = y
+
+
+@njit(cache=True, nogil=True)
+def _ippe_square(u, half, R_out, t_out, err_out):
+    """OpenCV's IPPE_SQUARE (``IPPE::PoseSolver::solveSquare``, Collins and Bartoli
+    2014) on normalised points u (4, 2) of the square with corners (-h, h), (h, h),
+    (h, -h), (-h, -h) (h = ``half``): the closed-form homography of the square, its
+    Jacobian J at the centre and the centre's image v, the two rotations from the 2 x 2
+    problem, each one's least-squares translation, and their float32 reprojection RMS
+    in normalised coordinates (OpenCV's ``evalReprojError``). Writes R_out (2, 3, 3),
+    t_out (2, 3), err_out (2,) unsorted (a, b); False where OpenCV raises (zero
+    determinant, gamma ~ 0)."""
+    p1x, p1y = -u[0, 0], -u[0, 1]
+    p2x, p2y = -u[1, 0], -u[1, 1]
+    p3x, p3y = -u[2, 0], -u[2, 1]
+    p4x, p4y = -u[3, 0], -u[3, 1]
+    det = half * (p1x * p2y - p2x * p1y - p1x * p4y + p2x * p3y - p3x * p2y + p4x * p1y
+                  + p3x * p4y - p4x * p3y)
+    if abs(det) < 1e-9:
+        return False
+    di = -1.0 / det
+    H00 = di * (p1x * p3x * p2y - p2x * p3x * p1y - p1x * p4x * p2y + p2x * p4x * p1y
+                - p1x * p3x * p4y + p1x * p4x * p3y + p2x * p3x * p4y - p2x * p4x * p3y)
+    H01 = di * (p1x * p2x * p3y - p1x * p3x * p2y - p1x * p2x * p4y + p2x * p4x * p1y
+                + p1x * p3x * p4y - p3x * p4x * p1y - p2x * p4x * p3y + p3x * p4x * p2y)
+    H02 = di * half * (p1x * p2x * p3y - p2x * p3x * p1y - p1x * p2x * p4y + p1x * p4x * p2y
+                       - p1x * p4x * p3y + p3x * p4x * p1y + p2x * p3x * p4y - p3x * p4x * p2y)
+    H10 = di * (p1x * p2y * p3y - p2x * p1y * p3y - p1x * p2y * p4y + p2x * p1y * p4y
+                - p3x * p1y * p4y + p4x * p1y * p3y + p3x * p2y * p4y - p4x * p2y * p3y)
+    H11 = di * (p2x * p1y * p3y - p3x * p1y * p2y - p1x * p2y * p4y + p4x * p1y * p2y
+                + p1x * p3y * p4y - p4x * p1y * p3y - p2x * p3y * p4y + p3x * p2y * p4y)
+    H12 = di * half * (p1x * p2y * p3y - p3x * p1y * p2y - p2x * p1y * p4y + p4x * p1y * p2y
+                       - p1x * p3y * p4y + p3x * p1y * p4y + p2x * p3y * p4y - p4x * p2y * p3y)
+    H20 = -di * (p1x * p3y - p3x * p1y - p1x * p4y - p2x * p3y + p3x * p2y + p4x * p1y
+                 + p2x * p4y - p4x * p2y)
+    H21 = di * (p1x * p2y - p2x * p1y - p1x * p3y + p3x * p1y + p2x * p4y - p4x * p2y
+                - p3x * p4y + p4x * p3y)
+    j00 = H00 - H20 * H02
+    j01 = H01 - H21 * H02
+    j10 = H10 - H20 * H12
+    j11 = H11 - H21 * H12
+    p, q = H02, H12
+    # rotateVec2ZAxis((p, q, 1)), transposed
+    nrm = math.sqrt(p * p + q * q + 1.0)
+    ax, ay, az = p / nrm, q / nrm, 1.0 / nrm
+    Ra = np.zeros((3, 3))
+    if abs(1.0 + az) < 1.1920928955078125e-07:
+        Ra[0, 0], Ra[1, 1], Ra[2, 2] = 1.0, 1.0, -1.0
+    else:
+        d = 1.0 / (1.0 + az)
+        ax2, ay2, axay = ax * ax, ay * ay, ax * ay
+        Ra[0, 0], Ra[0, 1], Ra[0, 2] = -ax2 * d + 1.0, -axay * d, -ax
+        Ra[1, 0], Ra[1, 1], Ra[1, 2] = -axay * d, -ay2 * d + 1.0, -ay
+        Ra[2, 0], Ra[2, 1], Ra[2, 2] = ax, ay, 1.0 - (ax2 + ay2) * d
+    rv00, rv01, rv02 = Ra[0, 0], Ra[1, 0], Ra[2, 0]
+    rv10, rv11, rv12 = Ra[0, 1], Ra[1, 1], Ra[2, 1]
+    rv20, rv21, rv22 = Ra[0, 2], Ra[1, 2], Ra[2, 2]
+    b00 = rv00 - p * rv20
+    b01 = rv01 - p * rv21
+    b10 = rv10 - q * rv20
+    b11 = rv11 - q * rv21
+    dtinv = 1.0 / (b00 * b11 - b01 * b10)
+    binv00, binv01 = dtinv * b11, -dtinv * b01
+    binv10, binv11 = -dtinv * b10, dtinv * b00
+    a00 = binv00 * j00 + binv01 * j10
+    a01 = binv00 * j01 + binv01 * j11
+    a10 = binv10 * j00 + binv11 * j10
+    a11 = binv10 * j01 + binv11 * j11
+    ata00 = a00 * a00 + a01 * a01
+    ata01 = a00 * a10 + a01 * a11
+    ata11 = a10 * a10 + a11 * a11
+    gamma2 = 0.5 * (ata00 + ata11 + math.sqrt((ata00 - ata11) * (ata00 - ata11)
+                                              + 4.0 * ata01 * ata01))
+    if not gamma2 >= 0.0:
+        return False
+    gamma = math.sqrt(gamma2)
+    if abs(gamma) < 1.1920928955078125e-07:
+        return False
+    r00, r01, r10, r11 = a00 / gamma, a01 / gamma, a10 / gamma, a11 / gamma
+    b0 = math.sqrt(-r00 * r00 - r10 * r10 + 1.0)
+    b1 = math.sqrt(-r01 * r01 - r11 * r11 + 1.0)
+    sp = -r00 * r01 - r10 * r11
+    if sp < 0:
+        b1 = -b1
+    if not (math.isfinite(b0) and math.isfinite(b1)):
+        return False
+    rv = ((rv00, rv01, rv02), (rv10, rv11, rv12), (rv20, rv21, rv22))
+    for s in range(2):
+        sg = 1.0 if s == 0 else -1.0
+        for i in range(3):
+            v0, v1, v2 = rv[i]
+            R_out[s, i, 0] = r00 * v0 + r10 * v1 + (sg * b0) * v2
+            R_out[s, i, 1] = r01 * v0 + r11 * v1 + (sg * b1) * v2
+            if s == 0:
+                R_out[s, i, 2] = (b1 * r10 - b0 * r11) * v0 + (b0 * r01 - b1 * r00) * v1 \
+                    + (r00 * r11 - r01 * r10) * v2
+            else:
+                R_out[s, i, 2] = (b0 * r11 - b1 * r10) * v0 + (b1 * r00 - b0 * r01) * v1 \
+                    + (r00 * r11 - r01 * r10) * v2
+    # translations (computeTranslation) and reprojection errors (evalReprojError)
+    ox = (-half, half, half, -half)
+    oy = (half, half, -half, -half)
+    for s in range(2):
+        R = R_out[s]
+        A02 = 0.0
+        A12 = 0.0
+        A22 = 0.0
+        B0 = 0.0
+        B1 = 0.0
+        B2 = 0.0
+        for i in range(4):
+            rx = R[0, 0] * ox[i] + R[0, 1] * oy[i]
+            ry = R[1, 0] * ox[i] + R[1, 1] * oy[i]
+            rz = R[2, 0] * ox[i] + R[2, 1] * oy[i]
+            a2 = -u[i, 0]
+            b2 = -u[i, 1]
+            A02 = A02 + a2
+            A12 = A12 + b2
+            A22 = A22 + a2 * a2 + b2 * b2
+            bx = -a2 * rz - rx
+            by = -b2 * rz - ry
+            B0 = B0 + bx
+            B1 = B1 + by
+            B2 = B2 + a2 * bx + b2 * by
+        A00 = 4.0
+        A11 = 4.0
+        A20, A21 = A02, A12
+        dinv = 1.0 / (A00 * A11 * A22 - A00 * A12 * A21 - A02 * A11 * A20)
+        S00 = A11 * A22 - A12 * A21
+        S01 = A02 * A21
+        S02 = -A02 * A11
+        S10 = A12 * A20
+        S11 = A00 * A22 - A02 * A20
+        S12 = -A00 * A12
+        S20 = -A11 * A20
+        S21 = -A00 * A21
+        S22 = A00 * A11
+        t0 = dinv * (S00 * B0 + S01 * B1 + S02 * B2)
+        t1 = dinv * (S10 * B0 + S11 * B1 + S12 * B2)
+        t2 = dinv * (S20 * B0 + S21 * B1 + S22 * B2)
+        t_out[s, 0], t_out[s, 1], t_out[s, 2] = t0, t1, t2
+        err = np.float32(0.0)
+        for i in range(4):
+            X = R[0, 0] * ox[i] + R[0, 1] * oy[i] + t0
+            Y = R[1, 0] * ox[i] + R[1, 1] * oy[i] + t1
+            Zc = R[2, 0] * ox[i] + R[2, 1] * oy[i] + t2
+            iz = 1.0 / Zc if Zc != 0.0 else 1.0
+            dx = np.float32(X * iz - u[i, 0])
+            dy = np.float32(Y * iz - u[i, 1])
+            err = np.float32(err + np.float32(dx * dx + dy * dy))
+        err_out[s] = math.sqrt(np.float32(err / np.float32(8.0)))
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _rot2vec(R, out):
+    """OpenCV's ``IPPE::PoseSolver::rot2vec``: the rotation vector of R from its trace
+    (w = acos((tr R - 1) / 2), r = w / (2 sin w) (R32 - R23, R13 - R31, R21 - R12); zero
+    below float32 epsilon)."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    w = math.acos((tr - 1.0) / 2.0)
+    d = 1.0 / (2.0 * math.sin(w)) * w
+    if w < 1.1920928955078125e-07:
+        out[0] = out[1] = out[2] = 0.0
+    else:
+        out[0] = d * (R[2, 1] - R[1, 2])
+        out[1] = d * (R[0, 2] - R[2, 0])
+        out[2] = d * (R[1, 0] - R[0, 1])
+
+
+@njit(cache=True, nogil=True)
+def ippe_square_batch(Z, half, Kc, D, rv_out, t_out, ok_out):
+    """Both IPPE_SQUARE solutions of each tag, as ``cv2.solvePnPGeneric(...,
+    SOLVEPNP_IPPE_SQUARE)`` returns them (undistorted corners, :func:`_ippe_square`,
+    the lower reprojection error first, rotation vectors by :func:`_rot2vec`): Z
+    (n, 4, 2) pixel corners, half (n,) half edges [m]; writes rv_out (n, 2, 3) and
+    t_out (n, 2, 3) of T_c_g, ok_out (n,): False where OpenCV finds no solution, and
+    where a rotation angle is within 1e-4 rad of 0 or pi (there OpenCV 5's rotation
+    vector differs from the trace formula, measured: every mismatch on 6000 tags near
+    pi was within 1e-5; the caller asks OpenCV for those tags)."""
+    u = np.empty((4, 2))
+    R = np.empty((2, 3, 3))
+    t = np.empty((2, 3))
+    err = np.empty(2)
+    for k in range(Z.shape[0]):
+        _undistort4(Z[k], Kc, D, u)
+        ok = _ippe_square(u, half[k], R, t, err)
+        ok_out[k] = ok
+        if not ok:
+            continue
+        # cv2.solvePnPGeneric: solveSquare puts a first iff err_a < err_b, then swaps
+        # unless err_1 < err_2: b first iff err_b < err_a
+        first = 1 if err[1] < err[0] else 0
+        for s in range(2):
+            src = first if s == 0 else 1 - first
+            _rot2vec(R[src], rv_out[k, s])
+            t_out[k, s] = t[src]
+            w = math.acos(min(1.0, max(-1.0, (R[src, 0, 0] + R[src, 1, 1] + R[src, 2, 2]
+                                               - 1.0) / 2.0)))
+            if w < 1e-4 or math.pi - w < 1e-4:
+                ok_out[k] = False         # OpenCV's rotation vector: its own branch

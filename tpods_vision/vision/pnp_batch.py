@@ -22,6 +22,7 @@ with different intrinsics) go to ``solve_single`` one by one.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -258,12 +259,162 @@ def warm_up_compiled() -> None:
              np.zeros((0, 8)), np.zeros((0, 8, 6)))
 
 
+@dataclass(frozen=True)
+class SingleTagSolutions:
+    """Every tag's refined single-tag candidates as arrays (:func:`solve_single_arrays`):
+    candidate rows, each tag's candidates contiguous and sorted by reprojection RMS
+    (``start[i]:start[i + 1]`` are tag i's; a tag without any has none).
+
+    Attributes
+    ----------
+    T_o_t : (C, 4, 4) target pose in the observer frame.
+    cov6 : (C, 6, 6) right-perturbation covariance (omega, rho).
+    planar : (C, 3) (x, y, psi); cov3 : (C, 3, 3) its covariance.
+    rms : (C,) reprojection RMS [px].
+    start : (n + 1,) int, first candidate row of each tag.
+    """
+
+    T_o_t: np.ndarray
+    cov6: np.ndarray
+    planar: np.ndarray
+    cov3: np.ndarray
+    rms: np.ndarray
+    start: np.ndarray
+
+    def count(self, i: int) -> int:
+        return int(self.start[i + 1] - self.start[i])
+
+
+def _ippe_compiled(Z: np.ndarray, edge: np.ndarray, K: np.ndarray, D: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``cv2.solvePnPGeneric(SOLVEPNP_IPPE_SQUARE)`` of every tag compiled
+    (``_pnp_kernels.ippe_square_batch``: OpenCV's undistortion and IPPE written out,
+    the same bits; tests/test_pnp_ippe_compiled.py; OpenCV per tag where the kernel
+    leaves it: no solution, or an angle near 0 or pi): rotation vectors (n, 2, 3),
+    translations (n, 2, 3) of T_c_g, best first, and whether OpenCV finds them (n,)."""
+    from tpods_vision.vision._pnp_kernels import ippe_square_batch
+
+    n = len(Z)
+    rv, tv = np.empty((n, 2, 3)), np.empty((n, 2, 3))
+    ok = np.empty(n, dtype=np.bool_)
+    Kc = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], dtype=np.float64)
+    Dd = np.zeros(5)
+    d = np.asarray(D, dtype=np.float64).reshape(-1)
+    Dd[:min(5, d.size)] = d[:5]
+    ippe_square_batch(np.ascontiguousarray(Z, dtype=np.float64),
+                      np.ascontiguousarray(edge, dtype=np.float64) / 2.0, Kc, Dd, rv, tv, ok)
+    for i in np.flatnonzero(~ok):       # OpenCV itself (no solution, or angle ~ 0 / pi)
+        m, rvecs, tvecs, _ = cv2.solvePnPGeneric(
+            tag_corners_g(float(edge[i])), np.ascontiguousarray(Z[i], dtype=np.float64)
+            .reshape(4, 1, 2), K, D, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        if int(m) == 2:
+            rv[i] = np.asarray(rvecs, dtype=np.float64).reshape(2, 3)
+            tv[i] = np.asarray(tvecs, dtype=np.float64).reshape(2, 3)
+            ok[i] = True
+    return rv, tv, ok
+
+
+def shoelace_area(Z: np.ndarray) -> np.ndarray:
+    """Area (n,) [px^2] of each quadrilateral Z (n, 4, 2) (``pnp.ippe_pair``'s test)."""
+    x, y = Z[..., 0], Z[..., 1]
+    return 0.5 * np.abs(np.sum(x * np.roll(y, -1, axis=1) - y * np.roll(x, -1, axis=1),
+                               axis=1))
+
+
+def compiled_supported(cfg: PnpConfig) -> bool:
+    """Whether :func:`solve_single_arrays` covers a PnP configuration (else
+    ``solve_single`` one by one)."""
+    return (cfg.distortion == "model" and cfg.covariance == "fixed"
+            and not cfg.sigma_from_residuals and cfg.refine_single)
+
+
+def solve_single_arrays(Z: np.ndarray, edge: np.ndarray, T_o_c: np.ndarray,
+                        T_t_g: np.ndarray, K: np.ndarray, D: np.ndarray,
+                        cfg: PnpConfig) -> tuple[SingleTagSolutions, np.ndarray]:
+    """:func:`solve_single_batch`'s compiled solve from arrays (no ``TagObservation``):
+    corners Z (n, 4, 2) [px], tag edges (n,) [m], camera poses T_o_c (n, 4, 4), tag poses
+    T_t_g (n, 4, 4), one camera model (K, D); ``compiled_supported(cfg)`` must hold.
+    IPPE compiled (:func:`_ippe_compiled`, OpenCV's bits), then the operations of
+    :func:`solve_single_batch` on the same arrays (the same bits as
+    ``solve_single_batch(compiled=True)``). Returns the solutions and a mask (n,) of
+    the tags IPPE could not solve (degenerate: the caller's one-by-one path)."""
+    n = len(Z)
+    Z = np.asarray(Z, dtype=np.float64)
+    rv, tv, ok = _ippe_compiled(Z, edge, K, D)
+    fail = ~ok | (shoelace_area(Z) < MIN_TAG_AREA_PX2)
+    owner = np.repeat(np.flatnonzero(~fail), 2)
+    sel = np.flatnonzero(~fail)
+    rvf, tvf = rv[sel].reshape(-1, 3), tv[sel].reshape(-1, 3)
+    T_c_g = se3_exp_batch(np.column_stack([rvf, np.zeros((len(rvf), 3))]))
+    T_c_g[:, :3, 3] = tvf
+    T_o_c_k = np.asarray(T_o_c, dtype=np.float64)[owner]
+    T0 = T_o_c_k @ T_c_g @ invert(np.asarray(T_t_g, dtype=np.float64)[owner])
+    corners = _corners_of(np.asarray(edge, dtype=np.float64))                # (n, 4, 3)
+    Tt = np.asarray(T_t_g, dtype=np.float64)
+    P = (corners @ np.swapaxes(Tt[:, :3, :3], 1, 2) + Tt[:, None, :3, 3])[owner]
+    b = _Batch(P, Z[owner], invert(T_o_c_k), K, D)
+    T, r, J = _lm_compiled(b, T0, cfg.max_iterations)
+    cov6, rms, pl, c3 = _finish(T, r, J, cfg)
+    start = np.searchsorted(owner, np.arange(n + 1))
+    order = np.arange(len(owner))
+    for i in sel:                          # each tag's two candidates by RMS, stable
+        a = start[i]
+        if rms[a + 1] < rms[a]:
+            order[a], order[a + 1] = a + 1, a
+    return SingleTagSolutions(T[order], cov6[order], pl[order], c3[order], rms[order],
+                              start), fail
+
+
+def _corners_of(edge: np.ndarray) -> np.ndarray:
+    """``tag_corners_g`` of each edge (n,) -> (n, 4, 3), the same values."""
+    h = edge[:, None] / 2.0
+    z = np.zeros_like(h)
+    return np.stack([np.concatenate([-h, h, z], 1), np.concatenate([h, h, z], 1),
+                     np.concatenate([h, -h, z], 1), np.concatenate([-h, -h, z], 1)], axis=1)
+
+
+def _finish(T, r, J, cfg):
+    """Covariances, RMS and planar poses of refined candidates (solve_single's)."""
+    A = np.swapaxes(J, 1, 2) @ J
+    try:
+        cov6 = np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        cov6 = np.linalg.pinv(A)
+    cov6 = cfg.corner_sigma_px ** 2 * cov6
+    cov6 = 0.5 * (cov6 + np.swapaxes(cov6, 1, 2))
+    rms = np.sqrt(np.mean(r ** 2, axis=1) * 2.0)
+    pl, c3 = _planar_batch(T, cov6)
+    return cov6, rms, pl, c3
+
+
+def measurements_of(sol: SingleTagSolutions, t: float, targets: Sequence[int],
+                    cameras: Sequence[str]) -> list[PoseMeasurement | None]:
+    """The ``PoseMeasurement`` (kind "single") of each tag of ``sol`` (None for a tag
+    without candidates)."""
+    out: list[PoseMeasurement | None] = []
+    for i in range(len(sol.start) - 1):
+        a, e = int(sol.start[i]), int(sol.start[i + 1])
+        if a == e:
+            out.append(None)
+            continue
+        cands = tuple(PoseCandidate(T_o_t=sol.T_o_t[k], cov6=sol.cov6[k], planar=sol.planar[k],
+                                    cov3=sol.cov3[k], reproj_rms_px=float(sol.rms[k]))
+                      for k in range(a, e))
+        out.append(PoseMeasurement(t=t, target=targets[i], kind="single", candidates=cands,
+                                   n_tags=1, cameras=(cameras[i],)))
+    return out
+
+
 def solve_single_batch(obs: Sequence[TagObservation], cfg: PnpConfig | None = None,
                        t: float = 0.0, targets: Sequence[int] | None = None,
-                       compiled: bool = False) -> list[PoseMeasurement]:
+                       compiled: bool = False, compiled_ippe: bool = True
+                       ) -> list[PoseMeasurement]:
     """``[solve_single(o, cfg, t, target) for o, target in zip(obs, targets)]``,
-    batched (module docstring). ``compiled``: the LM per candidate in numba
-    (:func:`_lm_compiled`, equal to rounding) instead of numpy over all candidates."""
+    batched (module docstring). ``compiled``: IPPE and the LM per candidate in numba
+    (:func:`solve_single_arrays`: IPPE with OpenCV's bits, the LM equal to the numpy
+    one to rounding) instead of OpenCV per tag and numpy over all candidates;
+    ``compiled_ippe=False`` keeps OpenCV's IPPE per tag with the compiled LM (the same
+    bits)."""
     cfg = cfg or PnpConfig()
     obs = list(obs)
     targets = list(targets) if targets is not None else [-1] * len(obs)
@@ -273,6 +424,15 @@ def solve_single_batch(obs: Sequence[TagObservation], cfg: PnpConfig | None = No
     if (cfg.distortion != "model" or cfg.covariance != "fixed" or cfg.sigma_from_residuals
             or not cfg.refine_single or any(o.intrinsics != intr for o in obs)):
         return [solve_single(o, cfg, t, tg) for o, tg in zip(obs, targets, strict=True)]
+    if compiled and compiled_ippe:      # IPPE compiled too, from arrays (same bits)
+        sol, fail = solve_single_arrays(
+            np.array([o.corners_px for o in obs], dtype=np.float64),
+            np.array([o.edge_m for o in obs], dtype=np.float64),
+            np.array([o.T_o_c for o in obs]), np.array([o.T_t_g for o in obs]),
+            intr.K, intr.D, cfg)
+        ms = measurements_of(sol, t, targets, [o.camera for o in obs])
+        return [solve_single(o, cfg, t, tg) if f else m
+                for o, tg, f, m in zip(obs, targets, fail, ms, strict=True)]
     owner, T0 = _ippe_batch(obs)
     if not owner:
         return [solve_single(o, cfg, t, tg) for o, tg in zip(obs, targets, strict=True)]

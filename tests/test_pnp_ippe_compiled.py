@@ -1,0 +1,101 @@
+"""The compiled IPPE_SQUARE of the batched single-tag PnP (``_pnp_kernels.
+ippe_square_batch`` through ``pnp_batch._ippe_compiled``) against OpenCV itself, and
+``solve_single_arrays`` / ``solve_single_batch(compiled=True)`` against the OpenCV-IPPE
+batch (the same bits)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from test_pnp_batch_compiled import observations
+
+from tpods_vision.vision._pnp_kernels import _undistort4
+from tpods_vision.vision.camera import openmv_h7
+from tpods_vision.vision.pnp import PnpConfig
+from tpods_vision.vision.pnp_batch import _ippe_compiled, solve_single_batch
+from tpods_vision.vision.rig import tag_corners_g
+
+
+def _tags(n, rng, near_pi: bool):
+    """Pixel corners (n, 4, 2) of 56 mm tags at 0.25-1 m: random rotations, or rotations
+    near pi about an in-plane axis (a tag facing the camera), with corner noise of
+    0 / 1e-3 / 0.0145 / 0.1 px."""
+    intr = openmv_h7("QVGA")
+    obj = tag_corners_g(0.056)
+    Z = []
+    for i in range(n):
+        if near_pi:
+            ax = rng.normal(size=3)
+            ax[2] *= 0.1
+            ax /= np.linalg.norm(ax)
+            rv = ax * (np.pi - abs(rng.normal(0.0, 10 ** rng.uniform(-8, -0.5))))
+        else:
+            rv = rng.normal(0.0, 0.4, 3)
+        tv = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.05, 0.05),
+                       rng.uniform(0.25, 1.0)])
+        uv, _ = cv2.projectPoints(obj, rv, tv, intr.K, intr.D)
+        Z.append(uv.reshape(4, 2) + rng.normal(0.0, [0.0, 1e-3, 0.0145, 0.1][i % 4], (4, 2)))
+    return np.array(Z), intr
+
+
+def test_undistortion_is_opencvs_bits():
+    Z, intr = _tags(400, np.random.default_rng(1), near_pi=False)
+    K, D = intr.K, intr.D
+    Kc = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+    Dd = np.zeros(5)
+    Dd[:5] = np.asarray(D).ravel()[:5]
+    u = np.empty((4, 2))
+    for z in Z:
+        _undistort4(z, Kc, Dd, u)
+        assert np.array_equal(u, cv2.undistortPoints(z.reshape(4, 1, 2), K, D).reshape(4, 2))
+
+
+@pytest.mark.parametrize("near_pi", [False, True])
+def test_compiled_ippe_is_opencvs_bits(near_pi):
+    Z, intr = _tags(1500, np.random.default_rng(2), near_pi)
+    rv, tv, ok = _ippe_compiled(Z, np.full(len(Z), 0.056), intr.K, intr.D)
+    assert ok.all()
+    obj = tag_corners_g(0.056)
+    for i, z in enumerate(Z):
+        n, r, t, _ = cv2.solvePnPGeneric(obj, z.reshape(4, 1, 2), intr.K, intr.D,
+                                         flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        assert int(n) == 2
+        assert np.array_equal(np.array(r).reshape(2, 3), rv[i]), i
+        assert np.array_equal(np.array(t).reshape(2, 3), tv[i]), i
+
+
+def test_compiled_ippe_no_solution_is_opencvs():
+    intr = openmv_h7("QVGA")
+    Z = np.array([[[10.0, 10.0], [10.0, 10.0], [10.0, 10.0], [10.0, 10.0]]])
+    _, _, ok = _ippe_compiled(Z, np.array([0.056]), intr.K, intr.D)
+    n, _, _, _ = cv2.solvePnPGeneric(tag_corners_g(0.056), Z[0].reshape(4, 1, 2), intr.K,
+                                     intr.D, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    assert not ok[0] and int(n) == 0
+
+
+@pytest.mark.parametrize("sigma", [0.0, 0.0145, 0.1, 1.0])
+def test_solve_single_batch_compiled_ippe_same_bits(sigma):
+    obs = observations(150, np.random.default_rng(11), sigma)
+    cfg = PnpConfig()
+    a = solve_single_batch(obs, cfg, t=1.0, targets=list(range(150)), compiled=True,
+                           compiled_ippe=False)
+    b = solve_single_batch(obs, cfg, t=1.0, targets=list(range(150)), compiled=True)
+    for ma, mb in zip(a, b, strict=True):
+        assert (ma.t, ma.target, ma.kind, ma.cameras, ma.n_tags) == \
+            (mb.t, mb.target, mb.kind, mb.cameras, mb.n_tags)
+        assert len(ma.candidates) == len(mb.candidates) == 2
+        for ca, cb in zip(ma.candidates, mb.candidates, strict=True):
+            for f in ("T_o_t", "cov6", "planar", "cov3"):
+                assert np.array_equal(getattr(ca, f), getattr(cb, f)), f
+            assert ca.reproj_rms_px == cb.reproj_rms_px
+
+
+def test_degenerate_tag_is_the_one_by_one_error():
+    obs = observations(3, np.random.default_rng(4), 0.1)
+    from dataclasses import replace
+
+    bad = replace(obs[1], corners_px=np.array([[100.0, 100.0], [100.2, 100.0],
+                                               [100.2, 100.2], [100.0, 100.2]]))
+    with pytest.raises(ValueError, match="degenerate corners"):
+        solve_single_batch([obs[0], bad], PnpConfig(), compiled=True)
