@@ -144,6 +144,20 @@ class StageTiming:
     n_frames: int
 
 
+@dataclass(frozen=True)
+class _TagArrays:
+    """A tag map as arrays (:meth:`PoseEstimator.predicted_corners`): per tag in the
+    map's order its id, its module's position in ``modules`` (the map's modules in
+    order of first appearance), T_b_g (n, 4, 4) and corners in G (n, 4, 3) [m]."""
+
+    source: Mapping
+    ids: tuple[int, ...]
+    modules: tuple[int, ...]
+    module_pos: np.ndarray
+    T_b_g: np.ndarray
+    corners_g: np.ndarray
+
+
 class PoseEstimator:
     """Detection + PnP for one observer module's cameras.
 
@@ -166,6 +180,7 @@ class PoseEstimator:
         self.last_detections: dict[str, list[Detection]] = {}
         self._last_pose: dict[int, dict[int, np.ndarray]] = {}
         self.last_timing = StageTiming(0.0, 0.0, 0)
+        self._tags: _TagArrays | None = None
 
     def reset(self) -> None:
         """Start a new sequence: forget every camera's search windows (the tracker's
@@ -174,35 +189,69 @@ class PoseEstimator:
         self.tracker.reset()
         self._last_pose.clear()
 
+    def _tag_arrays(self) -> _TagArrays:
+        """The tag map as stacked arrays (built on first use and again whenever
+        ``tag_map`` is replaced or changes size)."""
+        ta = self._tags
+        if ta is None or ta.source is not self.tag_map or len(ta.ids) != len(self.tag_map):
+            items = list(self.tag_map.items())
+            modules = tuple(dict.fromkeys(m for _, (m, _) in items))
+            pos = {m: i for i, m in enumerate(modules)}
+            ta = self._tags = _TagArrays(
+                source=self.tag_map, ids=tuple(int(k) for k, _ in items), modules=modules,
+                module_pos=np.array([pos[m] for _, (m, _) in items], dtype=np.int64),
+                T_b_g=np.array([np.asarray(s.T_b_g, dtype=np.float64) for _, (_, s) in items]
+                               ).reshape(-1, 4, 4),
+                corners_g=np.array([tag_corners_g(s.edge_m) for _, (_, s) in items]
+                                   ).reshape(-1, 4, 3))
+        return ta
+
     def predicted_corners(self, frame: CameraFrame, observer: int,
                           predicted: Mapping[int, np.ndarray]) -> dict[int, np.ndarray]:
         """Distorted corners (4, 2) [px] of every tag the camera should see.
 
-        A tag is predicted visible if all its corners are in front of the camera, it is
-        viewed within ``max_view_angle_deg`` of its normal, its bounding box overlaps
-        the image and its shortest side is at least ``detector.min_side_px``.
+        A tag is predicted visible if all its corners are in front of the camera
+        (z > 0.02 m), it is viewed within ``max_view_angle_deg`` of its normal
+        (n_g . (-t_c_g / |t_c_g|) > cos(max angle), n_g the tag's z axis in the camera
+        frame), its bounding box overlaps the image and its shortest side is at least
+        ``detector.min_side_px``. With T_c_g = (T_c_o T_o_m) T_m_g per tag, corners
+        p = C_g R_c_g^T + t_c_g, projected by ``intrinsics.project``; all tags of the
+        camera at once (stacked matmuls and one projection: the same operations per
+        tag as a loop over tags, the same bits, tests/test_predicted_corners.py), in
+        the tag map's order.
         """
+        ta = self._tag_arrays()
+        if not ta.ids:
+            return {}
+        have = [m != observer and m in predicted for m in ta.modules]
+        if not any(have):
+            return {}
+        sel = np.flatnonzero(np.asarray(have)[ta.module_pos])
         T_c_o = invert(np.asarray(frame.T_b_c, dtype=np.float64))
-        out = {}
-        for tid, (mod, spec) in self.tag_map.items():
-            if mod == observer or mod not in predicted:
-                continue
-            T_c_g = T_c_o @ np.asarray(predicted[mod], dtype=np.float64) @ spec.T_b_g
-            p = tag_corners_g(spec.edge_m) @ T_c_g[:3, :3].T + T_c_g[:3, 3]
-            to_cam = -T_c_g[:3, 3] / np.linalg.norm(T_c_g[:3, 3])
-            if np.any(p[:, 2] <= 0.02) or float(T_c_g[:3, 2] @ to_cam) <= np.cos(
-                    np.radians(self.cfg.max_view_angle_deg)):
-                continue
-            uv = frame.intrinsics.project(p)
-            lo, hi = uv.min(axis=0), uv.max(axis=0)
-            if (hi[0] < 0 or hi[1] < 0 or lo[0] > frame.intrinsics.width - 1
-                    or lo[1] > frame.intrinsics.height - 1):
-                continue
-            side = np.linalg.norm(uv - np.roll(uv, -1, axis=0), axis=1).min()
-            if side < self.cfg.detector.min_side_px:
-                continue
-            out[tid] = uv
-        return out
+        T_c_m = T_c_o @ np.array([np.asarray(predicted[m], dtype=np.float64) if h
+                                  else np.eye(4) for m, h in zip(ta.modules, have,
+                                                                 strict=True)])
+        T_c_g = T_c_m[ta.module_pos[sel]] @ ta.T_b_g[sel]
+        t = T_c_g[:, :3, 3]
+        p = ta.corners_g[sel] @ np.swapaxes(T_c_g[:, :3, :3], 1, 2) + t[:, None, :]
+        cos_max = np.cos(np.radians(self.cfg.max_view_angle_deg))
+        facing = np.einsum("ij,ij->i", T_c_g[:, :3, 2], -t / np.sqrt(
+            np.einsum("ij,ij->i", t, t))[:, None])
+        # within rounding of the limit: the loop's own expression decides
+        for k in np.flatnonzero(np.abs(facing - cos_max) < 1e-9):
+            facing[k] = float(T_c_g[k, :3, 2] @ (-t[k] / np.linalg.norm(t[k])))
+        ok = ~np.any(p[:, :, 2] <= 0.02, axis=1) & ~(facing <= cos_max)
+        if not ok.any():
+            return {}
+        sel, p = sel[ok], p[ok]
+        intr = frame.intrinsics
+        uv = intr.project(p.reshape(-1, 3)).reshape(-1, 4, 2)
+        lo, hi = uv.min(axis=1), uv.max(axis=1)
+        inside = ~((hi[:, 0] < 0) | (hi[:, 1] < 0) | (lo[:, 0] > intr.width - 1)
+                   | (lo[:, 1] > intr.height - 1))
+        side = np.linalg.norm(uv - np.roll(uv, -1, axis=1), axis=2).min(axis=1)
+        keep = np.flatnonzero(inside & ~(side < self.cfg.detector.min_side_px))
+        return {ta.ids[sel[k]]: uv[k] for k in keep}
 
     def detect(self, frames: Sequence[CameraFrame], observer: int,
                predicted: Mapping[int, np.ndarray] | None = None
