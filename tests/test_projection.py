@@ -219,12 +219,14 @@ def test_swarm_sensor_batched_pnp_equals_pose_stage():
                    for m in sc.modules])
     allowed = {k: set(range(8)) - {k} for k in range(8)}
     a = build_projection_swarm(sc)(lambda t: st, allowed)(0.3)
+    assert a.block is not None and len(a.block) >= 8      # the array path
+    a = a.as_measurements()
     b = build_projection_swarm(sc, ProjectionConfig(batched_pnp=False))(
-        lambda t: st, allowed)(0.3)
+        lambda t: st, allowed)(0.3).measurements
     n = 0
     for o in allowed:
-        assert [m.target for m in a.measurements[o]] == [m.target for m in b.measurements[o]]
-        for ma, mb in zip(a.measurements[o], b.measurements[o], strict=True):
+        assert [m.target for m in a[o]] == [m.target for m in b[o]]
+        for ma, mb in zip(a[o], b[o], strict=True):
             assert (ma.kind, ma.n_tags) == (mb.kind, mb.n_tags)
             np.testing.assert_allclose(ma.best.planar, mb.best.planar, atol=2e-6)
             n += 1

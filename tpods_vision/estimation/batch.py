@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
@@ -51,6 +52,70 @@ from tpods_vision.estimation.replay import EPS_T
 from tpods_vision.estimation.track import initial_state
 from tpods_vision.model.dynamics import Plant, wrap_angle
 from tpods_vision.vision.measurement import PoseMeasurement
+
+
+@dataclass(frozen=True)
+class PoseBlock:
+    """One capture instant's single-tag measurements as arrays (K rows, each one
+    ``PoseMeasurement`` of kind "single" without the objects): what
+    :meth:`BatchRelativeEKF.update_block` takes.
+
+    Attributes
+    ----------
+    t : float
+        Capture time [s] (every row's).
+    observer, target : (K,) int
+        The (observer, target) module pair of each row.
+    planar : (K, 2, 3)
+        Candidates (x, y, psi), best (lowest reprojection RMS) first.
+    cov3 : (K, 2, 3, 3)
+        Their covariances.
+    rms : (K, 2)
+        Their reprojection RMS [px].
+    T_o_t : (K, 2, 4, 4), cov6 : (K, 2, 6, 6)
+        Their full poses and 6-DoF covariances (``PoseCandidate``'s, for
+        :meth:`measurements`).
+    count : (K,) int
+        Candidates of each row (0-2; rows' unused slots are ignored).
+    camera : tuple of str
+        The camera of each row.
+    """
+
+    t: float
+    observer: np.ndarray
+    target: np.ndarray
+    planar: np.ndarray
+    cov3: np.ndarray
+    rms: np.ndarray
+    T_o_t: np.ndarray
+    cov6: np.ndarray
+    count: np.ndarray
+    camera: tuple[str, ...]
+
+    def __len__(self) -> int:
+        return len(self.observer)
+
+    def take(self, keep: np.ndarray) -> PoseBlock:
+        """The rows ``keep`` (indices or mask)."""
+        k = np.asarray(keep)
+        idx = np.flatnonzero(k) if k.dtype == bool else k.astype(np.intp)
+        return PoseBlock(self.t, self.observer[idx], self.target[idx], self.planar[idx],
+                         self.cov3[idx], self.rms[idx], self.T_o_t[idx], self.cov6[idx],
+                         self.count[idx], tuple(self.camera[i] for i in idx))
+
+    def measurements(self) -> list[PoseMeasurement]:
+        """The rows as ``PoseMeasurement`` objects (the object path's input)."""
+        from tpods_vision.vision.measurement import PoseCandidate
+
+        out = []
+        for i in range(len(self)):
+            c = tuple(PoseCandidate(T_o_t=self.T_o_t[i, j], cov6=self.cov6[i, j],
+                                    planar=self.planar[i, j], cov3=self.cov3[i, j],
+                                    reproj_rms_px=float(self.rms[i, j]))
+                      for j in range(int(self.count[i])))
+            out.append(PoseMeasurement(t=self.t, target=int(self.target[i]), kind="single",
+                                       candidates=c, n_tags=1, cameras=(self.camera[i],)))
+        return out
 
 
 def f_cont_batch(x: np.ndarray, u: np.ndarray, ut: np.ndarray) -> np.ndarray:
@@ -373,7 +438,7 @@ class BatchRelativeEKF:
             if not self.initialised[r]:
                 cands = [(np.asarray(c.planar, dtype=np.float64).reshape(3), _cov3(c.cov3))
                          for c in m.candidates]
-                out[where[j]] = self._try_init(r, m, cands)
+                out[where[j]] = self._try_init(r, float(m.t), cands)
                 continue
             upd.append((j, r, m, None))
         if upd:
@@ -400,6 +465,22 @@ class BatchRelativeEKF:
         R = np.broadcast_to(np.eye(3), (K, nc, 3, 3)).copy()
         have = np.zeros((K, nc), dtype=bool)
         Z[a_of, c_of], R[a_of, c_of], have[a_of, c_of] = zf, Rf, True
+        ms = [u[2] for u in upd]
+        acc, d2b, best = self._update_pose_arrays(rows, Z, R, have,
+                                                  [m.t for m in ms], [m.kind for m in ms])
+        for a in range(K):
+            j = upd[a][0]
+            out[where[j]] = UpdateResult(True, float(d2b[a]), Reason.OK, int(best[a])) \
+                if acc[a] else UpdateResult(False, float(d2b[a]), Reason.GATED, int(best[a]))
+
+    def _update_pose_arrays(self, rows: np.ndarray, Z: np.ndarray, R: np.ndarray,
+                            have: np.ndarray, t_meas: Sequence[float], kinds: Sequence[str]
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The pose update of initialised rows (unique) with candidates Z (K, nc, 3),
+        symmetric covariances R (K, nc, 3, 3), ``have`` (K, nc) marking the real ones;
+        the counters, rejections and gated runs. Returns accepted (K,), the chosen
+        candidate's distance d2 (K,) and its index (K,)."""
+        K, nc = have.shape
         x = self.x[rows]
         P = self.P[rows]
         hx = x[:, :3]
@@ -416,17 +497,17 @@ class BatchRelativeEKF:
         d2b = d2[np.arange(K), best]
         gated = d2b > self._gate3
         for a in np.flatnonzero(gated):
-            j, r, m, _ = upd[a]
+            r = int(rows[a])
             self.counters[r]["gated"] += 1
-            self.rejections[r].append(Rejection(m.t, m.kind, float(d2b[a]), Reason.GATED))
-            if m.kind != "single":
+            self.rejections[r].append(Rejection(t_meas[a], kinds[a], float(d2b[a]),
+                                                Reason.GATED))
+            if kinds[a] != "single":
                 self.gated_run[r] += 1
                 if self.gated_run[r] >= self.cfg.max_gated_run:
                     self._lose(r)
-            out[where[j]] = UpdateResult(False, float(d2b[a]), Reason.GATED, int(best[a]))
         ok = np.flatnonzero(~gated)
         if ok.size == 0:
-            return
+            return ~gated, d2b, best
         ro = rows[ok]
         z = Z[ok, best[ok]]
         Rk = R[ok, best[ok]]
@@ -448,20 +529,76 @@ class BatchRelativeEKF:
         self.y[ro] = yk
         self.S[ro] = Sk
         for a, r in zip(ok, ro, strict=True):
-            j, _, m, _ = upd[a]
             r = int(r)
-            if m.kind != "single":
+            if kinds[a] != "single":
                 self.gated_run[r] = 0
             self.counters[r]["accepted"] += 1
             if best[a] > 0:
                 self.stats[r]["second_candidate"] += 1
             self.last_accept_t[r] = self.t[r]
-            out[where[j]] = UpdateResult(True, float(d2b[a]), Reason.OK, int(best[a]))
+        return ~gated, d2b, best
 
-    def _try_init(self, r: int, meas: PoseMeasurement, cands) -> UpdateResult:
-        """``TrackManager._try_init`` of row r (cv model without gyro / bias states)."""
+    def update_block(self, rows: Sequence[int], block: PoseBlock) -> np.ndarray:
+        """``update`` of each (row, measurement) of a :class:`PoseBlock` (rows unique:
+        one round) without the measurement objects: the same operations on the same
+        arrays as ``update([(row, m) for row, m in zip(rows, block.measurements())])``
+        (the same bits; tests/test_estimation_block.py). Returns accepted (K,) (an
+        update or an initialisation)."""
+        rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+        K = len(rows)
+        acc = np.zeros(K, dtype=bool)
+        if K == 0:
+            return acc
+        if len(np.unique(rows)) != K:
+            raise ValueError("BatchRelativeEKF.update_block: rows must be unique")
+        if not (np.all(np.isfinite(block.planar[block.count > 0, 0]))
+                and np.all(np.isfinite(block.cov3[block.count > 0, 0]))
+                and np.all(np.isfinite(block.planar[block.count > 1, 1]))
+                and np.all(np.isfinite(block.cov3[block.count > 1, 1]))):
+            raise ValueError("PoseCandidate.cov3 / planar of a PoseBlock must be finite")
+        tb = float(block.t)
+        tm = np.full(K, tb)
+        old = self.t[rows]
+        late = np.isfinite(old) & (tm < old - EPS_T)
+        if late.any():
+            k = int(np.flatnonzero(late)[0])
+            raise ValueError(f"BatchRelativeEKF.update: measurement at t={tm[k]} is before "
+                             f"the track's time {old[k]} (no replay in the batch filter)")
+        ahead = ~np.isfinite(old) | (tm > old + EPS_T)
+        if ahead.any():                  # predict to the capture time, last input held
+            ra = rows[ahead]
+            self._propagate(ra, tm[ahead], self.last_u[ra], self.last_ut[ra])
+        self._check_loss(rows)
+        count = np.asarray(block.count, dtype=np.int64)
+        none = count == 0
+        for a in np.flatnonzero(none):
+            self.rejections[int(rows[a])].append(Rejection(tb, "single", math.nan,
+                                                           Reason.NO_CANDIDATES))
+        init = self.initialised[rows]
+        for a in np.flatnonzero(~none & ~init):
+            cands = [(np.asarray(block.planar[a, j], dtype=np.float64).reshape(3),
+                      _cov3(block.cov3[a, j])) for j in range(int(count[a]))]
+            acc[a] = self._try_init(int(rows[a]), tb, cands).accepted
+        up = np.flatnonzero(~none & init)
+        if up.size:
+            cnt = count[up]
+            nc = int(cnt.max())
+            have = np.arange(nc)[None, :] < cnt[:, None]
+            Z = np.zeros((up.size, nc, 3))
+            R = np.broadcast_to(np.eye(3), (up.size, nc, 3, 3)).copy()
+            Rf = block.cov3[up, :nc][have]
+            Z[have] = block.planar[up, :nc][have]
+            R[have] = 0.5 * (Rf + np.swapaxes(Rf, 1, 2))
+            a_up, _, _ = self._update_pose_arrays(rows[up], Z, R, have, [tb] * up.size,
+                                                  ["single"] * up.size)
+            acc[up] = a_up
+        return acc
+
+    def _try_init(self, r: int, t_meas: float, cands) -> UpdateResult:
+        """``TrackManager._try_init`` of row r (cv model without gyro / bias states) with
+        a measurement captured at ``t_meas``."""
         cfg = self.cfg
-        entry = (meas.t, [(z.copy(), R.copy()) for z, R in cands])
+        entry = (t_meas, [(z.copy(), R.copy()) for z, R in cands])
         if cfg.init_confirm <= 1:
             chosen: tuple[float, int] | None = (0.0, 0)
         else:
@@ -469,7 +606,7 @@ class BatchRelativeEKF:
             pend = self.pending[r]
             if pend:
                 t_p, prev = pend[-1]
-                dt = abs(meas.t - t_p)
+                dt = abs(t_meas - t_p)
                 allow = np.diag([(cfg.init_max_speed_mps * dt) ** 2] * 2
                                 + [(cfg.init_max_rate_radps * dt) ** 2])
                 best_key = (math.inf, math.inf)
@@ -484,7 +621,7 @@ class BatchRelativeEKF:
             if chosen is None:
                 self.pending[r] = [entry]
                 return UpdateResult(False, math.nan, Reason.INIT_PENDING)
-            self.pending[r].append((meas.t, [cands[chosen[1]]]))
+            self.pending[r].append((t_meas, [cands[chosen[1]]]))
             if len(self.pending[r]) < cfg.init_confirm:
                 return UpdateResult(False, math.nan, Reason.INIT_PENDING)
         z, R = cands[chosen[1]]

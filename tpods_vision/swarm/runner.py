@@ -43,7 +43,7 @@ from tpods_vision.closedloop.relative import (
 from tpods_vision.closedloop.runner import KnownThrust
 from tpods_vision.closedloop.target import TargetTrajectory
 from tpods_vision.control.reference import Reference
-from tpods_vision.estimation.batch import BatchRelativeEKF
+from tpods_vision.estimation.batch import BatchRelativeEKF, PoseBlock
 from tpods_vision.estimation.filter import RelativeEKF
 from tpods_vision.model.actuators import ThrusterBank
 from tpods_vision.model.batch import advance_compiled, compiled_supported, warm_up_compiled
@@ -51,11 +51,30 @@ from tpods_vision.model.dynamics import Plant, wrap_angle
 from tpods_vision.swarm.compose import compose, goal_frame_position, propagate
 from tpods_vision.swarm.contact import ContactMonitor, keepout_setpoint
 from tpods_vision.swarm.scenario import TABLE, SwarmScenario
+from tpods_vision.swarm.sensors import SwarmSensing
 
 #: ``(truth_at, allowed) -> sensor``: ``allowed`` = {observer: set of target indices}.
 SensorFactory = Callable[[Callable[[float], np.ndarray], dict[int, set[int]]], object]
 
 STAGES = ("render", "detect", "pnp", "ekf", "link", "control", "dynamics", "contact")
+
+
+@dataclass
+class SwarmSensingBlock(SwarmSensing):
+    """:class:`~tpods_vision.swarm.sensors.SwarmSensing` whose single-tag measurements
+    come as one :class:`~tpods_vision.estimation.batch.PoseBlock` (arrays, no objects;
+    rows sorted by observer and target, after each observer's ``measurements``)."""
+
+    block: PoseBlock | None = None
+
+    def as_measurements(self) -> dict:
+        """{observer: [PoseMeasurement]} with the block's rows as objects, each
+        observer's sorted by target (the object path's shape)."""
+        out = {o: list(v) for o, v in self.measurements.items()}
+        if self.block is not None:
+            for o, m in zip(self.block.observer, self.block.measurements(), strict=True):
+                out.setdefault(int(o), []).append(m)
+        return {o: sorted(v, key=lambda m: m.target) for o, v in out.items()}
 
 
 class BankRow:
@@ -316,9 +335,11 @@ class SwarmRunner:
 
     def sense(self) -> None:
         pred = {}
-        for (o, tg), tr in self.tracks.items():
-            if tr.ekf.initialised:
-                pred.setdefault(o, {})[tg] = planar_to_T(np.asarray(tr.ekf.relative_pose()))
+        if getattr(self.sensor, "uses_prediction", True):
+            for (o, tg), tr in self.tracks.items():
+                if tr.ekf.initialised:
+                    pred.setdefault(o, {})[tg] = planar_to_T(
+                        np.asarray(tr.ekf.relative_pose()))
         res = self.sensor(self.t, pred)
         self.epochs += 1
         self.camera_images += res.cameras
@@ -330,6 +351,12 @@ class SwarmRunner:
             for m in res.measurements[o]:
                 if m.target in self.allowed.get(o, ()):
                     self.pending.append((due, o, m))
+        blk = getattr(res, "block", None)
+        if blk is not None and len(blk):
+            ok = np.array([int(tg) in self.allowed.get(int(o), ())
+                           for o, tg in zip(blk.observer, blk.target, strict=True)])
+            if ok.any():
+                self.pending.append((due, -1, blk if ok.all() else blk.take(ok)))
 
     def deliver(self) -> None:
         due = [p for p in self.pending if p[0] <= self.k]
@@ -337,6 +364,21 @@ class SwarmRunner:
             return
         self.pending = [p for p in self.pending if p[0] > self.k]
         t0 = time.perf_counter()
+        seg: list[tuple[int, int, object]] = []      # a run of measurement objects
+        for p in due:
+            if isinstance(p[2], PoseBlock):
+                self._deliver_objects(seg)
+                seg = []
+                self._deliver_block(p[2])
+            else:
+                seg.append(p)
+        self._deliver_objects(seg)
+        self.times["ekf"] += time.perf_counter() - t0
+
+    def _deliver_objects(self, due: list[tuple[int, int, object]]) -> None:
+        """Due measurement objects to their tracks (all in one batched update)."""
+        if not due:
+            return
         trs = [self._track(o, m.target) for _, o, m in due]
         if self.batch is not None:      # every due measurement in one batched update
             res = self.batch.update([(tr.ekf.row, p[2]) for tr, p in zip(trs, due,
@@ -345,13 +387,30 @@ class SwarmRunner:
             res = [tr.ekf.update(p[2]) for tr, p in zip(trs, due, strict=True)]
         for (_, _, m), tr, r in zip(due, trs, res, strict=True):
             if r.accepted:
-                if tr.last_accept_t is not None:
-                    tr.max_gap_s = max(tr.max_gap_s, m.t - tr.last_accept_t)
-                tr.last_accept_t = m.t
-                for c in m.cameras:
-                    if not tr.cameras or tr.cameras[-1] != c:
-                        tr.cameras.append(c)
-        self.times["ekf"] += time.perf_counter() - t0
+                self._accepted(tr, m.t, m.cameras)
+
+    def _deliver_block(self, blk: PoseBlock) -> None:
+        """A due :class:`PoseBlock` to its tracks: one ``update_block`` of the batched
+        filter (the same bits as its measurement objects through ``update``), or its
+        objects through the per-track filters."""
+        if self.batch is None:
+            self._deliver_objects([(0, int(o), m) for o, m in
+                                   zip(blk.observer, blk.measurements(), strict=True)])
+            return
+        trs = [self._track(int(o), int(tg)) for o, tg in zip(blk.observer, blk.target,
+                                                             strict=True)]
+        acc = self.batch.update_block([tr.ekf.row for tr in trs], blk)
+        for a in np.flatnonzero(acc):
+            self._accepted(trs[a], blk.t, (blk.camera[a],))
+
+    @staticmethod
+    def _accepted(tr: Track, t_meas: float, cameras) -> None:
+        if tr.last_accept_t is not None:
+            tr.max_gap_s = max(tr.max_gap_s, t_meas - tr.last_accept_t)
+        tr.last_accept_t = t_meas
+        for c in cameras:
+            if not tr.cameras or tr.cameras[-1] != c:
+                tr.cameras.append(c)
 
     def _estimate(self, o: int, tg: int) -> tuple[np.ndarray, np.ndarray] | None:
         """Module o's estimate of module tg (z (7,), P (7, 7)) at t, or None."""

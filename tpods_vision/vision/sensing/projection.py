@@ -417,6 +417,10 @@ class CornerProjector:
         self._samples_g = np.array([grid * np.array([s.edge_m, s.edge_m, 1.0, 1.0])
                                     for s in self.tags])                      # (T, 9, 4)
         self._T_b_c = np.array([c.T_b_c for c in self.cameras])
+        #: per camera its nominal T_b_c (the pose stage's), per tag its T_b_g and edge
+        self.T_b_c_nominal = np.array([c.T_b_c_nominal for c in self.cameras])
+        self.T_b_g = self._T_b_g
+        self.tag_edge = np.array([s.edge_m for s in self.tags], dtype=np.float64)
         self.r_max = monotonic_radius(intrinsics.dist)
         if self.cfg.occlusion and self.cfg.compiled_occlusion:     # numba's one-time load
             segments_blocked_compiled(np.zeros((1, 3)), np.ones((1, 3)),
@@ -779,7 +783,17 @@ class ProjectionSwarmSensor:
     """The N-module loop's corner-projection sensor (``tpods_vision.swarm``'s plug-in
     shape: ``sensor(t, predicted) -> SwarmSensing``): one :meth:`CornerProjector.project`
     call per epoch for every observer's cameras, the host path's noise, one pose stage
-    per observer (its ``solve``: the rendered swarm sensor's PnP)."""
+    per observer (its ``solve``: the rendered swarm sensor's PnP).
+
+    Array path (``batched_pnp`` and ``compiled_pnp``, every pose stage the rig / single
+    solver of one PnP configuration that ``pnp_batch.solve_single_arrays`` covers, no
+    ambiguity filter, and in the epoch one tag per (observer, target) pair): no
+    ``TagObservation`` or ``PoseMeasurement`` objects; the noisy corners of all
+    observers' detections go to one ``solve_single_arrays`` call (compiled IPPE and LM)
+    and come back as one :class:`~tpods_vision.estimation.batch.PoseBlock` (rows sorted
+    by observer and target) in a ``swarm.runner.SwarmSensingBlock``, which the runner
+    hands to ``BatchRelativeEKF.update_block``: the same bits as the object path
+    (tests/test_estimation_block.py). Other epochs take the object path."""
 
     def __init__(self, projector: CornerProjector, truth_at, estimators: Mapping,
                  allowed: Mapping, sigma_px: float, seed: int = 0):
@@ -788,6 +802,14 @@ class ProjectionSwarmSensor:
         self.allowed = {int(k): set(v) for k, v in allowed.items()}
         self.sigma_px, self.seed = float(sigma_px), seed
         self.cams = [i for i, c in enumerate(projector.cameras) if c.module in self.estimators]
+        #: allowed[observer, target] (observers with a pose stage)
+        self._allowed_mask = np.zeros((projector.n, projector.n), dtype=bool)
+        for o, tg in self.allowed.items():
+            if o in self.estimators:
+                self._allowed_mask[o, sorted(tg)] = True
+        self._array_ok: bool | None = None
+        #: the runner need not predict the tracks' poses for this sensor (unused)
+        self.uses_prediction = False
         if projector.cfg.batched_pnp and projector.cfg.compiled_pnp:
             from tpods_vision.vision.pnp_batch import warm_up_compiled
 
@@ -801,32 +823,100 @@ class ProjectionSwarmSensor:
         pt = pr.project(self.truth_at(t), self.cams)
         t1 = time.perf_counter()
         key = _capture_key(t)
-        obs: dict[int, dict[int, list[TagObservation]]] = {o: {} for o in self.estimators}
         dets: dict[str, int] = {}
         det = np.flatnonzero(pt.detected)
         det = det[np.argsort(pt.camera[det], kind="stable")]      # rows grouped by camera
         cam_of = pt.camera[det]
-        cov = np.eye(8) * max(self.sigma_px, 1e-6) ** 2
+        Z = np.empty((len(det), 4, 2))
         for c in self.cams:
-            cam = pr.cameras[c]
             lo, hi = np.searchsorted(cam_of, c, "left"), np.searchsorted(cam_of, c, "right")
-            rows = det[lo:hi]
-            dets[cam.name] = len(rows)
-            if not len(rows):          # no draws from a camera without detections
-                continue
-            noisy = noisy_corners(pt.corners_px[rows], self.sigma_px,
-                                  pr.noise_rng(self.seed, c, key))
-            for r, z in zip(rows, noisy, strict=True):
-                spec = pr.tags[pt.tag[r]]
-                obs[cam.module].setdefault(int(pr.tag_module[pt.tag[r]]), []).append(
-                    TagObservation(spec.tag_id, cam.name, z, pr.intrinsics, cam.T_b_c_nominal,
-                                   spec.T_b_g, spec.edge_m, corner_cov=cov))
+            dets[pr.cameras[c].name] = int(hi - lo)
+            if hi > lo:                # no draws from a camera without detections
+                Z[lo:hi] = noisy_corners(pt.corners_px[det[lo:hi]], self.sigma_px,
+                                         pr.noise_rng(self.seed, c, key))
         t2 = time.perf_counter()
+        if self._array_path():
+            block = self._solve_block(pt, det, Z, float(t))
+            if block is not None:
+                from tpods_vision.swarm.runner import SwarmSensingBlock
+
+                t3 = time.perf_counter()
+                return SwarmSensingBlock({o: [] for o in self.estimators}, render_s=t1 - t0,
+                                         detect_s=t2 - t1, pnp_s=t3 - t2, detections=dets,
+                                         cameras=0, block=block)
+        t2b = time.perf_counter()
+        obs = self._observations(pt, det, Z)
+        t2c = time.perf_counter()
         out = self._solve_all(obs, float(t))
         t3 = time.perf_counter()
-        return SwarmSensing(out, render_s=t1 - t0, detect_s=t2 - t1, pnp_s=t3 - t2,
-                            detections=dets, cameras=0)
+        return SwarmSensing(out, render_s=t1 - t0, detect_s=(t2 - t1) + (t2c - t2b),
+                            pnp_s=(t2b - t2) + (t3 - t2c), detections=dets, cameras=0)
 
+    def _observations(self, pt: ProjectedTags, det: np.ndarray, Z: np.ndarray
+                      ) -> dict[int, dict[int, list[TagObservation]]]:
+        """The detected rows ``det`` (grouped by camera) with noisy corners Z as
+        ``TagObservation`` per observer and target module."""
+        pr = self.projector
+        obs: dict[int, dict[int, list[TagObservation]]] = {o: {} for o in self.estimators}
+        cov = np.eye(8) * max(self.sigma_px, 1e-6) ** 2
+        for r, z in zip(det, Z, strict=True):
+            cam = pr.cameras[pt.camera[r]]
+            spec = pr.tags[pt.tag[r]]
+            obs[cam.module].setdefault(int(pr.tag_module[pt.tag[r]]), []).append(
+                TagObservation(spec.tag_id, cam.name, z, pr.intrinsics, cam.T_b_c_nominal,
+                               spec.T_b_g, spec.edge_m, corner_cov=cov))
+        return obs
+
+    def _array_path(self) -> bool:
+        """Whether the epoch can go without observation objects: batched, compiled PnP,
+        every pose stage the single-tag solve of one shared configuration that
+        ``solve_single_arrays`` covers, no ambiguity filter."""
+        from tpods_vision.vision.pnp_batch import compiled_supported
+
+        if self._array_ok is None:
+            cfg = self.projector.cfg
+            ests = list(self.estimators.values())
+            self._array_ok = bool(
+                cfg.batched_pnp and cfg.compiled_pnp and ests
+                and all(e.cfg.solver in ("rig", "single") for e in ests)
+                and len({id(e.cfg.pnp) for e in ests}) == 1
+                and compiled_supported(ests[0].cfg.pnp)
+                and all(e.cfg.max_ambiguity >= 1.0 for e in ests))
+        return self._array_ok
+
+    def _solve_block(self, pt: ProjectedTags, det: np.ndarray, Z: np.ndarray, t: float):
+        """The allowed detections ``det`` (noisy corners Z) solved in one compiled call
+        from arrays, as a ``PoseBlock`` sorted by (observer, target), the order of
+        :meth:`_solve_all`'s measurements; None (the epoch takes the object path) when
+        a pair has several tags or IPPE cannot solve a tag (``solve_single``'s cases)."""
+        from tpods_vision.estimation.batch import PoseBlock
+        from tpods_vision.vision.pnp_batch import solve_single_arrays
+
+        pr = self.projector
+        cam = pt.camera[det]
+        tag = pt.tag[det]
+        obsv, targ = pr.cam_module[cam], pr.tag_module[tag]
+        sel = np.flatnonzero(self._allowed_mask[obsv, targ])
+        key = obsv[sel] * pr.n + targ[sel]
+        order = np.argsort(key, kind="stable")           # by observer, then target
+        sel, key = sel[order], key[order]
+        if len(key) > 1 and np.any(key[1:] == key[:-1]):
+            return None
+        cam, tag = cam[sel], tag[sel]
+        pnp = next(iter(self.estimators.values())).cfg.pnp
+        sol, fail = solve_single_arrays(Z[sel], pr.tag_edge[tag], pr.T_b_c_nominal[cam],
+                                        pr.T_b_g[tag], pr.intrinsics.K, pr.intrinsics.D,
+                                        pnp)
+        if fail.any():
+            return None
+        cnt = np.diff(sol.start)
+        if np.any(cnt != 2):
+            return None
+        k = len(sel)
+        return PoseBlock(t, obsv[sel], targ[sel], sol.planar.reshape(k, 2, 3),
+                         sol.cov3.reshape(k, 2, 3, 3), sol.rms.reshape(k, 2),
+                         sol.T_o_t.reshape(k, 2, 4, 4), sol.cov6.reshape(k, 2, 6, 6), cnt,
+                         tuple(pr.cameras[c].name for c in cam))
 
     def _solve_all(self, obs: Mapping[int, Mapping[int, list[TagObservation]]], t: float
                    ) -> dict[int, list[PoseMeasurement]]:
