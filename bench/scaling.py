@@ -119,6 +119,41 @@ def compare(n: int, duration: float, repeats: int = 2) -> dict:
             "max_rel_summary_diff": diff}
 
 
+LM_FIELDS = ("est_rmse_pos_mm", "est_rmse_yaw_deg", "nees_mean", "goal_rms_mm")
+
+
+def lm_seeds(n: int, duration: float, seeds: list[int]) -> dict:
+    """The projection path at ``n`` modules per seed with the compiled LM through BLAS
+    (``ProjectionConfig(lm_loops=False)``) and without (the default): the pooled
+    estimation figures and the mean goal RMS of each run, their means +- sem over the
+    seeds, and the largest relative difference (the two LMs equal to rounding: a
+    difference is the loop's sensitivity, not a bias)."""
+    from tpods_vision.swarm.assemble import build_runner
+    from tpods_vision.swarm.scenario import convoy_scenario
+    from tpods_vision.vision.sensing.projection import ProjectionConfig, build_projection_swarm
+
+    rows = []
+    for seed in seeds:
+        for loops in (False, True):
+            sc = convoy_scenario(n, mode="vision", duration_s=duration, seed=seed)
+            s = build_runner(sc, sensor_factory=build_projection_swarm(
+                sc, ProjectionConfig(lm_loops=loops))).run().summary
+            g = [v["goal_rms_mm"] for v in s["goals"].values()]
+            rows.append({"seed": seed, "lm_loops": loops,
+                         **{k: float(s[k]) for k in LM_FIELDS[:3]},
+                         "goal_rms_mm": float(np.mean(g)) if g else float("nan")})
+    stats = {}
+    for loops in (False, True):
+        sel = [r for r in rows if r["lm_loops"] == loops]
+        stats[str(loops)] = {k: (float(np.mean([r[k] for r in sel])),
+                                 float(np.std([r[k] for r in sel], ddof=1) / np.sqrt(len(sel)))
+                                 if len(sel) > 1 else float("nan")) for k in LM_FIELDS}
+    diff = max(abs(a[k] - b[k]) / max(abs(a[k]), 1e-300)
+               for a, b in zip(rows[0::2], rows[1::2], strict=True) for k in LM_FIELDS)
+    return {"n": n, "duration_s": duration, "runs": rows, "mean_sem": stats,
+            "max_rel_diff": diff}
+
+
 def dynamics_cost(n: int, steps: int = 1000) -> dict:
     """Wall time per simulated second [s] of N modules' PWM chain + rigid body at 1 ms:
     batched (one bank, ``step_batch``) and per module (N banks, ``Plant.step``)."""
@@ -220,6 +255,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--compare", action="store_true",
                     help="also the projection path's reference loop against the fast one "
                          "per N (alternating, best of 2)")
+    ap.add_argument("--lm-seeds", type=int, nargs="+", default=None, metavar="SEED",
+                    help="also the projection path with the compiled LM through BLAS vs "
+                         "without (lm_loops) over these seeds, at the largest --n")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
     if any(n < 2 for n in args.n):
@@ -238,6 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         r.pop("summary", None)
     cmp = [compare(n, args.duration) for n in args.n] if args.compare else []
+    lms = lm_seeds(max(args.n), args.duration, args.lm_seeds) if args.lm_seeds else None
     dyn = [dynamics_cost(n) for n in args.n]
     truth = [truth_cost(n) for n in args.n]
     base = {}
@@ -250,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
     info["load_1min_end"] = os.getloadavg()[0]
     if args.json:
         emit_json({"machine": info, "duration_s": args.duration, "runs": rows,
-                   "dynamics": dyn, "truth": truth, "compare": cmp})
+                   "dynamics": dyn, "truth": truth, "compare": cmp, "lm_seeds": lms})
         return 0
     print(f"machine: {info}")
     heads = ["path", "N", "cams"] + [f"{s} s/s" for s in STAGES] + \
@@ -273,6 +312,17 @@ def main(argv: list[str] | None = None) -> int:
                      for c in cmp],
                     title="projection path: reference loop (filter per track, bank.step + "
                           "step_batch per 1 ms) vs fast loop, alternating, best of 2"))
+    if lms:
+        body = [[r["seed"], "loops" if r["lm_loops"] else "blas"] + [r[k] for k in LM_FIELDS]
+                for r in lms["runs"]]
+        for loops in ("False", "True"):
+            ms = lms["mean_sem"][loops]
+            body.append(["mean+-sem", "loops" if loops == "True" else "blas"]
+                        + [f"{ms[k][0]:.4g} +- {ms[k][1]:.2g}" for k in LM_FIELDS])
+        print(table(["seed", "LM"] + list(LM_FIELDS), body,
+                    title=f"projection path N = {lms['n']}: compiled LM through BLAS vs "
+                          f"without (equal to rounding); max rel diff "
+                          f"{lms['max_rel_diff']:.3g}"))
     print(table(["N", "batched s/s", "per-module s/s", "speedup", "max |diff|"],
                 [[d["n"], d["batched_s_per_sim_s"], d["separate_s_per_sim_s"], d["speedup"],
                   d["max_state_diff"]] for d in dyn],

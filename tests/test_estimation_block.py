@@ -109,16 +109,17 @@ def test_update_block_refuses_repeated_rows_and_bad_numbers():
 
 def test_swarm_projection_array_path_same_bits_as_objects():
     """convoy-8 on the projection path: the sensor's PoseBlock through update_block
-    against the same epochs through PoseMeasurement objects and update: the same summary,
-    module states and track logs, bit for bit."""
+    against the same epochs through PoseMeasurement objects and update (both with the
+    BLAS LM): the same summary, module states and track logs, bit for bit."""
     from tpods_vision.swarm.assemble import build_runner
     from tpods_vision.swarm.scenario import convoy_scenario
-    from tpods_vision.vision.sensing.projection import build_projection_swarm
+    from tpods_vision.vision.sensing.projection import ProjectionConfig, build_projection_swarm
 
     sc = convoy_scenario(8, mode="vision", duration_s=1.5, seed=4)
     outs, used = [], []
+    cfg = ProjectionConfig(lm_loops=False)      # the objects' LM (BLAS kernel)
     for arrays in (False, True):
-        r = build_runner(sc, sensor_factory=build_projection_swarm(sc))
+        r = build_runner(sc, sensor_factory=build_projection_swarm(sc, cfg))
         r.sensor._array_ok = arrays
         if not arrays:
             r.sensor.uses_prediction = True

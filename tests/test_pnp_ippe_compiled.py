@@ -99,3 +99,29 @@ def test_degenerate_tag_is_the_one_by_one_error():
                                                [100.2, 100.2], [100.0, 100.2]]))
     with pytest.raises(ValueError, match="degenerate corners"):
         solve_single_batch([obs[0], bad], PnpConfig(), compiled=True)
+
+
+@pytest.mark.parametrize("sigma", [0.0145, 0.1, 1.0])
+def test_lm_without_blas_equals_blas_lm_to_rounding(sigma):
+    """``solve_single_arrays(lm_loops=True)`` (the LM's products as loops, no BLAS)
+    against the BLAS kernel: the same candidates to rounding, and both against the
+    one-by-one ``solve_single``."""
+    from tpods_vision.vision.pnp import solve_single
+    from tpods_vision.vision.pnp_batch import solve_single_arrays
+
+    obs = observations(120, np.random.default_rng(21), sigma)
+    args = (np.array([o.corners_px for o in obs]), np.array([o.edge_m for o in obs]),
+            np.array([o.T_o_c for o in obs]), np.array([o.T_t_g for o in obs]),
+            obs[0].intrinsics.K, obs[0].intrinsics.D, PnpConfig())
+    a, fa = solve_single_arrays(*args)
+    b, fb = solve_single_arrays(*args, lm_loops=True)
+    assert not fa.any() and not fb.any()
+    assert np.array_equal(a.start, b.start)
+    # rounding can move an LM stop by one iteration (as numpy vs compiled LM: 1e-7)
+    np.testing.assert_allclose(b.T_o_t, a.T_o_t, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(b.planar, a.planar, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(b.cov3, a.cov3, rtol=1e-5, atol=1e-16)
+    assert np.median(np.abs(b.T_o_t - a.T_o_t)) < 1e-14
+    for i in range(0, 120, 7):
+        ref = solve_single(obs[i], PnpConfig(), 0.0)
+        np.testing.assert_allclose(b.planar[b.start[i]], ref.candidates[0].planar, atol=2e-6)

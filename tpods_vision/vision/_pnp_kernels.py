@@ -402,3 +402,199 @@ def ippe_square_batch(Z, half, Kc, D, rv_out, t_out, ok_out):
                                                - 1.0) / 2.0)))
             if w < 1e-4 or math.pi - w < 1e-4:
                 ok_out[k] = False         # OpenCV's rotation vector: its own branch
+
+
+# ---------------------------------------------------------------------------------------
+# The same LM without BLAS calls or allocations in the loop (``lm_batch_loops``): every
+# product a plain loop in index order, scratch arrays allocated once per call. The steps
+# and tests are lm_batch's; the products' summation order differs from BLAS's, so the
+# results equal lm_batch's to rounding (tests/test_pnp_batch_compiled.py).
+
+
+@njit(cache=True, nogil=True)
+def _mul44(A, B, out):
+    for i in range(4):
+        for j in range(4):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j] \
+                + A[i, 3] * B[3, j]
+
+
+@njit(cache=True, nogil=True)
+def _se3_exp_loops(d, out):
+    """:func:`_se3_exp` with the 3 x 3 products written out."""
+    w0, w1, w2 = d[0], d[1], d[2]
+    th = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    # W = [[0, -w2, w1], [w2, 0, -w0], [-w1, w0, 0]], W2 = W W
+    W00, W01, W02 = 0.0, -w2, w1
+    W10, W11, W12 = w2, 0.0, -w0
+    W20, W21, W22 = -w1, w0, 0.0
+    W = ((W00, W01, W02), (W10, W11, W12), (W20, W21, W22))
+    small = th < 1e-8
+    ths = 1.0 if small else th
+    a = 1.0 if small else math.sin(ths) / ths
+    b = 0.5 if small else (1.0 - math.cos(ths)) / ths ** 2
+    c = 0.0 if small else (ths - math.sin(ths)) / ths ** 3
+    for i in range(3):
+        Wi = W[i]
+        for j in range(3):
+            w2ij = Wi[0] * W[0][j] + Wi[1] * W[1][j] + Wi[2] * W[2][j]
+            e = 1.0 if i == j else 0.0
+            out[i, j] = e + a * Wi[j] + b * w2ij
+    for i in range(3):
+        Wi = W[i]
+        acc = 0.0
+        for j in range(3):
+            w2ij = Wi[0] * W[0][j] + Wi[1] * W[1][j] + Wi[2] * W[2][j]
+            e = 1.0 if i == j else 0.0
+            v = e + 0.5 * Wi[j] if small else e + b * Wi[j] + c * w2ij
+            acc += v * d[3 + j]
+        out[i, 3] = acc
+        out[3, i] = 0.0
+    out[3, 3] = 1.0
+
+
+@njit(cache=True, nogil=True)
+def _residuals_loops(T_c_o, T_o_t, P, Z, Kc, D, r, J, jac, T):
+    """:func:`_residuals` with T = T_c_o T_o_t in the scratch ``T`` and no allocation."""
+    _mul44(T_c_o, T_o_t, T)
+    fx, fy, cx, cy = Kc[0], Kc[1], Kc[2], Kc[3]
+    k1, k2, p1, p2, k3 = D[0], D[1], D[2], D[3], D[4]
+    for q in range(4):
+        px, py, pz = P[q, 0], P[q, 1], P[q, 2]
+        X = px * T[0, 0] + py * T[0, 1] + pz * T[0, 2] + T[0, 3]
+        Y = px * T[1, 0] + py * T[1, 1] + pz * T[1, 2] + T[1, 3]
+        Zc = max(px * T[2, 0] + py * T[2, 1] + pz * T[2, 2] + T[2, 3], 1e-6)
+        iz = 1.0 / Zc
+        x, y = X * iz, Y * iz
+        x2, y2, xy = x * x, y * y, x * y
+        r2 = x2 + y2
+        f = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * f + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x2)
+        yd = y * f + p1 * (r2 + 2.0 * y2) + 2.0 * p2 * xy
+        r[2 * q] = (fx * xd + cx) - Z[q, 0]
+        r[2 * q + 1] = (fy * yd + cy) - Z[q, 1]
+        if jac:
+            g = 2.0 * k1 + r2 * (4.0 * k2 + 6.0 * k3 * r2)
+            dxd_dx = f + g * x2 + 2.0 * p1 * y + 6.0 * p2 * x
+            dxd_dy = g * xy + 2.0 * p1 * x + 2.0 * p2 * y
+            dyd_dx = g * xy + 2.0 * p1 * x + 2.0 * p2 * y
+            dyd_dy = f + g * y2 + 6.0 * p1 * y + 2.0 * p2 * x
+            for row in range(2):
+                if row == 0:
+                    j0 = fx * dxd_dx * iz
+                    j1 = fx * dxd_dy * iz
+                    j2 = -fx * (dxd_dx * x + dxd_dy * y) * iz
+                else:
+                    j0 = fy * dyd_dx * iz
+                    j1 = fy * dyd_dy * iz
+                    j2 = -fy * (dyd_dx * x + dyd_dy * y) * iz
+                ax = j0 * T[0, 0] + j1 * T[1, 0] + j2 * T[2, 0]
+                ay = j0 * T[0, 1] + j1 * T[1, 1] + j2 * T[2, 1]
+                az = j0 * T[0, 2] + j1 * T[1, 2] + j2 * T[2, 2]
+                k = 2 * q + row
+                J[k, 0] = py * az - pz * ay
+                J[k, 1] = pz * ax - px * az
+                J[k, 2] = px * ay - py * ax
+                J[k, 3], J[k, 4], J[k, 5] = ax, ay, az
+
+
+@njit(cache=True, nogil=True)
+def _solve6_inplace(A, y, x):
+    """:func:`_solve6` on scratch copies (A and y are overwritten)."""
+    n = 6
+    for c in range(n):
+        p = c
+        best = abs(A[c, c])
+        for i in range(c + 1, n):
+            if abs(A[i, c]) > best:
+                best, p = abs(A[i, c]), i
+        if best == 0.0:
+            return False
+        if p != c:
+            for j in range(n):
+                A[c, j], A[p, j] = A[p, j], A[c, j]
+            y[c], y[p] = y[p], y[c]
+        for i in range(c + 1, n):
+            m = A[i, c] / A[c, c]
+            for j in range(c, n):
+                A[i, j] -= m * A[c, j]
+            y[i] -= m * y[c]
+    for i in range(n - 1, -1, -1):
+        s = y[i]
+        for j in range(i + 1, n):
+            s -= A[i, j] * x[j]
+        x[i] = s / A[i, i]
+    return True
+
+
+@njit(cache=True, nogil=True)
+def lm_batch_loops(P, Z, T_c_o, T0, Kc, D, max_iterations, T_out, r_out, J_out):
+    """:func:`lm_batch` without BLAS calls or allocations in its loops (the same steps;
+    equal to it to rounding)."""
+    n = P.shape[0]
+    T = np.empty((4, 4))
+    Tn = np.empty((4, 4))
+    E = np.empty((4, 4))
+    Ts = np.empty((4, 4))
+    rn = np.empty(8)
+    Jd = np.empty((8, 6))
+    A = np.empty((6, 6))
+    M = np.empty((6, 6))
+    g = np.empty(6)
+    mg = np.empty(6)
+    step = np.empty(6)
+    zero = np.zeros(6)
+    for c in range(n):
+        T[:, :] = T0[c]
+        r = r_out[c]
+        J = J_out[c]
+        _residuals_loops(T_c_o[c], T, P[c], Z[c], Kc, D, r, J, True, Ts)
+        cost = 0.0
+        for i in range(8):
+            cost += r[i] * r[i]
+        lam = 1e-3
+        for _ in range(max_iterations):
+            for a in range(6):
+                for b in range(6):
+                    s = 0.0
+                    for k in range(8):
+                        s += J[k, a] * J[k, b]
+                    A[a, b] = s
+                s = 0.0
+                for k in range(8):
+                    s += J[k, a] * r[k]
+                g[a] = s
+            improved = False
+            converged = False
+            for _try in range(10):
+                for a in range(6):
+                    for b in range(6):
+                        M[a, b] = A[a, b]
+                    M[a, a] = A[a, a] + lam * (A[a, a] + 1e-12)
+                    mg[a] = -g[a]
+                ok = _solve6_inplace(M, mg, step)
+                if ok:
+                    for j in range(6):
+                        if not math.isfinite(step[j]):
+                            ok = False
+                _se3_exp_loops(step if ok else zero, E)
+                _mul44(T, E, Tn)
+                _residuals_loops(T_c_o[c], Tn, P[c], Z[c], Kc, D, rn, Jd, False, Ts)
+                c_new = 0.0
+                for i in range(8):
+                    c_new += rn[i] * rn[i]
+                if ok and c_new < cost:
+                    nrm = 0.0
+                    for j in range(6):
+                        nrm += step[j] * step[j]
+                    converged = (cost - c_new < 1e-6 * cost) or (math.sqrt(nrm) < 1e-9)
+                    T[:, :] = Tn
+                    cost = c_new
+                    _residuals_loops(T_c_o[c], T, P[c], Z[c], Kc, D, r, J, True, Ts)
+                    lam = max(lam / 10, 1e-9)
+                    improved = True
+                    break
+                lam *= 10
+            if (not improved) or converged:
+                break
+        T_out[c] = T

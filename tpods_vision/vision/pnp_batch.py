@@ -228,11 +228,13 @@ def _ippe_batch(obs: list[TagObservation]) -> tuple[list[int], list[np.ndarray]]
     return owner, list(T_o_c @ T_c_g @ T_g_t)
 
 
-def _lm_compiled(b: _Batch, T0: np.ndarray, max_iterations: int
+def _lm_compiled(b: _Batch, T0: np.ndarray, max_iterations: int, loops: bool = False
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`_lm` compiled per candidate (``tpods_vision.vision._pnp_kernels``: the same
-    steps, sums and the 6 x 6 solve in another order, so equal to rounding)."""
-    from tpods_vision.vision._pnp_kernels import lm_batch
+    steps, sums and the 6 x 6 solve in another order, so equal to rounding). ``loops``:
+    ``lm_batch_loops`` (the same steps without BLAS calls or allocations, ~2.8x faster;
+    equal to ``lm_batch`` to rounding, ~3e-14 in T)."""
+    from tpods_vision.vision._pnp_kernels import lm_batch, lm_batch_loops
 
     n = len(T0)
     T = np.empty((n, 4, 4))
@@ -242,7 +244,7 @@ def _lm_compiled(b: _Batch, T0: np.ndarray, max_iterations: int
     D = np.zeros(5)
     d = np.asarray(b.D, dtype=np.float64).reshape(-1)
     D[:min(5, d.size)] = d[:5]
-    lm_batch(np.ascontiguousarray(b.P, dtype=np.float64),
+    (lm_batch_loops if loops else lm_batch)(np.ascontiguousarray(b.P, dtype=np.float64),
              np.ascontiguousarray(b.Z, dtype=np.float64),
              np.ascontiguousarray(b.T_c_o, dtype=np.float64),
              np.ascontiguousarray(T0, dtype=np.float64), Kc, D, int(max_iterations), T, r, J)
@@ -250,13 +252,16 @@ def _lm_compiled(b: _Batch, T0: np.ndarray, max_iterations: int
 
 
 def warm_up_compiled() -> None:
-    """Load (or compile) the compiled LM's kernel without solving anything (an empty
-    batch): its one-time cost outside a loop."""
-    from tpods_vision.vision._pnp_kernels import lm_batch
+    """Load (or compile) the compiled kernels (both LMs, IPPE) without solving anything
+    (empty batches): their one-time cost outside a loop."""
+    from tpods_vision.vision._pnp_kernels import ippe_square_batch, lm_batch, lm_batch_loops
 
-    lm_batch(np.zeros((0, 4, 3)), np.zeros((0, 4, 2)), np.zeros((0, 4, 4)),
-             np.zeros((0, 4, 4)), np.zeros(4), np.zeros(5), 1, np.zeros((0, 4, 4)),
-             np.zeros((0, 8)), np.zeros((0, 8, 6)))
+    for f in (lm_batch, lm_batch_loops):
+        f(np.zeros((0, 4, 3)), np.zeros((0, 4, 2)), np.zeros((0, 4, 4)),
+          np.zeros((0, 4, 4)), np.zeros(4), np.zeros(5), 1, np.zeros((0, 4, 4)),
+          np.zeros((0, 8)), np.zeros((0, 8, 6)))
+    ippe_square_batch(np.zeros((0, 4, 2)), np.zeros(0), np.zeros(4), np.zeros(5),
+                      np.zeros((0, 2, 3)), np.zeros((0, 2, 3)), np.zeros(0, dtype=np.bool_))
 
 
 @dataclass(frozen=True)
@@ -330,14 +335,16 @@ def compiled_supported(cfg: PnpConfig) -> bool:
 
 def solve_single_arrays(Z: np.ndarray, edge: np.ndarray, T_o_c: np.ndarray,
                         T_t_g: np.ndarray, K: np.ndarray, D: np.ndarray,
-                        cfg: PnpConfig) -> tuple[SingleTagSolutions, np.ndarray]:
+                        cfg: PnpConfig, lm_loops: bool = False
+                        ) -> tuple[SingleTagSolutions, np.ndarray]:
     """:func:`solve_single_batch`'s compiled solve from arrays (no ``TagObservation``):
     corners Z (n, 4, 2) [px], tag edges (n,) [m], camera poses T_o_c (n, 4, 4), tag poses
     T_t_g (n, 4, 4), one camera model (K, D); ``compiled_supported(cfg)`` must hold.
     IPPE compiled (:func:`_ippe_compiled`, OpenCV's bits), then the operations of
     :func:`solve_single_batch` on the same arrays (the same bits as
-    ``solve_single_batch(compiled=True)``). Returns the solutions and a mask (n,) of
-    the tags IPPE could not solve (degenerate: the caller's one-by-one path)."""
+    ``solve_single_batch(compiled=True)``; ``lm_loops``: the LM without BLAS, equal to
+    rounding, see :func:`_lm_compiled`). Returns the solutions and a mask (n,) of the
+    tags IPPE could not solve (degenerate: the caller's one-by-one path)."""
     n = len(Z)
     Z = np.asarray(Z, dtype=np.float64)
     rv, tv, ok = _ippe_compiled(Z, edge, K, D)
@@ -353,7 +360,7 @@ def solve_single_arrays(Z: np.ndarray, edge: np.ndarray, T_o_c: np.ndarray,
     Tt = np.asarray(T_t_g, dtype=np.float64)
     P = (corners @ np.swapaxes(Tt[:, :3, :3], 1, 2) + Tt[:, None, :3, 3])[owner]
     b = _Batch(P, Z[owner], invert(T_o_c_k), K, D)
-    T, r, J = _lm_compiled(b, T0, cfg.max_iterations)
+    T, r, J = _lm_compiled(b, T0, cfg.max_iterations, lm_loops)
     cov6, rms, pl, c3 = _finish(T, r, J, cfg)
     start = np.searchsorted(owner, np.arange(n + 1))
     order = np.arange(len(owner))

@@ -162,6 +162,13 @@ class ProjectionConfig:
         The batched solve's Levenberg-Marquardt compiled per candidate
         (``solve_single_batch(compiled=True)``: the same steps, equal to rounding; tested
         in tests/test_pnp_batch_compiled.py); false: numpy over all candidates.
+    lm_loops : bool
+        The swarm sensor's array path runs the compiled LM without BLAS calls
+        (``pnp_batch._lm_compiled(loops=True)``: the same steps, ~2.8x faster, equal to
+        the BLAS kernel to rounding, ~3e-14 in the pose; runs differ from
+        ``lm_loops = false`` at rounding level, compared over seeds in
+        bench/scaling.py ``--lm-seeds``); false: the BLAS kernel (the bits of
+        ``solve_single_batch(compiled=True)``).
     compiled_occlusion : bool
         The occlusion ray casts compiled (:func:`segments_blocked_compiled`, the same
         booleans); false: :func:`segments_blocked_batch` in numpy.
@@ -176,6 +183,7 @@ class ProjectionConfig:
     rolling_shutter: bool = True
     batched_pnp: bool = True
     compiled_pnp: bool = True
+    lm_loops: bool = True
     compiled_occlusion: bool = True
 
     def __post_init__(self) -> None:
@@ -906,7 +914,7 @@ class ProjectionSwarmSensor:
         pnp = next(iter(self.estimators.values())).cfg.pnp
         sol, fail = solve_single_arrays(Z[sel], pr.tag_edge[tag], pr.T_b_c_nominal[cam],
                                         pr.T_b_g[tag], pr.intrinsics.K, pr.intrinsics.D,
-                                        pnp)
+                                        pnp, lm_loops=pr.cfg.lm_loops)
         if fail.any():
             return None
         cnt = np.diff(sol.start)
