@@ -24,10 +24,13 @@ Usage: ``.venv/bin/python bench/closedloop.py [--duration 10] [--scenario static
 ``runs.<mode>.ms_per_step``; it adds ``runs.<mode>.cpu_utilisation``,
 ``runs.<mode>.cpu_ms_per_step``, ``gl_renderer`` and, with ``--compare``,
 ``runs.<kind>.cpu_ms_per_step_best`` (the least over the repeats),
-``runs.vision-sequential``, ``runs.vision-baseline``, ``runs.vision-uncompiled``
+``runs.vision-previous`` (this loop before the overlap pass of issue 20: see
+``timed_run``'s ``overlap``), ``runs.vision-sequential``, ``runs.vision-baseline``,
+``runs.vision-uncompiled``
 (the NumPy image formation, tuple-form RK4 step and former thruster step: before
 they were compiled / unrolled / leaned), ``runs.vision-observer-cams`` (only the
-chaser's 4 cameras drawn: the same bits, not the 8-camera load), ``pipeline_speedup``,
+chaser's 4 cameras drawn: the same bits, not the 8-camera load), ``overlap_speedup``,
+``pipeline_speedup``,
 ``speedup_vs_baseline``, ``compiled_speedup`` and ``observer_cams_speedup`` (each:
 per-pair RTF ratios, their median and whether the logs are the same bits).
 """
@@ -54,7 +57,7 @@ def cpu_seconds() -> float:
 
 
 def timed_run(sc, pipeline: bool = True, fast_render: bool = True, compiled: bool = True,
-              observer_only: bool = False):
+              observer_only: bool = False, overlap: bool = True):
     """One run: (outcome, cpu_utilisation over the runner's wall time, CPU seconds).
     ``fast_render`` False: the renderer's still-camera reuse and noise drawn ahead off
     (``Renderer.reuse_still``, ``Renderer.prefetch_noise``; the same bits).
@@ -62,19 +65,31 @@ def timed_run(sc, pipeline: bool = True, fast_render: bool = True, compiled: boo
     tuple-form RK4 step (``Plant.unrolled_step``) and the former thruster step
     (``ThrusterBank.lean_step``), i.e. before them (same bits).
     ``observer_only``: only the chaser's 4 cameras drawn after the first epoch
-    (``VisionSensor.observer_cameras_only``; same bits, but not the 8-camera load)."""
+    (``VisionSensor.observer_cameras_only``; same bits, but not the 8-camera load).
+    ``overlap`` False: the loop as before issue 20's overlap pass: the renderer's one-off
+    resources built in the first frame (``Renderer.prepare_resources``), the images
+    formed before the capture returns (``VisionSensor.defer_formation``), the draw
+    calls holding the GIL (``Renderer.draw_without_gil``) and Python's 5 ms switch
+    interval (``ClosedLoopRunner.switch_interval_s``); the same bits."""
     from tpods_vision.rendering import imaging
     from tpods_vision.rendering.renderer import Renderer
 
+    from tpods_vision.closedloop.runner import ClosedLoopRunner
     from tpods_vision.closedloop.vision import VisionSensor
     from tpods_vision.model.actuators import ThrusterBank
     from tpods_vision.model.dynamics import Plant
 
     saved = (Renderer.reuse_still, Renderer.prefetch_noise, imaging.COMPILED,
-             Plant.unrolled_step, ThrusterBank.lean_step, VisionSensor.observer_cameras_only)
+             Plant.unrolled_step, ThrusterBank.lean_step, VisionSensor.observer_cameras_only,
+             Renderer.prepare_resources, VisionSensor.defer_formation,
+             Renderer.draw_without_gil, ClosedLoopRunner.switch_interval_s)
     Renderer.reuse_still = Renderer.prefetch_noise = bool(fast_render)
     imaging.COMPILED = Plant.unrolled_step = ThrusterBank.lean_step = bool(compiled)
     VisionSensor.observer_cameras_only = bool(observer_only)
+    if not overlap:
+        Renderer.prepare_resources = VisionSensor.defer_formation = False
+        Renderer.draw_without_gil = False
+        ClosedLoopRunner.switch_interval_s = None
     try:
         c0, w0 = cpu_seconds(), time.perf_counter()
         o = execute(sc, None, progress=False, pipeline=pipeline)
@@ -82,7 +97,9 @@ def timed_run(sc, pipeline: bool = True, fast_render: bool = True, compiled: boo
         cpu = cpu_seconds() - c0
     finally:
         (Renderer.reuse_still, Renderer.prefetch_noise, imaging.COMPILED,
-         Plant.unrolled_step, ThrusterBank.lean_step, VisionSensor.observer_cameras_only) = saved
+         Plant.unrolled_step, ThrusterBank.lean_step, VisionSensor.observer_cameras_only,
+         Renderer.prepare_resources, VisionSensor.defer_formation,
+         Renderer.draw_without_gil, ClosedLoopRunner.switch_interval_s) = saved
     return o, cpu / max(wall, 1e-9), cpu
 
 
@@ -147,18 +164,19 @@ def main(argv: list[str] | None = None) -> int:
                      ms["detect"], ms["pnp"], ms["ekf"], ms["control"], ms["dynamics"]])
 
     if args.compare:
-        # (pipeline, fast_render, compiled, observer_only)
-        kinds = {"vision": (True, True, True, False),
-                 "vision-sequential": (False, True, True, False),
-                 "vision-baseline": (False, False, True, False),
-                 "vision-uncompiled": (True, True, False, False),
-                 "vision-observer-cams": (True, True, True, True)}
+        # (pipeline, fast_render, compiled, observer_only, overlap)
+        kinds = {"vision": (True, True, True, False, True),
+                 "vision-previous": (True, True, True, False, False),
+                 "vision-sequential": (False, True, True, False, True),
+                 "vision-baseline": (False, False, True, False, False),
+                 "vision-uncompiled": (True, True, False, False, True),
+                 "vision-observer-cams": (True, True, True, True, True)}
         runs: dict[str, list] = {k: [] for k in kinds}
         for _ in range(args.repeat):         # alternating: the load hits all alike
-            for k, (pipe, fast, comp, obs) in kinds.items():
+            for k, (pipe, fast, comp, obs, ovl) in kinds.items():
                 runs[k].append(timed_run(scenario("vision"), pipeline=pipe,
                                          fast_render=fast, compiled=comp,
-                                         observer_only=obs))
+                                         observer_only=obs, overlap=ovl))
         for k, rs in runs.items():
             record(k, *max(rs, key=lambda r: r[0].summary["rtf"]))
             n_steps = max(1, round(rs[0][0].summary["sim_time_s"] / 0.1))
@@ -173,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
                     "same_bits": all(same_log(x[0], y[0])
                                      for x, y in zip(runs[a], runs[b], strict=True))}
 
+        out["overlap_speedup"] = ratios("vision", "vision-previous")
         out["pipeline_speedup"] = ratios("vision", "vision-sequential")
         out["speedup_vs_baseline"] = ratios("vision", "vision-baseline")
         out["compiled_speedup"] = ratios("vision", "vision-uncompiled")
@@ -195,7 +214,11 @@ def main(argv: list[str] | None = None) -> int:
         print("least CPU ms per step over the repeats: " + ", ".join(
             f"{k} {r['cpu_ms_per_step_best']:.1f}" for k, r in out["runs"].items()
             if "cpu_ms_per_step_best" in r))
-        for key, what in (("pipeline_speedup", "pipelined / sequential"),
+        for key, what in (("overlap_speedup", "now / previous (one-off resources in "
+                                              "the first frame, images formed before "
+                                              "the capture returns, draws with the "
+                                              "GIL, 5 ms switch interval)"),
+                          ("pipeline_speedup", "pipelined / sequential"),
                           ("speedup_vs_baseline", "all on / baseline (pipeline, still-camera "
                                                   "reuse, noise ahead off)"),
                           ("compiled_speedup", "all on / uncompiled (NumPy image "

@@ -202,6 +202,60 @@ def _gl_call_without_gil(name: str) -> None:
         fn()
 
 
+_GL_DRAW: list = []
+
+
+def _gl_draw_fns():
+    """(glUseProgram, glBindVertexArray, glDrawArrays) through ctypes (foreign calls
+    release the GIL), from ``eglGetProcAddress``; None where that fails."""
+    if not _GL_DRAW:
+        fns = None
+        try:
+            import ctypes
+
+            egl = ctypes.CDLL("libEGL.so.1")
+            egl.eglGetProcAddress.restype = ctypes.c_void_p
+            egl.eglGetProcAddress.argtypes = [ctypes.c_char_p]
+            u, i = ctypes.c_uint, ctypes.c_int
+            sig = {"glUseProgram": (u,), "glBindVertexArray": (u,),
+                   "glDrawArrays": (u, i, i)}
+            got = []
+            for name, args in sig.items():
+                addr = egl.eglGetProcAddress(name.encode())
+                if not addr:
+                    raise OSError(name)
+                got.append(ctypes.CFUNCTYPE(None, *args)(addr))
+            fns = tuple(got)
+        except (OSError, AttributeError):
+            fns = None
+        _GL_DRAW.append(fns)
+    return _GL_DRAW[0]
+
+
+_GL_TRIANGLES = 0x0004
+
+
+def _render_without_gil(vao, prog, first: int, count: int) -> None:
+    """``vao.render(TRIANGLES, vertices=count, first=first)`` with the GIL released.
+
+    moderngl's ``VertexArray.render`` (non-indexed, one instance) is ``glUseProgram``
+    (the vertex array's program), ``glBindVertexArray``, ``glDrawArraysInstanced(mode,
+    first, count, 1)``; it keeps the GIL, and on llvmpipe the draw call itself runs the
+    vertex shader and bins the triangles on the calling thread (~0.15 ms a draw, 15 a
+    frame), time in which the closed loop's detection thread could not run Python.
+    The same GL calls here through ctypes, which drops the GIL: the same commands, the
+    same pixels (tests/test_speed_render.py compares the images bit for bit); where
+    the functions cannot be had, moderngl's call."""
+    fns = _gl_draw_fns() if Renderer.draw_without_gil else None
+    if fns is None or vao.index_buffer is not None:
+        vao.render(_GL_TRIANGLES, vertices=count, first=first)
+        return
+    use, bind, draw = fns
+    use(prog.glo)
+    bind(vao.glo)
+    draw(_GL_TRIANGLES, first, count)
+
+
 def _finish_gl_without_gil() -> None:
     """Wait for the GL queue without the GIL (:func:`_gl_call_without_gil`)."""
     _gl_call_without_gil("glFinish")
@@ -253,6 +307,24 @@ class _PrefetchedRng:
         return getattr(self._real(), name)
 
 
+class DeferredRender:
+    """A render whose rasterisation is done and whose images are forming on the
+    renderer's pool (:meth:`Renderer.render_deferred`). ``result()`` (any thread, once)
+    waits for them: the :class:`RenderResult`; ``timing`` then holds its stages
+    (``form_wait_s``: the wait in ``result()``)."""
+
+    def __init__(self, renderer: Renderer, job: tuple):
+        self._renderer, self._job = renderer, job
+        self.timing: dict[str, float] = job[5]
+        self._result: RenderResult | None = None
+
+    def result(self) -> RenderResult:
+        if self._result is None:
+            self._result = self._renderer._finish(self._job, record=False)
+            self._job = None
+        return self._result
+
+
 class Renderer:
     """Offscreen renderer of all module cameras (moderngl, standalone EGL context).
 
@@ -277,6 +349,12 @@ class Renderer:
     reuse_still: bool = True
     #: draw the next frame's sensor noise ahead at a regular cadence (same bits)
     prefetch_noise: bool = True
+    #: :meth:`prepare` builds the one-off resources (False: a no-op, the first render
+    #: builds them, as before; the same bits)
+    prepare_resources: bool = True
+    #: issue the draw calls through ctypes with the GIL released
+    #: (:func:`_render_without_gil`; the same pixels; False: moderngl's render)
+    draw_without_gil: bool = True
 
     def __init__(self, render_cfg: RenderConfig | None = None,
                  module_cfg: ModuleGeometry | str | Path | None = None):
@@ -315,6 +393,7 @@ class Renderer:
         self._still: dict[int, tuple] = {}
         self._cameras: dict[tuple, tuple] = {}
         self._noise_keys: list[int] = []
+        self._inflight: list[Future] = []    # a deferred render's image formation
         self._prefetch: tuple | None = None
         #: whether the last render took its sensor noise drawn ahead
         self.last_prefetched = False
@@ -330,6 +409,30 @@ class Renderer:
         self._ensure_table(TableConfig())
 
     # ----------------------------------------------------------------- resources
+    def prepare(self, scene: SceneConfig) -> None:
+        """Build now what the first :meth:`render` of ``scene`` would build on the way:
+        the module meshes and tag textures (``_ensure_modules``: the tag array's
+        mipmaps, ~60 ms), the table and distractors, the single-instant atlas of all
+        its cameras, and the compiled image-formation kernels (``rendering._kernels``:
+        numba's cached machine code is loaded at a function's first call, ~0.3 s of
+        the first frame's wall time in a fresh process, in the pool threads). Changes
+        no pixel: every one of them is built once and reused, whether here or in the
+        first render (tested). A closed loop calls it while it is set up, so that its
+        first control steps do not pay for them (``RenderedFrameSource.from_poses``)."""
+        if not self.prepare_resources:
+            return
+        self._ensure_modules(len(scene.modules), scene.body_albedo)
+        self._ensure_table(scene.table)
+        self._ensure_distractors(getattr(scene, "distractors", ()))
+        color = self.cfg.sensor.color != "gray"
+        self._atlas(len(self.cameras(scene)), self.tile, color)
+        if not self.cfg.optics.active:
+            shape = (self.tile.height, self.tile.width) + ((3,) if color else ())
+            # the kernels' first call (the same argument types as a frame's): a blank
+            # tile through the image formation and a throwaway generator's sensor
+            rad = form_image([np.zeros(shape, dtype=np.uint8)], self._rmap)
+            expose(rad, self.cfg.sensor, np.random.default_rng(0))
+
     def _optics_for(self, intr: CameraIntrinsics) -> tuple[PinholeTile, ResampleMap, tuple]:
         """Pinhole tile, distortion/vignetting map and normalised cover for intrinsics."""
         key = (intr, self.cfg.supersample, self.cfg.sensor.vignetting)
@@ -603,7 +706,7 @@ class Renderer:
         self.prog_plane["mvp"].write(gl.gl_mat4(PV))
         self.prog_plane["R_w_b"].write(gl.gl_mat3(np.eye(3)))
         self.prog_plane["two_sided"].value = 0.0
-        vao.render(mgl.TRIANGLES)
+        _render_without_gil(vao, self.prog_plane, 0, vao.vertices)
         if depth_writes:
             self.ctx.depth_func = "<"      # GL_LESS, the default the modules use
         self.ctx.enable(mgl.DEPTH_TEST)
@@ -614,16 +717,16 @@ class Renderer:
             self.prog_scene["mvp"].write(gl.gl_mat4(PV @ T_w_bs[k]))
             self.prog_scene["R_w_b"].write(gl.gl_mat3(T_w_bs[k][:3, :3]))
             self.ctx.polygon_offset = (0.0, 0.0)
-            mvao.render(mgl.TRIANGLES, vertices=n_cube)
+            _render_without_gil(mvao, self.prog_scene, 0, n_cube)
             # tags are coplanar with the cube faces: pull them forward in depth only
             # (geometry unchanged, so their corners stay exactly where projected)
             self.ctx.polygon_offset = (-1.0, -4.0)
-            mvao.render(mgl.TRIANGLES, vertices=n_tot - n_cube, first=n_cube)
+            _render_without_gil(mvao, self.prog_scene, n_cube, n_tot - n_cube)
         self.ctx.polygon_offset = (0.0, 0.0)
         for dvao, _, T_w_d in getattr(self, "_distractors", ()):   # objects on the table
             self.prog_scene["mvp"].write(gl.gl_mat4(PV @ T_w_d))
             self.prog_scene["R_w_b"].write(gl.gl_mat3(T_w_d[:3, :3]))
-            dvao.render(mgl.TRIANGLES)
+            _render_without_gil(dvao, self.prog_scene, 0, dvao.vertices)
 
     def _form(self, n_cams: int, blur_n: int, draw, intr: CameraIntrinsics,
               sensor: SensorConfig, rngs: list, background: float,
@@ -792,6 +895,22 @@ class Renderer:
         """
         return self._finish(self._submit(scene, t, rng, cameras, truth=truth))
 
+    def render_deferred(self, scene: SceneConfig, t: float = 0.0,
+                        cameras: Iterable[str] | None = None, truth: bool = True
+                        ) -> DeferredRender:
+        """:meth:`render` in two halves: the rasterisation and read-back now (this
+        thread: the GL context's), the images' formation (distortion, box filter,
+        vignetting, noise) left running on the pool; the returned
+        :class:`DeferredRender`'s ``result()`` waits for them, on any thread, and
+        gives the :meth:`render` result, the same bits (the same jobs: only the wait
+        moves). A closed loop hands it to its detection thread, so that its own thread
+        goes on with the dynamics while the images form. The next :meth:`render`
+        first waits for the formation still running (the still-camera cache is
+        written by it), so renders stay in order."""
+        job = self._submit(scene, t, None, cameras, truth=truth)
+        self._inflight = job[4]
+        return DeferredRender(self, job)
+
     def render_iter(self, items: Iterable[tuple[SceneConfig, float]]
                     ) -> Iterator[RenderResult]:
         """Render a sequence of ``(scene, t)`` pipelined; yields results in order.
@@ -812,6 +931,9 @@ class Renderer:
     def _submit(self, scene: SceneConfig, t: float, rng: np.random.Generator | None,
                 cameras: Iterable[str] | None = None, truth: bool = True) -> tuple:
         """Rasterise and read back one instant; image formation queued (see render)."""
+        for f in self._inflight:        # a deferred render's formation still running
+            f.result()
+        self._inflight = []
         states = scene.states()
         K = len(states)
         self._ensure_modules(K, scene.body_albedo)
@@ -1008,8 +1130,10 @@ class Renderer:
 
         return reuse, (keep if fresh else None)
 
-    def _finish(self, job: tuple) -> RenderResult:
-        """Ground truth (this thread) and the formed images of a submitted instant."""
+    def _finish(self, job: tuple, record: bool = True) -> RenderResult:
+        """Ground truth (this thread) and the formed images of a submitted instant
+        (``record``: it becomes ``last_timing``; a deferred render's, finished on
+        another thread, keeps its timing to itself)."""
         scene, t, cams, T_w_b, futures, timing, early = job
         if early:       # computed while the raster ran (_submit)
             truth, timing["truth_s"] = early
@@ -1020,7 +1144,8 @@ class Renderer:
         t2 = time.perf_counter()
         images = {cam.name: f.result() for cam, f in zip(cams, futures, strict=True)}
         timing["form_wait_s"] = time.perf_counter() - t2
-        self.last_timing = timing
+        if record:
+            self.last_timing = timing
         frames = tuple(CameraFrame(module=cam.module, camera=cam.name, image=images[cam.name],
                                    t=t, intrinsics=self.intrinsics,
                                    T_b_c=cam.T_b_c_nominal.copy()) for cam in cams)

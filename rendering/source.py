@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Iterable, Iterator
 
 import numpy as np
@@ -44,7 +45,10 @@ class RenderedFrameSource:
                    poses_fn: PosesFn) -> RenderedFrameSource:
         """A source drawing ``scene`` with the module states ``poses_fn(t)`` at each t
         (:func:`posed_scene`): the one interface through which a simulation's ground
-        truth (e.g. the closed loop's :meth:`LoopState.truth_at`) reaches the renderer."""
+        truth (e.g. the closed loop's :meth:`LoopState.truth_at`) reaches the renderer.
+        The renderer's one-off resources for ``scene`` are built now
+        (:meth:`Renderer.prepare`: the same bits, sooner)."""
+        renderer.prepare(scene)
         return cls(renderer, posed_scene(scene, poses_fn))
 
     def frames_at(self, t: float, cameras: Iterable[str] | None = None) -> FrameSet:
@@ -53,6 +57,14 @@ class RenderedFrameSource:
         return self.renderer.render(self.scene_fn(float(t)), float(t),
                                     cameras=cameras).frameset
 
+    def frames_deferred(self, t: float, cameras: Iterable[str] | None = None
+                        ) -> DeferredFrames:
+        """:meth:`frames_at` whose images finish forming in the background
+        (:meth:`Renderer.render_deferred`): this thread returns once the cameras are
+        rasterised; ``result()`` (any thread) waits for the images: the same bits."""
+        return DeferredFrames(self.renderer.render_deferred(
+            self.scene_fn(float(t)), float(t), cameras=cameras))
+
     def frames_iter(self, times: Iterable[float]) -> Iterator[FrameSet]:
         """Frame sets at ``times`` in order, pipelined (:meth:`Renderer.render_iter`);
         each is bit-identical to ``frames_at(t)``. Only for scene functions that do not
@@ -60,6 +72,22 @@ class RenderedFrameSource:
         items = ((self.scene_fn(float(t)), float(t)) for t in times)
         for res in self.renderer.render_iter(items):
             yield res.frameset
+
+
+class DeferredFrames:
+    """A frame set still forming (:meth:`RenderedFrameSource.frames_deferred`):
+    ``result()`` waits for it and gives the FrameSet; ``wait_s`` the wall time that
+    wait took [s] (0 before it)."""
+
+    def __init__(self, pending):
+        self._pending = pending
+        self.wait_s = 0.0
+
+    def result(self) -> FrameSet:
+        t0 = time.perf_counter()
+        fs = self._pending.result().frameset
+        self.wait_s += time.perf_counter() - t0
+        return fs
 
 
 def constant_velocity(scene: SceneConfig, t0: float = 0.0) -> SceneFn:

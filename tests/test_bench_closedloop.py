@@ -40,7 +40,8 @@ def test_closedloop_json_layout(capsys):
     assert _bench("closedloop").main(["--duration", "0.3", "--compare", "--repeat", "1",
                                       "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert set(out["runs"]) == {"vision", "vision-sequential", "vision-baseline",
+    assert set(out["runs"]) == {"vision", "vision-previous", "vision-sequential",
+                                "vision-baseline",
                                 "vision-uncompiled", "vision-observer-cams", "mocap",
                                 "truth"}
     for r in out["runs"].values():
@@ -49,7 +50,8 @@ def test_closedloop_json_layout(capsys):
                                          "dynamics"}
     assert out["runs"]["vision"]["ms_per_step"]["render"] > 0
     assert out["gl_renderer"]
-    for key in ("pipeline_speedup", "speedup_vs_baseline", "compiled_speedup",
+    for key in ("overlap_speedup", "pipeline_speedup", "speedup_vs_baseline",
+                "compiled_speedup",
                 "observer_cams_speedup"):
         sp = out[key]
         assert sp["same_bits"] is True and len(sp["per_pair"]) == 1, key
@@ -61,8 +63,19 @@ def test_memory_json(capsys):
     assert [round(s["t_s"], 6) for s in out["samples"]][:3] == [0.0, 0.2, 0.4]
     assert out["peak_rss_mb"] >= out["rss_end_mb"] > 0
     assert out["log_rows"] == 7 and out["snapshots"] == 1
-    # samples at 0, 0.2, 0.4 during the run: 2 in the second half, no slope (not 0)
-    assert out["growth_mb_per_sim_min"] is None
+    # fit samples at 0, 0.2, 0.4 during the run: 2 in the second half, no slope (not 0)
+    assert out["growth_mb_per_sim_min"] is None and out["growth_samples"] == 3
+
+
+def test_memory_slope_samples_do_not_follow_every(capsys):
+    """--every sets the table's rows only: the growth is fitted to samples every
+    SLOPE_EVERY_S (0.5 s), so a run with a coarse --every still measures it."""
+    bench = _bench("memory")
+    assert bench.main(["--duration", "2.2", "--every", "1.5", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [round(s["t_s"], 6) for s in out["samples"]][:2] == [0.0, 1.5]
+    assert out["growth_samples"] == 5          # 0, 0.5, 1.0, 1.5, 2.0
+    assert out["growth_mb_per_sim_min"] is not None
 
 
 def test_memory_growth_slope():

@@ -49,8 +49,8 @@ def test_observer_cameras_only_is_the_same_run(name, monkeypatch):
 
     real = Renderer._finish
 
-    def spy(self, job):
-        res = real(self, job)
+    def spy(self, job, **kw):       # (kw: a deferred render's record=False)
+        res = real(self, job, **kw)
         drawn.append(len(res.images))
         return res
 

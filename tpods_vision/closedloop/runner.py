@@ -30,6 +30,7 @@ the true states reach a simulated sensor (:mod:`tpods_vision.closedloop.assemble
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
@@ -225,6 +226,15 @@ class ClosedLoopRunner:
         :mod:`tpods_vision.closedloop.shared_command`): the control stage hands its
         latest delivered message to the EKF as the target's known acceleration.
     """
+
+    #: the interpreter's thread switch interval during a pipelined run [s]
+    #: (``sys.setswitchinterval``, restored after it; None: left as it is). A thread
+    #: waiting for the GIL asks the holder to drop it after this long: at Python's
+    #: default 5 ms the detection thread, returning from its native calls (AprilTag,
+    #: the compiled fit) many times a frame, waits up to 5 ms each time the loop's
+    #: thread runs Python (dynamics, the renderer's set-up). Scheduling only: the same
+    #: bits (every thread's work is the same, whoever runs when).
+    switch_interval_s: float | None = 0.0005
 
     def __init__(self, scenario: Scenario, plant: Plant, actuators, controller_factory,
                  ekf_factory, vision: VisionFactory | None = None, dt_s: float = 1e-3,
@@ -580,6 +590,9 @@ class ClosedLoopRunner:
 
             bar = tqdm(total=n_steps, unit="ms", desc=self.sc.name, leave=False,
                        mininterval=0.5)
+        switch = sys.getswitchinterval()
+        if self._pipe and self.switch_interval_s is not None:
+            sys.setswitchinterval(self.switch_interval_s)
         try:
             for k in range(n_steps + 1):
                 ls.k, ls.t = k, k * dt
@@ -598,6 +611,7 @@ class ClosedLoopRunner:
                 except Exception:  # noqa: BLE001 - an interrupted run keeps what it has
                     self._job = None
         finally:
+            sys.setswitchinterval(switch)
             if bar is not None:
                 bar.close()
             self._job = None              # (an error: the epoch in process is dropped)

@@ -13,12 +13,20 @@ import time
 from collections.abc import Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
 from tpods_vision.vision.frames import FrameSet, FrameSource
 from tpods_vision.vision.measurement import PoseMeasurement
 from tpods_vision.vision.pose import PoseEstimator
+
+
+class PendingFrames(Protocol):
+    """A frame set still being formed (e.g. ``rendering.source.DeferredFrames``):
+    ``result()`` waits for it; ``wait_s`` [s], if it has one, the wall time of that."""
+
+    def result(self) -> FrameSet: ...
 
 
 @dataclass(frozen=True)
@@ -78,6 +86,12 @@ class VisionSensor:
     #: each image, and nothing else of the frame set is read here); False: every
     #: camera of every module is drawn each epoch (the default)
     observer_cameras_only: bool = False
+    #: take the frames from a source with ``frames_deferred`` (the renderer's) as a
+    #: pending frame set: :meth:`capture` returns once the cameras are rasterised and
+    #: :meth:`process` (the worker thread, pipelined) waits for the images to form,
+    #: so the loop's own thread goes on meanwhile; the same images (False: capture
+    #: waits for them, as before)
+    defer_formation: bool = True
 
     def __init__(self, source: FrameSource, estimator: PoseEstimator, observer: int,
                  keep_images: bool = True):
@@ -87,28 +101,46 @@ class VisionSensor:
         self.keep_images = keep_images
         self._worker: ThreadPoolExecutor | None = None
         self._observer_cams: tuple[str, ...] | None = None
+        # the corner-error helper's module (_corner_sq) loaded while the loop is set
+        # up, not in its first epoch (~10 ms); imported here, it imports this module
+        import tpods_vision.closedloop.sensing  # noqa: F401
 
     def __call__(self, t: float, predicted: Mapping[int, np.ndarray] | None = None
                  ) -> tuple[list[PoseMeasurement], VisionInfo]:
         fs, render_s = self.capture(t)
         return self.process(fs, predicted, render_s)
 
-    def capture(self, t: float) -> tuple[FrameSet, float]:
+    def capture(self, t: float) -> tuple[FrameSet | PendingFrames, float]:
         """The frame set at ``t`` and the wall time it took [s] (the frame source's
-        thread: a GL renderer stays on the thread that owns its context)."""
+        thread: a GL renderer stays on the thread that owns its context). With
+        ``defer_formation`` and a source that has ``frames_deferred``, a pending frame
+        set (an object with ``result() -> FrameSet``) that :meth:`process` resolves."""
         t0 = time.perf_counter()
-        if self._observer_cams and self.observer_cameras_only:
-            fs = self.source.frames_at(t, cameras=self._observer_cams)
+        subset = self._observer_cams if self.observer_cameras_only else None
+        deferred = getattr(self.source, "frames_deferred", None) \
+            if self.defer_formation else None
+        if self.observer_cameras_only and self._observer_cams is None:
+            deferred = None            # the first epoch: the names from its frame set
+        if deferred is not None:
+            fs = deferred(t, cameras=subset or None)
+        elif subset:
+            fs = self.source.frames_at(t, cameras=subset)
         else:
             fs = self.source.frames_at(t)
             if self._observer_cams is None and self.observer_cameras_only:
                 self._observer_cams = _subset_names(self.source, fs, self.observer)
         return fs, time.perf_counter() - t0
 
-    def process(self, fs: FrameSet, predicted: Mapping[int, np.ndarray] | None = None,
+    def process(self, fs: FrameSet | PendingFrames,
+                predicted: Mapping[int, np.ndarray] | None = None,
                 render_s: float = 0.0) -> tuple[list[PoseMeasurement], VisionInfo]:
         """Detection and PnP of a captured frame set (any one thread at a time: the
-        estimator keeps its tracking state between epochs)."""
+        estimator keeps its tracking state between epochs). A pending frame set is
+        waited for first (that wait is added to ``render_s``)."""
+        if not isinstance(fs, FrameSet):
+            pending = fs
+            fs = pending.result()
+            render_s += float(getattr(pending, "wait_s", 0.0))
         meas = self.estimator.estimate(fs, self.observer, predicted or None)
         timing = self.estimator.last_timing
         dets = self.estimator.last_detections

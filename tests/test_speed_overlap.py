@@ -1,0 +1,140 @@
+"""Issue 20's overlap pass: the renderer's one-off resources built at set-up
+(``Renderer.prepare``), images formed after the capture returns
+(``Renderer.render_deferred``, ``VisionSensor.defer_formation``), draw calls without
+the GIL (``Renderer.draw_without_gil``) and the loop's thread switch interval. Each
+is scheduling only: the same bits as without it, against the plain ``render`` and
+the loop with all of them off."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import threading
+
+import numpy as np
+import pytest
+from tpods_vision.rendering.renderer import RenderConfig, Renderer
+from tpods_vision.rendering.scene import ModuleState, SceneConfig
+from tpods_vision.rendering.source import RenderedFrameSource
+
+from tpods_vision.closedloop.assemble import build_runner, resolve_scenario
+from tpods_vision.closedloop.runner import ClosedLoopRunner
+from tpods_vision.closedloop.vision import VisionSensor
+from tpods_vision.vision.frames import FrameSet
+
+
+def _scene() -> SceneConfig:
+    # a moving, turning observer (blur instants), two other modules in view or not
+    return SceneConfig(seed=3, modules=(ModuleState(0.0, 0.0, 0.0, 0.02, 0.0, 5.0),
+                                        ModuleState(0.4, 0.05, 20.0),
+                                        ModuleState(-0.3, 0.3, -40.0)))
+
+
+@pytest.fixture(scope="module")
+def renderer() -> Renderer:
+    return Renderer(RenderConfig())
+
+
+def _images(r: Renderer, times=(0.0, 0.1, 0.2)) -> list[dict[str, np.ndarray]]:
+    return [r.render(_scene(), t).images for t in times]
+
+
+def _equal(a: list[dict], b: list[dict]) -> None:
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        assert x.keys() == y.keys()
+        for k in x:
+            np.testing.assert_array_equal(x[k], y[k], err_msg=k)
+
+
+def test_draws_without_gil_are_the_same_pixels(renderer) -> None:
+    """ctypes glUseProgram / glBindVertexArray / glDrawArrays = moderngl's render."""
+    saved = Renderer.draw_without_gil
+    try:
+        Renderer.draw_without_gil = False
+        ref = _images(renderer)
+        Renderer.draw_without_gil = True
+        _equal(_images(renderer), ref)
+    finally:
+        Renderer.draw_without_gil = saved
+
+
+def test_prepared_renderer_gives_the_same_bits() -> None:
+    """A renderer whose resources were built by prepare() renders what a fresh one
+    renders (the first frame builds them otherwise)."""
+    a = Renderer(RenderConfig())
+    a.prepare(_scene())
+    assert a._tag_tex is not None and len(a._modules) == 3
+    b = Renderer(RenderConfig())
+    assert b._tag_tex is None
+    _equal(_images(a), _images(b))
+
+
+def test_deferred_render_is_render(renderer) -> None:
+    """render_deferred(...).result() = render(...), images and truth, also with a
+    camera subset and when the next render starts before the result is taken."""
+    ref = [renderer.render(_scene(), t) for t in (0.0, 0.1, 0.2)]
+    pend = [renderer.render_deferred(_scene(), t) for t in (0.0, 0.1, 0.2)]
+    out = [p.result() for p in pend]
+    _equal([r.images for r in out], [r.images for r in ref])
+    assert [r.truth for r in out] == [r.truth for r in ref]
+    sub = ["m0/+x", "m2/-y"]
+    got = renderer.render_deferred(_scene(), 0.3, cameras=sub).result()
+    want = renderer.render(_scene(), 0.3)
+    assert list(got.images) == sub
+    for cam in sub:
+        np.testing.assert_array_equal(got.images[cam], want.images[cam])
+
+
+def test_deferred_frames_resolve_on_another_thread(renderer) -> None:
+    """The source's pending frame set, resolved on a worker thread, is frames_at's."""
+    src = RenderedFrameSource(renderer, _scene())
+    ref = src.frames_at(0.1)
+    pending = src.frames_deferred(0.1)
+    box: list[FrameSet] = []
+    th = threading.Thread(target=lambda: box.append(pending.result()))
+    th.start()
+    th.join()
+    assert pending.wait_s >= 0.0
+    got = box[0]
+    assert [f.camera for f in got.frames] == [f.camera for f in ref.frames]
+    for f, g in zip(ref.frames, got.frames, strict=True):
+        np.testing.assert_array_equal(f.image, g.image)
+    assert got.truth == ref.truth
+
+
+def _loop(overlap: bool):
+    sc = resolve_scenario("static-0.5m")
+    sc = dataclasses.replace(sc, duration_s=0.6,
+                             sensing=dataclasses.replace(sc.sensing, mode="vision"))
+    saved = (Renderer.prepare_resources, VisionSensor.defer_formation,
+             Renderer.draw_without_gil, ClosedLoopRunner.switch_interval_s)
+    try:
+        if not overlap:
+            Renderer.prepare_resources = VisionSensor.defer_formation = False
+            Renderer.draw_without_gil = False
+            ClosedLoopRunner.switch_interval_s = None
+        switch = sys.getswitchinterval()
+        runner = build_runner(sc, progress=False)
+        out = runner.run()
+        assert runner._pipe
+        assert sys.getswitchinterval() == switch          # restored after the run
+    finally:
+        (Renderer.prepare_resources, VisionSensor.defer_formation,
+         Renderer.draw_without_gil, ClosedLoopRunner.switch_interval_s) = saved
+    return out
+
+
+def test_overlapped_loop_is_bit_identical() -> None:
+    """The pipelined vision loop with the overlap pass on = with it off: every log
+    column and the snapshots' images."""
+    a, b = _loop(True), _loop(False)
+    ca, cb = a.log.columns(), b.log.columns()
+    assert list(ca) == list(cb)
+    for k in ca:
+        np.testing.assert_array_equal(ca[k], cb[k], err_msg=k)
+    assert a.summary["detection_rate"] > 0.8
+    for sa, sb in zip(a.snapshots, b.snapshots, strict=True):
+        for cam in sa.images:
+            np.testing.assert_array_equal(sa.images[cam], sb.images[cam])
+    assert a.summary["ms_per_step"]["render"] > 0
