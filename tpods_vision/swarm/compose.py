@@ -88,3 +88,15 @@ def goal_frame_position(z_ig: np.ndarray, z_ik: np.ndarray) -> np.ndarray:
     """Position (2,) of neighbour k in the goal frame G, from module i's estimates of G
     and of k: p_k^G = R(psi_iG)^T (p_ik - p_iG) (T_G_k = T_i_G^-1 T_i_k)."""
     return rot2(float(z_ig[2])).T @ (np.asarray(z_ik[:2]) - np.asarray(z_ig[:2]))
+
+
+def goal_frame_positions(z_ig: np.ndarray, z_ik: np.ndarray) -> np.ndarray:
+    """:func:`goal_frame_position` of many neighbours z_ik (m, >= 2) -> (m, 2): the same
+    operations (one R(psi_iG), the stacked product), the same bits
+    (tests/test_swarm_compose.py)."""
+    if len(z_ik) == 0:
+        return np.zeros((0, 2))
+    Z = np.asarray(z_ik, dtype=float).reshape(len(z_ik), -1)
+    Rt = rot2(float(z_ig[2])).T
+    D = Z[:, :2] - np.asarray(z_ig[:2])
+    return (np.broadcast_to(Rt, (len(Z), 2, 2)) @ D[:, :, None])[:, :, 0]

@@ -140,8 +140,16 @@ def keepout_setpoint(sp: np.ndarray, here: np.ndarray, obstacles: list[np.ndarra
     """
     out = np.asarray(sp, dtype=float).copy()
     here = np.asarray(here, dtype=float)[:2]
-    if keepout_m <= 0 or not obstacles:
+    if keepout_m <= 0 or len(obstacles) == 0:
         return out
+    O = np.asarray(obstacles, dtype=float).reshape(-1, 2)
+    # the common case at once (the same hypot of the same differences): neither the
+    # module nor its set point inside any circle -> the set point unchanged
+    dh, ds = here - O, out[:2] - O
+    if np.all(np.hypot(dh[:, 0], dh[:, 1]) >= keepout_m) and \
+            np.all(np.hypot(ds[:, 0], ds[:, 1]) >= keepout_m - 1e-12):
+        return out
+    obstacles = list(O)
     for o in obstacles:
         d = here - o
         n = float(np.hypot(*d))

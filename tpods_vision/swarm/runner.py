@@ -48,7 +48,7 @@ from tpods_vision.estimation.filter import RelativeEKF
 from tpods_vision.model.actuators import ThrusterBank
 from tpods_vision.model.batch import advance_compiled, compiled_supported, warm_up_compiled
 from tpods_vision.model.dynamics import Plant, wrap_angle
-from tpods_vision.swarm.compose import compose, goal_frame_position, propagate
+from tpods_vision.swarm.compose import compose, goal_frame_positions, propagate
 from tpods_vision.swarm.contact import ContactMonitor, keepout_setpoint
 from tpods_vision.swarm.scenario import TABLE, SwarmScenario
 from tpods_vision.swarm.sensors import SwarmSensing
@@ -555,16 +555,17 @@ class SwarmRunner:
                 z = est[0]
                 x_ctrl = control_state(z)
                 sp = self._setpoint(i)
-                obstacles = []
+                zks = []
                 g = self.sc.modules[i].goal
                 for k in range(self.n):
                     if k in (i, j) or self._planned(i, k, self.t):
                         continue            # a docking partner is no obstacle
                     zk = self._own_pose(i, k)
                     if zk is not None:
-                        obstacles.append(goal_frame_position(z, zk))
+                        zks.append(zk)
+                obstacles = goal_frame_positions(z, zks)       # as goal_frame_position
                 if j >= 0 and not (g.dock and self.t >= g.start_s):
-                    obstacles.append(np.zeros(2))
+                    obstacles = np.vstack([obstacles, np.zeros((1, 2))])
                 sp = keepout_setpoint(sp, x_ctrl[:2], obstacles, self.sc.contact.keepout_m)
                 cmd = np.asarray(self.controllers[i].update(self.t, x_ctrl,
                                                             Reference.constant(sp)),
