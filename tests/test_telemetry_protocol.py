@@ -42,6 +42,7 @@ def all_payloads():
     out.append(P.State(0, False, (float("nan"),) * 7, (float("nan"),) * 7))
     out.append(P.Truth(1, tuple(float(v) for v in range(7)), (1.0, 2.0, 3.0), (4.0, 5.0, 6.0)))
     out.append(P.Control("coast", "sdr", (0.0, 0.0, 0.0), 0.15))
+    out.append(P.Gyro(-0.012345678901234567))
     return out
 
 
@@ -128,7 +129,8 @@ def test_document_states_every_struct_format():
     text = DOC.read_text()
     fmts = [P.HEADER.format, P.State.FMT.format, P.Truth.FMT.format, P.Detections.FMT.format,
             P.Detections.TAG.format, P.Measurement.FMT.format, P.Measurement.CAND.format,
-            P.Control.FMT.format, P.Thrust.HEAD.format, P.Link.FMT.format]
+            P.Control.FMT.format, P.Thrust.HEAD.format, P.Link.FMT.format,
+            P.Gyro.FMT.format]
     for f in fmts:
         assert f"`{f}`" in text, f
     for t in P.MsgType:

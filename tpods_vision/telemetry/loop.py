@@ -56,6 +56,20 @@ class _KnownThrustTap:
         return out
 
 
+class _GyroTap:
+    """Wraps a filter's ``update_gyro``: the same call and result, and each sample sent
+    as a GYRO message (at the call, so that its place in the sequence is the place of
+    the update among the filter's other inputs: replay applies it there)."""
+
+    def __init__(self, fn, emit):
+        self.fn, self.emit = fn, emit
+
+    def __call__(self, t, rate):
+        out = self.fn(t, rate)
+        self.emit(P.Gyro(float(rate)), float(t))
+        return out
+
+
 class RerunEmitter:
     """Logs payloads into a Rerun recording saved to ``path`` (entities of the live view,
     tpods_vision.viewer.telemetry), as if the station had received them."""
@@ -179,11 +193,20 @@ def telemetry_hooks(emitters: list[Emitter], controller: str = "", hooks=None):
             emit_to(i, P.Control(mode="track", controller=name[:16],
                                  setpoint=tuple(map(float, sp)), standoff_m=0.0), t)
 
+    def install(ls) -> None:
+        """The taps, at the first hook call (a sensor on its own clocks, openmv-h7,
+        may first capture after the first controller step)."""
+        if "k" in tap:
+            return
+        tap["k"] = _KnownThrustTap(ls.parts.known_thrust)
+        ls.parts.known_thrust = tap["k"]
+        ekf = ls.parts.ekf            # a gyro feeding the filter (GyroFeed) is sent
+        if ekf is not None and hasattr(ekf, "update_gyro"):
+            ekf.update_gyro = _GyroTap(ekf.update_gyro, emit)
+
     def on_sense(ls, meas) -> None:
         chaser[0] = int(ls.chaser)
-        if "k" not in tap:
-            tap["k"] = _KnownThrustTap(ls.parts.known_thrust)
-            ls.parts.known_thrust = tap["k"]
+        install(ls)
         for d in _detections(ls):
             emit(d, ls.t)
         if len(ls.snapshots) > seen_snapshots[0]:      # images kept this epoch
@@ -203,6 +226,7 @@ def telemetry_hooks(emitters: list[Emitter], controller: str = "", hooks=None):
         n = len(row.cmd)
         known = tap["k"].last if "k" in tap and tap["k"].last is not None \
             else np.full(n, np.nan)
+        install(ls)
         valves = int(sum(1 << j for j, v in enumerate(np.asarray(row.valve).reshape(-1)) if v))
         emit(P.Thrust(cmd=tuple(map(float, row.cmd)), known=tuple(map(float, known)),
                       mean=tuple(map(float, row.thrust)),

@@ -68,6 +68,7 @@ class MsgType(enum.IntEnum):
     CONTROL = 5      # controller mode and set point
     THRUST = 6       # thrust commands, EKF thrust input, mean thrusts, valve states
     LINK = 7         # the sender's link statistics
+    GYRO = 8         # one gyro sample as given to the EKF (replay input)
 
 
 class DecodeError(ValueError):
@@ -328,9 +329,27 @@ class Link:
         return cls(*cls.FMT.unpack(b))
 
 
-Payload = State | Truth | Detections | Measurement | Control | Thrust | Link
+@dataclass(frozen=True)
+class Gyro:
+    """One gyro sample as given to the EKF (``update_gyro``): the observer's calibrated
+    z rate [rad/s] (float64, so that a recording replays bit for bit); the sample time
+    is the header's t_capture."""
+
+    TYPE: ClassVar[MsgType] = MsgType.GYRO
+    FMT: ClassVar[struct.Struct] = struct.Struct("<d")
+    rate: float
+
+    def pack(self) -> bytes:
+        return self.FMT.pack(self.rate)
+
+    @classmethod
+    def unpack(cls, b: bytes) -> Gyro:
+        return cls(*cls.FMT.unpack(b))
+
+
+Payload = State | Truth | Detections | Measurement | Control | Thrust | Link | Gyro
 PAYLOADS: dict[MsgType, type] = {c.TYPE: c for c in (State, Truth, Detections, Measurement,
-                                                     Control, Thrust, Link)}
+                                                     Control, Thrust, Link, Gyro)}
 
 
 @dataclass(frozen=True)

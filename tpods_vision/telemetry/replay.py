@@ -2,9 +2,10 @@
 
 A module's messages are taken in sequence-number order (the order the module sent
 them, whatever the network did; duplicates dropped): every MEASUREMENT is given to
-``RelativeEKF.update`` and every THRUST's known-thrust input to
-``RelativeEKF.predict_thrust`` at its capture time, exactly the calls the closed loop
-made live (tpods_vision.closedloop.runner: deliver, then control). With the same
+``RelativeEKF.update``, every GYRO sample to ``RelativeEKF.update_gyro`` and every
+THRUST's known-thrust input to ``RelativeEKF.predict_thrust`` at its capture time,
+exactly the calls the closed loop made live (tpods_vision.closedloop.runner: deliver,
+then control; the gyro in the advance hook). With the same
 estimator configuration (the scenario's, ``--scenario``), the replayed estimate equals
 the live one bit for bit - as long as no MEASUREMENT or THRUST message was lost
 (``lost`` in the summary says how many sequence numbers were missing).
@@ -83,7 +84,7 @@ def replay(folder: str | Path, ekf, module: int | None = None) -> ReplayResult:
     res = ReplayResult(module)
     lo, hi = msgs[0].header.seq, msgs[-1].header.seq
     counts = {"messages": len(msgs), "lost": (hi - lo + 1) - len(msgs), "measurements": 0,
-              "accepted": 0, "gated": 0, "steps": 0}
+              "accepted": 0, "gated": 0, "steps": 0, "gyro": 0}
     nis = np.nan
     row: dict | None = None
     for m in msgs:
@@ -97,8 +98,18 @@ def replay(folder: str | Path, ekf, module: int | None = None) -> ReplayResult:
                     nis = float(r.nis)
             elif str(getattr(r.reason, "value", r.reason)) == "gated":
                 counts["gated"] += 1
+        elif isinstance(p, P.Gyro):
+            if not getattr(ekf.cfg, "gyro_enabled", False):
+                raise ReplayError(f"{folder}: the recording has gyro samples but the "
+                                  "scenario's filter has no gyro state (--scenario)")
+            ekf.update_gyro(t, p.rate)
+            counts["gyro"] += 1
         elif isinstance(p, P.Thrust):
-            ekf.predict_thrust(t, np.array(p.known, dtype=np.float64))
+            known = np.array(p.known, dtype=np.float64)
+            if np.all(np.isfinite(known)) or ekf.initialised:
+                ekf.predict_thrust(t, known)
+            # else: a controller step before the sender tapped its known input (before
+            # its first measurement: the filter had no state for the input to move)
             x = np.asarray(ekf.x, dtype=float)[:7] if ekf.initialised else np.full(7, np.nan)
             Pm = np.asarray(ekf.P, dtype=float)[:7, :7]
             row = {"t": t}
@@ -213,9 +224,12 @@ def write_replay_dir(out: Path, res: ReplayResult, source: Path, scenario) -> di
 
 
 def scenario_ekf(scenario):
-    """A fresh EKF configured as ``tpods run`` configures it for ``scenario``."""
+    """A fresh EKF configured as ``tpods run`` configures it for ``scenario``: with the
+    sensing profile's gyro state (``[sensing.imu] gyro``, e.g. openmv-h7: the estimator
+    keys :func:`~tpods_vision.imu.closedloop_hooks.profile_gyro` gives the live run)."""
     from tpods_vision.closedloop.assemble import build_runner
+    from tpods_vision.imu.closedloop_hooks import profile_gyro
 
-    sc = dataclasses.replace(scenario, sensing=dataclasses.replace(scenario.sensing,
-                                                                   mode="mocap"))
+    sc, _ = profile_gyro(scenario, None)      # the live run's gyro keys (vision mode)
+    sc = dataclasses.replace(sc, sensing=dataclasses.replace(sc.sensing, mode="mocap"))
     return build_runner(sc, progress=False).ekf_factory()
