@@ -14,6 +14,11 @@ q), "singer" (tau, sigma), "wj" (constant acceleration, white jerk q) and "ws" (
 jerk, white snap q), each discretised exactly (Van Loan via scipy.linalg.expm). "wj
 oracle": the white-jerk model whose density follows the true jerk, q(t) = q0 (cos^2(w
 t) + 0.01), a bound on what scheduling the noise (an IMM of intensities) could add.
+"osc" (omega, zeta, q): the oscillator model of ``target_model = "oscillator"``
+(p, v, a, j with a'' = -omega^2 a - 2 zeta omega a' + white snap q) at a FIXED omega:
+omega = the true 2 pi / 30 s is a bound on what estimating the frequency can reach,
+omega off by a factor sqrt(2) (the worst point of a factor-2 grid) what a bank of fixed
+frequencies would get.
 It neglects what the full harness has on top (the observer's rotation, the relative
 yaw, the truth's own disturbance), so its figures are a little below the harness's.
 
@@ -43,6 +48,11 @@ def _model(kind: str, p: tuple) -> tuple[np.ndarray, np.ndarray]:
     elif kind == "wj":
         Ac = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 0.0]])
         Qc = np.diag([0.0, QW, p[0]])
+    elif kind == "osc":
+        w, z, q = p
+        Ac = np.diag([1.0, 1.0, 1.0], 1)
+        Ac[3, 2], Ac[3, 3] = -w * w, -2.0 * z * w
+        Qc = np.diag([0.0, QW, 0.0, q])
     else:   # "ws"
         Ac = np.diag([1.0, 1.0, 1.0], 1)
         Qc = np.diag([0.0, QW, 0.0, p[0]])
@@ -101,7 +111,9 @@ GRID = [("cv", (3e-6,)), ("cv", (1e-5,)), ("cv", (3e-5,)), ("cv", (1e-4,)),
         ("singer", (10.0, 6e-3)), ("singer", (20.0, 6e-3)), ("singer", (5.0, 6e-3)),
         ("singer", (10.0, 1e-2)),
         ("wj", (1e-6,)), ("wj", (3e-6,)), ("wj", (1e-5,)), ("wj", (3e-5,)),
-        ("ws", (1e-7,)), ("ws", (1e-6,)), ("ws", (1e-5,))]
+        ("ws", (1e-7,)), ("ws", (1e-6,)), ("ws", (1e-5,)),
+        ("osc", (W, 0.0, 1e-9)), ("osc", (W, 0.1, 1e-8)), ("osc", (W, 0.0, 1e-7)),
+        ("osc", (W * 2**0.5, 0.1, 1e-6)), ("osc", (W / 2**0.5, 0.5, 1e-7))]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -127,8 +139,12 @@ def main(argv: list[str] | None = None) -> int:
                 [[r["model"], " ".join(f"{v:g}" for v in r["params"]), r["ratio"],
                   r["depth"], r["lateral"]] for r in rows],
                 title=f"1-D linear analysis of the sinusoid ({args.runs} runs per axis)"))
-    best = min((r for r in rows if not r["oracle"]), key=lambda r: r["ratio"])
-    print(f"best fixed model: {best['model']} {best['params']} -> {best['ratio']:.3f}")
+    best = min((r for r in rows if not r["oracle"] and r["model"] != "osc"),
+               key=lambda r: r["ratio"])
+    print(f"best fixed model of the slowly-varying class: {best['model']} {best['params']} "
+          f"-> {best['ratio']:.3f}")
+    osc = min((r for r in rows if r["model"] == "osc"), key=lambda r: r["ratio"])
+    print(f"best oscillator (omega fixed): {osc['params']} -> {osc['ratio']:.3f}")
     return 0
 
 

@@ -29,8 +29,9 @@ from tpods_vision.resources import config_dir
 
 
 def configs(taus, qs) -> list[dict]:
-    """The estimator overrides of the sweep: cv, the IMM, then Singer per (tau, q)."""
-    out = [{"target_model": "cv"}, {"target_model": "imm"}]
+    """The estimator overrides of the sweep: cv, the IMM, the oscillator (its defaults),
+    then Singer per (tau, q)."""
+    out = [{"target_model": "cv"}, {"target_model": "imm"}, {"target_model": "oscillator"}]
     for tau in taus:
         for q in qs:
             out.append({"target_model": "singer", "singer_tau_s": float(tau),
@@ -63,9 +64,10 @@ def main(argv: list[str] | None = None) -> int:
         r = run_montecarlo(replace(sc, estimator=replace(sc.estimator, **kw)), args.runs)
         tau = kw.get("singer_tau_s", sc.estimator.singer_tau_s)
         sig = kw.get("singer_accel_std_mps2", sc.estimator.singer_accel_std_mps2)
+        gm = kw["target_model"] in ("singer", "imm")       # a Singer (tau, q) applies
         rows.append({"model": kw["target_model"],
-                     "tau_s": tau if kw["target_model"] != "cv" else None,
-                     "q_jerk": 2.0 * sig**2 / tau if kw["target_model"] != "cv" else None,
+                     "tau_s": tau if gm else None,
+                     "q_jerk": 2.0 * sig**2 / tau if gm else None,
                      "ratio": r.rmse_pos_mm / r.raw_rmse_pos_mm, "pos_mm": r.rmse_pos_mm,
                      "raw_mm": r.raw_rmse_pos_mm, "nees_mean": r.nees_mean,
                      "nees_bounds": list(r.nees_bounds), "gated": r.gated,

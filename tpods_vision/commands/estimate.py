@@ -10,7 +10,8 @@ scenario file's ``[estimator]`` table.
 ``raw_rmse_pos_mm``, ``gated``, ``runs`` and more, see
 :meth:`tpods_vision.estimation.montecarlo.MCResult.summary`); for several, the same keys
 each holding a list in scenario order, plus ``scenario`` (the names). ``--model cv
---model singer`` runs every scenario once per target-acceleration model (rows and list
+--model singer`` (or ``imm``, ``oscillator``) runs every scenario once per
+target-acceleration model (rows and list
 entries scenario by scenario, model by model; ``target_model`` names the model).
 ``gated`` counts the camera measurements each model's filter rejected at its gate (the
 IMM: rejected by every mode); ``gated_modes`` (the table's "gated by mode", IMM rows
@@ -45,7 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(default: the scenario's [scenario].runs)")
     parser.add_argument("--config", metavar="FILE", help="module TOML whose [estimator] "
                         "overrides configs/module.toml")
-    parser.add_argument("--model", action="append", choices=("cv", "singer", "imm"),
+    parser.add_argument("--model", action="append", choices=("cv", "singer", "imm",
+                                                          "oscillator"),
                         help="target-acceleration model (repeatable: one row per model and "
                         "scenario; default: [estimator] target_model)")
     parser.add_argument("--no-gyro", action="store_true", help="disable the gyro even if "

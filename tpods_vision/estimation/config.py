@@ -75,7 +75,17 @@ class EstimatorConfig:
         (:mod:`tpods_vision.estimation.imm`) of a quiet mode (the white residual
         ``singer_q_residual`` only, the acceleration state pinned near zero by
         ``imm_quiet_tau_s`` / ``imm_quiet_accel_std_mps2``) and the "singer" mode, in the
-        Singer state layout.
+        Singer state layout. "oscillator" (:mod:`tpods_vision.estimation.oscillator`):
+        five more states, the target's inertial acceleration a = (a_x, a_y) and its
+        rate j = a' (both in O) and theta = ln omega [ln(rad/s)]: the acceleration is a
+        damped harmonic oscillator driven by white noise (a second-order Gauss-Markov
+        process with a resonance at omega, damping ratio ``osc_zeta``), a'' = -omega^2 a
+        - 2 zeta omega a' + w, E[w w] = ``osc_q_snap``, plus a white jerk of density
+        ``osc_q_jerk`` on a'; omega is estimated (a random walk of density
+        ``osc_q_logfreq`` on theta from the prior ``osc_omega0_radps`` /
+        ``osc_logfreq_std``), shared by both axes (an isotropic oscillator: the model
+        does not depend on the rotating frame O). The white residual on v is
+        ``singer_q_residual``.
     singer_tau_s : float
         Correlation time tau of the Singer acceleration [s].
     singer_accel_std_mps2 : float
@@ -91,6 +101,42 @@ class EstimatorConfig:
         (both modes; mean sojourn 1 / (1 - p) updates).
     imm_p0_manoeuvre : float
         Manoeuvring mode's probability at (re)initialisation.
+    osc_zeta : float
+        Damping ratio zeta of the "oscillator" model's acceleration (an assumption; the
+        default 0 is the undamped limit, a random-phase sinusoid whose amplitude the
+        white snap lets drift; zeta = 0.1 gave the same sinusoid figures, 20 runs).
+    osc_q_snap : float
+        Density of the white noise driving a'' [m^2/s^7] (default 1e-8: of 1e-10 to
+        1e-7 the best on the 15 / 30 / 60 s sinusoids together, 20 runs; a fixed-omega
+        1-D analysis, ``bench/estimate_floor.py``, is flat from 1e-9 to 1e-8).
+    osc_q_jerk : float
+        Density of the white jerk on a' [m^2/s^5] (lets the acceleration step; 1e-6 did
+        not help the steps scenario and cost the static ones, 20 runs: default 0).
+    osc_omega0_radps : float
+        Prior (geometric centre) of omega [rad/s]: 0.2, the geometric centre of the
+        0.02-2 rad/s span the model is asked to cover (issue 22), not read from a
+        scenario; it happens to lie 5 % below the 30 s sinusoid's 0.209 rad/s, so the
+        15 s and 60 s variants (configs/estimate/sinusoid-15s.toml, -60s) are the test
+        of not being tuned to it.
+    osc_logfreq_std : float
+        Prior std of theta = ln omega (1.15: +-2 sigma spans 0.02-2 rad/s).
+    osc_q_logfreq : float
+        Random-walk density of theta [1/s].
+    osc_omega_min_radps, osc_omega_max_radps : float
+        The estimate of omega is projected onto [min, max] after every prediction
+        sub-step and update (a constrained estimate, estimate projection: Simon 2010,
+        "Kalman filtering with state constraints"); the default 0.005-5 rad/s holds the
+        0.02-2 rad/s span the model is meant for with a factor 4 to spare, and keeps
+        omega h <= 0.25 at the 0.05 s sub-step (RK4 accurate).
+    osc_accel_std_mps2 : float
+        Prior std of each component of the oscillator's a at initialisation [m/s^2]
+        (6 mm/s^2, the Singer model's default sigma; HARDWARE-FACTS: 10 mN gives
+        4.4 mm/s^2 on the 2.268 kg module).
+    osc_jerk_std_mps3 : float
+        Prior std of each component of j = a' at initialisation [m/s^3]: the marginal
+        std of j = omega a over the frequency prior, sigma_a omega0 e^{s^2} with
+        s = ``osc_logfreq_std`` (E[omega^2] = omega0^2 e^{2 s^2}): 6e-3 x 0.2 x
+        e^{1.32} = 4.5e-3.
     """
 
     q_target_accel: float = field(default=2.0e-7, metadata=bounds(0.0, None))
@@ -116,7 +162,8 @@ class EstimatorConfig:
     pose_bias_std_rad: float = field(default=0.0, metadata=bounds(0.0, None))
     q_pose_bias_pos: float = field(default=0.0, metadata=bounds(0.0, None))
     q_pose_bias_yaw: float = field(default=0.0, metadata=bounds(0.0, None))
-    target_model: str = field(default="cv", metadata=choices("cv", "singer", "imm"))
+    target_model: str = field(default="cv", metadata=choices("cv", "singer", "imm",
+                                                                 "oscillator"))
     singer_tau_s: float = field(default=10.0, metadata=bounds(0.01, 1.0e4))
     singer_accel_std_mps2: float = field(default=6.0e-3,
                                          metadata=bounds(0.0, 10.0, lo_open=True))
@@ -127,6 +174,16 @@ class EstimatorConfig:
     imm_p_stay: float = field(default=0.995, metadata=bounds(0.5, 1.0, hi_open=True))
     imm_p0_manoeuvre: float = field(default=0.1, metadata=bounds(0.0, 1.0,
                                                                   lo_open=True, hi_open=True))
+    osc_zeta: float = field(default=0.0, metadata=bounds(0.0, 1.0, hi_open=True))
+    osc_q_snap: float = field(default=1.0e-8, metadata=bounds(0.0, None))
+    osc_q_jerk: float = field(default=0.0, metadata=bounds(0.0, None))
+    osc_omega0_radps: float = field(default=0.2, metadata=bounds(1.0e-4, 100.0))
+    osc_logfreq_std: float = field(default=1.15, metadata=bounds(0.0, 10.0, lo_open=True))
+    osc_q_logfreq: float = field(default=0.0, metadata=bounds(0.0, None))
+    osc_omega_min_radps: float = field(default=0.005, metadata=bounds(1.0e-6, 100.0))
+    osc_omega_max_radps: float = field(default=5.0, metadata=bounds(1.0e-6, 100.0))
+    osc_accel_std_mps2: float = field(default=6.0e-3, metadata=bounds(0.0, 10.0, lo_open=True))
+    osc_jerk_std_mps3: float = field(default=4.5e-3, metadata=bounds(0.0, 10.0, lo_open=True))
 
     @property
     def pose_bias(self) -> bool:
@@ -150,7 +207,12 @@ class EstimatorConfig:
         return self.target_model != "cv"
 
     @property
+    def oscillator(self) -> bool:
+        """Whether the state carries the oscillator's (a, j, theta) ("oscillator")."""
+        return self.target_model == "oscillator"
+
+    @property
     def dim_x(self) -> int:
         """State dimension: 7, +1 with the gyro bias, +3 with the pose-bias states, +2
-        with the Singer acceleration."""
-        return self.accel_index + (2 if self.singer else 0)
+        with the Singer acceleration, +5 with the oscillator's (a, j, theta)."""
+        return self.accel_index + (5 if self.oscillator else 2 if self.singer else 0)

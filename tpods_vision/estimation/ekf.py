@@ -24,7 +24,9 @@ idx   name    meaning
 7/8+  b_x..   pose-stage bias (b_x, b_y [m], b_psi [rad]) in O, after b_g if present
               (only with ``pose_bias_std_m`` / ``_rad`` > 0); h(x) = pose + b
 last  a_x,a_y target's inertial acceleration in O [m/s^2] (only with
-              ``target_model = "singer"`` / "imm"; index ``cfg.accel_index``)
+              ``target_model = "singer"`` / "imm" / "oscillator"; index
+              ``cfg.accel_index``); "oscillator" adds j_x, j_y = a' [m/s^3] and
+              theta = ln omega after them
 ====  ======  =====================================================================
 
 Why these velocities: only *relative* translational velocity is observable from
@@ -55,8 +57,11 @@ rotating O::
 
     a'   = -a / tau - r_o J a + w,   E[w w^T] = 2 sigma^2 / tau I
 
-(the white part of the target's acceleration is then ``singer_q_residual``). A shared
-command ut adds R(psi) ut to v' in either model. "imm": the interacting multiple model of
+(the white part of the target's acceleration is then ``singer_q_residual``).
+"oscillator": five states (a, j = a', theta = ln omega), a damped harmonic oscillator in
+the acceleration with its frequency estimated, a'' = -omega^2 a - 2 zeta omega a' + w
+(:mod:`tpods_vision.estimation.oscillator`, equations in its docstring). A shared
+command ut adds R(psi) ut to v' in any model. "imm": the interacting multiple model of
 a quiet and this manoeuvring mode (:mod:`tpods_vision.estimation.imm`). The closed form of
 the one-axis Singer Phi and Q is :func:`~tpods_vision.estimation.model.singer_discrete`
 (the independent check of the RK4 / Van Loan discretisation below).

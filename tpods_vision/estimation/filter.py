@@ -20,6 +20,7 @@ from tpods_vision.estimation.model import (
     _cov3,
     _residual_col,
     _vec3,
+    accel_terms,
     jac_cont,
     observer_accel_from_thrust,
     q_cont,
@@ -71,17 +72,27 @@ class RelativeEKF(TrackManager, EventReplay):
         if self.cfg.target_model == "imm":
             # one filter is one model: silently running the manoeuvring mode alone would
             # not be the IMM the config asks for
-            raise ValueError("RelativeEKF runs one target model; target_model = 'imm' is "
-                             "estimation.imm.make_filter (IMMRelativeEKF)")
+            raise ValueError(f"RelativeEKF runs one target model; target_model = "
+                             f"{self.cfg.target_model!r} is estimation.imm.make_filter "
+                             "(IMMRelativeEKF)")
         self.plant = plant or Plant()
         n = self.cfg.dim_x
         self._kf = _FilterpyEKF(dim_x=n, dim_z=3)
         self._kf.x = np.zeros((n, 1))
         self._kf.P = np.eye(n)
         self._Qc = q_cont(self.cfg)
-        # Singer model: (index of a_x, beta = 1/tau) for the process model; None for "cv"
-        self._accel = ((self.cfg.accel_index, 1.0 / self.cfg.singer_tau_s)
-                       if self.cfg.singer else None)
+        # the target-acceleration terms of the process model: None for "cv", (index of
+        # a_x, beta = 1/tau) for Singer, OscillatorTerms for the oscillator
+        self._accel = accel_terms(self.cfg)
+        if self.cfg.oscillator and not (self.cfg.osc_omega_min_radps
+                                        < self.cfg.osc_omega_max_radps):
+            raise ValueError("estimator: need osc_omega_min_radps < osc_omega_max_radps, got "
+                             f"{self.cfg.osc_omega_min_radps}, {self.cfg.osc_omega_max_radps}")
+        # the oscillator's theta = ln omega is kept in [ln omega_min, ln omega_max] (the
+        # estimate projected onto the box after each step and update)
+        self._theta_box = ((math.log(self.cfg.osc_omega_min_radps),
+                            math.log(self.cfg.osc_omega_max_radps))
+                           if self.cfg.oscillator else None)
         self._gate3 = float(chi2.ppf(self.cfg.gate_prob, 3))
         # pose measurement Jacobian: h(x) = x[0:3] (+ b with the pose-bias states)
         self._H_pose = np.zeros((3, n))
@@ -141,7 +152,7 @@ class RelativeEKF(TrackManager, EventReplay):
             return None
         a = self._last_ut[:2].astype(np.float64).copy()
         if self._accel is not None:
-            i = self._accel[0]
+            i = self.cfg.accel_index
             psi = self._kf.x[IDX_PSI, 0]
             c, s = math.cos(psi), math.sin(psi)
             ax, ay = self._kf.x[i, 0], self._kf.x[i + 1, 0]
@@ -233,13 +244,11 @@ class RelativeEKF(TrackManager, EventReplay):
             kf = self._kf
             for _ in range(nsub):
                 x0 = kf.x[:, 0]
-                if self._accel is None:
-                    xn, F = rk4_step(x0, u, ut, h)
-                    A0 = jac_cont(x0, u, ut)
-                else:
-                    xn, F = rk4_step(x0, u, ut, h, self._accel)
-                    A0 = jac_cont(x0, u, ut, self._accel)
+                xn, F = rk4_step(x0, u, ut, h, self._accel)
+                A0 = jac_cont(x0, u, ut, self._accel)
                 xn[IDX_PSI] = wrap_angle(xn[IDX_PSI])
+                if self._theta_box is not None:
+                    xn[-1] = min(max(xn[-1], self._theta_box[0]), self._theta_box[1])
                 kf.F = F
                 kf.Q = van_loan(A0, self._Qc, h)
                 kf._x_next = xn.reshape(-1, 1)
@@ -248,6 +257,24 @@ class RelativeEKF(TrackManager, EventReplay):
         self._check_loss()
 
     # ------------------------------------------------------------------ updates
+    def _try_init(self, meas: PoseMeasurement, cands) -> UpdateResult:
+        """Track (re)initialisation (:class:`TrackManager`), then the oscillator's prior:
+        a ~ N(0, ``osc_accel_std_mps2``^2 I), j ~ N(0, ``osc_jerk_std_mps3``^2 I),
+        theta ~ N(ln ``osc_omega0_radps``, ``osc_logfreq_std``^2), independent of the
+        rest."""
+        res = TrackManager._try_init(self, meas, cands)
+        if res.reason == Reason.INIT and self.cfg.oscillator:
+            c, ia = self.cfg, self.cfg.accel_index
+            kf = self._kf
+            kf.x[ia:ia + 4, 0] = 0.0
+            kf.x[ia + 4, 0] = math.log(c.osc_omega0_radps)
+            kf.P[ia:ia + 5, :] = 0.0
+            kf.P[:, ia:ia + 5] = 0.0
+            kf.P[ia:ia + 5, ia:ia + 5] = np.diag([c.osc_accel_std_mps2 ** 2] * 2
+                                                 + [c.osc_jerk_std_mps3 ** 2] * 2
+                                                 + [c.osc_logfreq_std ** 2])
+        return res
+
     def _update_pose(self, meas: PoseMeasurement) -> UpdateResult:
         if not meas.candidates:
             self.rejections.append(Rejection(meas.t, meas.kind, math.nan, Reason.NO_CANDIDATES))
@@ -275,6 +302,8 @@ class RelativeEKF(TrackManager, EventReplay):
         kf.update(z.reshape(3, 1), lambda _x: H, lambda x: H @ x, R=R,
                   residual=_residual_col)
         kf.x[IDX_PSI, 0] = wrap_angle(kf.x[IDX_PSI, 0])
+        if self._theta_box is not None:
+            kf.x[-1, 0] = min(max(kf.x[-1, 0], self._theta_box[0]), self._theta_box[1])
         kf.P = 0.5 * (kf.P + kf.P.T)
         self.y = kf.y[:, 0].copy()
         self.S = kf.S.copy()

@@ -17,7 +17,21 @@ from tpods_vision.estimation.config import (
     IDX_VY,
     EstimatorConfig,
 )
+from tpods_vision.estimation.oscillator import OscillatorTerms, osc_f, osc_jac
 from tpods_vision.model.dynamics import Plant, wrap_angle
+
+#: the target-acceleration terms of f_cont / jac_cont: None ("cv"), (i, beta) (Singer) or
+#: the oscillator's
+AccelTerms = tuple[int, float] | OscillatorTerms | None
+
+
+def accel_terms(cfg: EstimatorConfig) -> AccelTerms:
+    """The ``accel`` argument of :func:`f_cont` for ``cfg.target_model``."""
+    if cfg.oscillator:
+        return OscillatorTerms(cfg.accel_index, cfg.osc_zeta)
+    if cfg.singer:
+        return (cfg.accel_index, 1.0 / cfg.singer_tau_s)
+    return None
 
 
 def observer_accel_from_thrust(plant: Plant, thrust: np.ndarray) -> np.ndarray:
@@ -28,7 +42,7 @@ def observer_accel_from_thrust(plant: Plant, thrust: np.ndarray) -> np.ndarray:
 
 
 def f_cont(x: np.ndarray, u: np.ndarray, ut: np.ndarray,
-           accel: tuple[int, float] | None = None) -> np.ndarray:
+           accel: AccelTerms = None) -> np.ndarray:
     """Continuous state derivative x' (see module docstring).
 
     Parameters
@@ -43,6 +57,8 @@ def f_cont(x: np.ndarray, u: np.ndarray, ut: np.ndarray,
         Singer model: (index i of a_x in x, beta = 1 / tau [1/s]). The estimated target
         acceleration a = x[i:i+2] (inertial, in O) adds to v', and
         a' = -beta a - r_o J a (a_W' = -beta a_W seen from the rotating O).
+        :class:`~tpods_vision.estimation.oscillator.OscillatorTerms`: the oscillator's
+        (a, j, theta) (:mod:`tpods_vision.estimation.oscillator`).
     """
     px, py, psi, vx, vy, ro, rt = x[:7]
     c, s = math.cos(psi), math.sin(psi)
@@ -56,7 +72,9 @@ def f_cont(x: np.ndarray, u: np.ndarray, ut: np.ndarray,
     out[4] = aty - u[1] - ro * vx
     out[5] = u[2]
     out[6] = ut[2]
-    if accel is not None:
+    if isinstance(accel, OscillatorTerms):
+        osc_f(x, ro, out, accel)
+    elif accel is not None:
         i, beta = accel
         ax, ay = x[i], x[i + 1]
         out[3] += ax
@@ -67,7 +85,7 @@ def f_cont(x: np.ndarray, u: np.ndarray, ut: np.ndarray,
 
 
 def jac_cont(x: np.ndarray, u: np.ndarray, ut: np.ndarray,
-             accel: tuple[int, float] | None = None) -> np.ndarray:
+             accel: AccelTerms = None) -> np.ndarray:
     """Jacobian A = d f_cont / d x (n, n) at (x, u, ut) (``accel`` as :func:`f_cont`)."""
     px, py, psi, vx, vy, ro, rt = x[:7]
     c, s = math.cos(psi), math.sin(psi)
@@ -81,7 +99,9 @@ def jac_cont(x: np.ndarray, u: np.ndarray, ut: np.ndarray,
     A[4, 2] = c * ut[0] - s * ut[1]
     A[3, 4], A[3, 5] = ro, vy
     A[4, 3], A[4, 5] = -ro, -vx
-    if accel is not None:
+    if isinstance(accel, OscillatorTerms):
+        osc_jac(x, ro, A, accel)
+    elif accel is not None:
         i, beta = accel
         A[3, i] = A[4, i + 1] = 1.0
         A[i, i], A[i, i + 1], A[i, 5] = -beta, ro, x[i + 1]
@@ -90,7 +110,7 @@ def jac_cont(x: np.ndarray, u: np.ndarray, ut: np.ndarray,
 
 
 def rk4_step(x: np.ndarray, u: np.ndarray, ut: np.ndarray, h: float,
-             accel: tuple[int, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+             accel: AccelTerms = None) -> tuple[np.ndarray, np.ndarray]:
     """One RK4 step of length ``h`` [s] and its exact Jacobian F = d x_next / d x.
 
     With the Singer states (``accel``) the linear part's F is the degree-4 Taylor
@@ -131,8 +151,12 @@ def q_cont(cfg: EstimatorConfig) -> np.ndarray:
         ib = cfg.bias_index
         Qc[ib, ib] = Qc[ib + 1, ib + 1] = cfg.q_pose_bias_pos
         Qc[ib + 2, ib + 2] = cfg.q_pose_bias_yaw
-    if cfg.singer:
-        ia = cfg.accel_index
+    ia = cfg.accel_index
+    if cfg.oscillator:
+        Qc[ia, ia] = Qc[ia + 1, ia + 1] = cfg.osc_q_jerk
+        Qc[ia + 2, ia + 2] = Qc[ia + 3, ia + 3] = cfg.osc_q_snap
+        Qc[ia + 4, ia + 4] = cfg.osc_q_logfreq
+    elif cfg.singer:
         Qc[ia, ia] = Qc[ia + 1, ia + 1] = singer_q(cfg)
     return Qc
 

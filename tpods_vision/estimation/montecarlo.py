@@ -147,6 +147,11 @@ def load_scenario(path: str | None, estimator_base: EstimatorConfig | None = Non
     data = read_toml(path)
     sc = from_dict(Scenario, data, source=str(path), base=base)
     _check_grid(sc, str(path))
+    e = sc.estimator
+    if e.osc_omega_min_radps >= e.osc_omega_max_radps:
+        raise ConfigError(str(path), "estimator.osc_omega_max_radps", "more than "
+                          f"estimator.osc_omega_min_radps = {e.osc_omega_min_radps}",
+                          e.osc_omega_max_radps)
     if sc.scenario.motion == "steps" and sc.scenario.step_on_s > 0.25 * sc.scenario.step_period_s:
         raise ConfigError(str(path), "scenario.step_on_s", "at most a quarter of "
                           f"scenario.step_period_s = {sc.scenario.step_period_s}",
