@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass
 
@@ -426,6 +426,7 @@ class ClosedLoopRunner:
         self._book_vision(ls, info, job.t, job.epoch)
         for row in job.rows:
             row.update(info.detections)
+        ls.log.finalise()
         meas = [mm for mm in meas if mm.target == ls.target]
         if meas:
             ls.counts.measured += 1
@@ -519,7 +520,8 @@ class ClosedLoopRunner:
         ls.commands[ci] = cmd
         ls.times.control += time.perf_counter() - t0
         row = self.log_row(ls, z_true, z_est, P, cmd)
-        ls.log.append(row)
+        # (pipelined, while an epoch is in process: its detections are filled in later)
+        ls.log.append(row, final=self._job is None)
         for hook in ls.hooks.control:
             hook(ls, row)
 
@@ -631,7 +633,7 @@ class ClosedLoopRunner:
 
 def summarize(log: RunLog, counts: MeasurementCounts, timings: StageTimes, wall: float,
               sim_t: float, bank: ThrusterBank, sc: Scenario, ekf_counters: dict,
-              corner_sq: list[float] | None = None, link_lost: dict | None = None) -> dict:
+              corner_sq: Sequence[float] | None = None, link_lost: dict | None = None) -> dict:
     """Summary metrics of a run (estimation error, NEES/NIS, tracking, fuel, timing).
 
     Vision runs add ``sensing_profile``, ``corner_rms_px`` (the corners the estimator

@@ -16,6 +16,7 @@ summarize` and the plots read.
 
 from __future__ import annotations
 
+from array import array
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING, Any, Protocol
@@ -132,31 +133,81 @@ class LogRow:
         return row
 
 
-@dataclass
 class RunLog:
-    """The per-controller-step log of a run: :class:`LogRow` records in time order."""
+    """The per-controller-step log of a run: :class:`LogRow` records in time order.
 
-    rows: list[LogRow] = field(default_factory=list)
+    Held packed, so that a long run's memory grows by what the log holds and not by
+    the Python objects around it: a row whose detections are final is stored as one
+    row of a float64 table (its time, states, estimate, the whole covariance, ... in
+    :meth:`_pack_final`'s order: ~0.9 kB a row with 8 thrusters, against ~2.3 kB for the
+    record's dozen small arrays) and its detections as one shared tuple per distinct
+    pattern; indexing and iteration give the :class:`LogRow` back, the same values
+    bit for bit (float64 in, float64 out; the valve states in their own dtype).
+    A row appended with ``final=False`` (the pipelined runner's rows whose epoch is
+    still in process: their detections dict is filled in later) stays a record until
+    :meth:`finalise`; rows of another shape than the first (not the runner's) are kept
+    as records, unpacked.
+    """
 
-    def append(self, row: LogRow) -> None:
-        self.rows.append(row)
+    #: final rows kept as records before the oldest are packed, in one batch
+    BATCH = 64
+    #: packed rows per float64 table
+    BLOCK = 256
+
+    def __init__(self, rows: list[LogRow] | None = None):
+        self._blocks: list[np.ndarray] = []  # packed rows, BLOCK to a table
+        self._n = 0                         # packed rows
+        self._dets: list[tuple[tuple[str, int], ...]] = []
+        self._det_pool: dict[tuple, tuple] = {}
+        self._layout: tuple | None = None   # (m,) of the packed rows
+        self._tail: list[LogRow] = []       # records: not packed yet
+        self._final = 0                     # of the tail, the first rows that are final
+        self._loose = False                 # a row that cannot be packed: all records
+        for r in rows or ():
+            self.append(r)
+
+    # ------------------------------------------------------------------ records
+    def append(self, row: LogRow, final: bool = True) -> None:
+        """Add a row; ``final`` False: its detections are still to be filled in (it
+        and every later row stay records until :meth:`finalise`)."""
+        self._tail.append(row)
+        if final and self._final == len(self._tail) - 1:
+            self._final += 1
+        if self._final >= 2 * self.BATCH:
+            self._pack_final(self._final - self.BATCH)
+
+    def finalise(self) -> None:
+        """Every row so far has its final detections (their epoch was booked)."""
+        self._final = len(self._tail)
+
+    @property
+    def rows(self) -> list[LogRow]:
+        """All rows as records (a new list)."""
+        return list(self)
 
     def __len__(self) -> int:
-        return len(self.rows)
+        return self._n + len(self._tail)
 
     def __iter__(self) -> Iterator[LogRow]:
-        return iter(self.rows)
+        for i in range(self._n):
+            yield self._unpack(i)
+        yield from list(self._tail)
 
     def __getitem__(self, i: int) -> LogRow:
-        return self.rows[i]
+        n = len(self)
+        if i < 0:
+            i += n
+        if not 0 <= i < n:
+            raise IndexError("log row index out of range")
+        return self._unpack(i) if i < self._n else self._tail[i - self._n]
 
     def __bool__(self) -> bool:
-        return bool(self.rows)
+        return len(self) > 0
 
     def columns(self) -> dict[str, np.ndarray]:
         """Column arrays in first-seen order; a missing value (``None``: no vision epoch
         yet, or no vision) is NaN here and null in ``log.parquet``."""
-        dicts = [r.as_dict() for r in self.rows]
+        dicts = [r.as_dict() for r in self]
         keys: dict[str, None] = {}
         for d in dicts:
             for k in d:
@@ -168,6 +219,70 @@ class RunLog:
                 vals = [np.nan if v is None else float(v) for v in vals]
             cols[k] = np.array(vals)
         return cols
+
+    # ------------------------------------------------------------------ packing
+    @staticmethod
+    def _layout_of(row: LogRow) -> tuple | None:
+        """(m,) if the row has the runner's shapes and dtypes (float64 arrays, bool
+        valves, float scalars), else None: kept as a record."""
+        m = np.shape(row.cmd)
+        shapes = {"chaser": (6,), "target": (6,), "z_true": (7,), "z_est": (7,),
+                  "P": (7, 7), "innovation": (3,), "cmd": m, "thrust": m,
+                  "valve_frac": m, "valve": m}
+        for name, shape in shapes.items():
+            v = getattr(row, name)
+            if not isinstance(v, np.ndarray) or v.shape != shape or len(m) != 1:
+                return None
+            if v.dtype != (np.bool_ if name == "valve" else np.float64):
+                return None
+        if not all(isinstance(x, float) for x in (row.t, row.nis, row.goal_standoff_m,
+                                                   row.goal_rel_psi)):
+            return None
+        return (m[0],)
+
+    def _pack_final(self, count: int) -> None:
+        """Pack the first ``count`` rows of the tail (all final)."""
+        if self._loose or count <= 0:
+            return
+        rows = self._tail[:count]
+        if self._layout is None:
+            self._layout = self._layout_of(rows[0])
+        if self._layout is None or any(self._layout_of(r) != self._layout for r in rows):
+            self._loose = True              # kept as records from here on
+            return
+        m = self._layout[0]
+        for j, r in enumerate(rows):
+            i = self._n + j
+            if i % self.BLOCK == 0:         # fixed-size blocks: nothing copied to grow
+                self._blocks.append(np.empty((self.BLOCK, 82 + 4 * m)))
+            b = self._blocks[i // self.BLOCK][i % self.BLOCK]
+            b[0] = r.t
+            b[1:7], b[7:13], b[13:20], b[20:27] = r.chaser, r.target, r.z_true, r.z_est
+            b[27:76] = r.P.reshape(-1)
+            b[76:79] = r.innovation
+            b[79], b[80], b[81] = r.nis, r.goal_standoff_m, r.goal_rel_psi
+            b[82: 82 + m], b[82 + m: 82 + 2 * m] = r.cmd, r.thrust
+            b[82 + 2 * m: 82 + 3 * m] = r.valve_frac
+            b[82 + 3 * m: 82 + 4 * m] = r.valve            # bool: 0.0 / 1.0, exact
+            det = tuple(r.detections.items())
+            self._dets.append(self._det_pool.setdefault(det, det))
+        del self._tail[:count]
+        self._final -= count
+        self._n += count
+
+    def _unpack(self, i: int) -> LogRow:
+        m = self._layout[0]
+        b = self._blocks[i // self.BLOCK][i % self.BLOCK]
+        o = 82
+        return LogRow(t=float(b[0]), chaser=b[1:7].copy(), target=b[7:13].copy(),
+                      z_true=b[13:20].copy(), z_est=b[20:27].copy(),
+                      P=b[27:76].reshape(7, 7).copy(), innovation=b[76:79].copy(),
+                      nis=float(b[79]), cmd=b[o: o + m].copy(),
+                      thrust=b[o + m: o + 2 * m].copy(),
+                      valve_frac=b[o + 2 * m: o + 3 * m].copy(),
+                      valve=b[o + 3 * m: o + 4 * m] != 0.0,
+                      goal_standoff_m=float(b[80]), goal_rel_psi=float(b[81]),
+                      detections=dict(self._dets[i]))
 
 
 @dataclass(frozen=True)
@@ -290,6 +405,9 @@ class LoopState:
     mark_impulse, mark_valve_open, mark_t : ndarray (m,), ndarray (m,), float
         The chaser bank's cumulative impulse and valve-open time at the last
         controller step (the interval means of the log).
+    corner_sq : array of float64
+        Squared corner errors [px^2] of every detection so far (``array("d")``: 8
+        bytes a value, not a Python float's 32).
     """
 
     schedule: Schedule
@@ -315,7 +433,7 @@ class LoopState:
     counts: MeasurementCounts = field(default_factory=MeasurementCounts)
     times: StageTimes = field(default_factory=StageTimes)
     hooks: Hooks = field(default_factory=Hooks)
-    corner_sq: list[float] = field(default_factory=list)
+    corner_sq: array = field(default_factory=lambda: array("d"))
 
     def truth_at(self, t: float) -> np.ndarray:
         """True module states (N, 6) at ``t`` [s]: the ground truth a simulated sensor
