@@ -49,15 +49,20 @@ import numpy as np
 
 from tpods_vision.report import emit_json, machine_info, table
 
-#: config -> (workers (None: POSE_WORKERS), cull, fit, batched_pnp)
-CONFIGS = {"plain": (1, "none", "all", False), "now": (None, "none", "all", False),
-           "now-1": (1, "none", "all", False), "cull": (None, "no-modules", "all", False),
-           "goal": (None, "none", "goal", False),
-           "goal-cull": (None, "no-modules", "goal", False),
-           "goal-cull-1": (1, "no-modules", "goal", False),
-           "goal-apriltag-cull": (None, "no-modules", "goal-apriltag", False),
-           "goal-cull-bpnp": (None, "no-modules", "goal", True),
-           "goal-cull-bpnp-1": (1, "no-modules", "goal", True)}
+#: config -> (workers (None: POSE_WORKERS), cull, fit, batched_pnp, processes (None:
+#: build_vision's choice))
+CONFIGS = {"plain": (1, "none", "all", False, False),
+           "now": (None, "none", "all", False, False),
+           "now-1": (1, "none", "all", False, False),
+           "cull": (None, "no-modules", "all", False, False),
+           "goal": (None, "none", "goal", False, False),
+           "goal-cull": (None, "no-modules", "goal", False, False),
+           "goal-cull-1": (1, "no-modules", "goal", False, False),
+           "goal-apriltag-cull": (None, "no-modules", "goal-apriltag", False, False),
+           "goal-cull-bpnp": (None, "no-modules", "goal", True, False),
+           "goal-cull-bpnp-1": (1, "no-modules", "goal", True, False),
+           "goal-cull-bpnp-proc": (None, "no-modules", "goal", True, True),
+           "default": (None, "no-modules", "goal", True, None)}
 STAGES = ("render", "detect", "pnp", "ekf", "control", "dynamics", "contact")
 
 
@@ -105,7 +110,7 @@ def run_one(config: str, n: int, duration: float, seed: int = 0,
         sc = dataclasses.replace(sc, duration_s=duration)
     else:
         sc = convoy_scenario(n, mode="vision", duration_s=duration, seed=seed)
-    workers, cull, fit, bpnp = CONFIGS[config]
+    workers, cull, fit, bpnp, procs = CONFIGS[config]
     if config == "plain":
         from tpods_vision.rendering.source import RenderedFrameSource
 
@@ -122,10 +127,11 @@ def run_one(config: str, n: int, duration: float, seed: int = 0,
             return s
     else:
         factory = assemble.build_vision(sc, workers=workers, cull=cull, fit=fit,
-                                        batched_pnp=bpnp)
+                                        batched_pnp=bpnp, processes=procs)
     goals = assemble.goal_targets(sc)
     h = hashlib.sha256()
     errs: list[tuple[int, int, float]] = []
+    counts = [0, 0]         # tags detected, camera images
     edge = 0.10
 
     def wrapped(truth_at, allowed):
@@ -133,18 +139,26 @@ def run_one(config: str, n: int, duration: float, seed: int = 0,
 
         def call(t, predicted=None):
             res = s(t, predicted)
+            counts[0] += sum(res.detections.values())
+            counts[1] += res.cameras
             _digest(h, res)
             res.t_capture = t
             errs.extend(_pos_err_mm(truth_at, edge, res))
             return res
 
-        call.workers = s.workers
+        call.workers, call.sensor = s.workers, s
         return call
 
     runner = assemble.build_runner(sc, sensor_factory=wrapped)
+    sensor = runner.sensor.sensor
+    w0 = sensor.worker_cpu_s()
     c0, t0 = time.process_time(), time.perf_counter()
     out = runner.run()
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    cpu_workers = sensor.worker_cpu_s() - w0
+    sensor.close()
+    cpu += cpu_workers
+
     per = {k: float(out.summary["s_per_sim_s"].get(k, 0.0)) for k in STAGES}
 
     def stats(sel):
@@ -156,6 +170,13 @@ def run_one(config: str, n: int, duration: float, seed: int = 0,
             "cameras": 4 * len(sc.modules), "stages_s_per_sim_s": per,
             "total_s_per_sim_s": sum(per.values()), "wall_s_per_sim_s": wall / duration,
             "cpu_s_per_sim_s": cpu / duration, "rtf": float(out.summary["rtf"]),
+            "cpu_workers_s_per_sim_s": cpu_workers / duration,
+            "tags_per_sim_s": counts[0] / duration, "images_per_sim_s": counts[1] / duration,
+            "cpu_ms_per_image": 1e3 * cpu / max(counts[1], 1),
+            "cpu_ms_per_tag": 1e3 * cpu / max(counts[0], 1),
+            "processes": bool(sensor.processes),
+            "pool_busiest_cpu_s_per_sim_s": sensor.pool_cpu_max_s / duration,
+            "pool_main_cpu_s_per_sim_s": sensor.pool_main_cpu_s / duration,
             "workers": runner.sensor.workers, "digest": h.hexdigest()[:16],
             "err_goal": stats(lambda x: x[1] in goals[x[0]]),
             "err_other": stats(lambda x: x[1] not in goals[x[0]]),

@@ -374,6 +374,7 @@ def test_shipped_defaults(convoy4, plain):
     s = build_vision(convoy4)(_truth_fn(convoy4, []), allowed)
     try:
         assert s.source.batch.cull == "no-modules" and s.workers == POSE_WORKERS
+        assert not s.processes          # 4 observers: threads (PROCESS_MIN_OBSERVERS)
         assert s.estimators[0].detector.fit_only is not None and s.batched_pnp
         goals = goal_targets(convoy4)
         got = [m for m in _measure(s) if len(m) == 7 and m[1] in goals[m[0]]]
@@ -406,3 +407,62 @@ def test_batched_pnp_equal_to_rounding(convoy4, plain):
             for x, y in zip(a[5] + a[6], b[5] + b[6], strict=True):
                 np.testing.assert_allclose(np.frombuffer(y), np.frombuffer(x), rtol=1e-7,
                                            atol=1e-9)
+
+
+def test_processes_same_bits(convoy4, plain):
+    """Pose stages in two worker processes: the plain path's bits."""
+    s = _sensor(convoy4, workers=2, processes=True)
+    procs = list(s._procs)
+    try:
+        assert s.processes and len(procs) == 2
+        assert _measure(s) == plain
+        assert s.pool_cpu_sum_s >= s.pool_cpu_max_s > 0.0 and s.worker_cpu_s() > 0.0
+    finally:
+        s.close()
+    assert all(p.proc.poll() is not None for p in procs)     # none left running
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("workers", [2, 3])
+def test_processes_batched_same_bits(convoy4, workers):
+    """With batched PnP (the solve in this process, the remembered poses sent to the
+    workers): the threads' bits."""
+    got = []
+    for procs in (False, True):
+        s = _sensor(convoy4, workers=workers, batched_pnp=True, processes=procs)
+        try:
+            got.append(_measure(s))
+        finally:
+            s.close()
+    assert got[0] == got[1]
+
+
+def test_process_worker_failure_is_reported(convoy4):
+    """An exception in a worker comes back as a RuntimeError with its traceback; close
+    is idempotent and stops the workers."""
+    s = _sensor(convoy4, workers=2, processes=True)
+    procs = list(s._procs)
+    try:
+        with pytest.raises(RuntimeError, match=r"swarm pose worker .*failed"):
+            s(0.0, {0: {1: np.zeros((3, 3))}})          # not a 4x4 pose
+    finally:
+        s.close()
+        s.close()
+    assert all(p.proc.poll() is not None for p in procs)
+
+
+def test_detectors_pickle_to_the_same_output(convoy4):
+    """A pickled detector (sent to a worker process) detects the same corners."""
+    import pickle
+
+    from tpods_vision.vision.detection import DetectorConfig
+    from tpods_vision.vision.detection.backends import AprilTagDetector, ArucoDetector
+
+    s = _sensor(convoy4, workers=1)
+    img = s.source.frames_at(0.0, cameras=["m0/+x"]).frames[0].image
+    for det in (AprilTagDetector(instance=2), ArucoDetector(DetectorConfig(backend="aruco"))):
+        copy = pickle.loads(pickle.dumps(det))
+        a, b = det.detect(img), copy.detect(img)
+        assert a and [x.tag_id for x in a] == [x.tag_id for x in b]
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x.corners_px, y.corners_px)

@@ -22,6 +22,9 @@ from tpods_vision.swarm.sensors import MocapSwarmSensor, RenderedSwarmSensor
 POSE_WORKERS = max(1, min(4, os.cpu_count() or 1))
 
 
+#: observers from which build_vision runs the pose stages in worker processes by default
+PROCESS_MIN_OBSERVERS = 8
+
 #: which tags get the whole-tag fit in swarm runs (``build_vision(fit=...)``)
 FIT = ("all", "goal", "goal-apriltag")
 
@@ -45,7 +48,7 @@ def goal_targets(sc: SwarmScenario) -> dict[int, set[int]]:
 
 def build_vision(sc: SwarmScenario, workers: int | None = None,
                  cull: str = "no-modules", fit: str = "goal",
-                 batched_pnp: bool = True) -> SensorFactory:
+                 batched_pnp: bool = True, processes: bool | None = None) -> SensorFactory:
     """The rendered sensor of a swarm scenario: one renderer over all modules (the
     module config's rig and camera at ``sensing.resolution``), one pose stage per
     observer (the two-module path's settings, closedloop.assemble.build_vision), run in
@@ -63,7 +66,11 @@ def build_vision(sc: SwarmScenario, workers: int | None = None,
     other tracks, e.g. neighbours seen for keep-out, get edge-fit corners:
     ``_RoiDetector.fit_only``) or "goal-apriltag" (those other tracks get AprilTag's
     own corners: ``_RoiDetector.others_edge`` False). ``batched_pnp``: see
-    :class:`~tpods_vision.swarm.sensors.RenderedSwarmSensor` (equal to rounding)."""
+    :class:`~tpods_vision.swarm.sensors.RenderedSwarmSensor` (equal to rounding).
+    ``processes``: the pose stages' ``workers`` in worker processes instead of threads
+    (RenderedSwarmSensor ``processes``: the same bits); None (default): processes from
+    :data:`PROCESS_MIN_OBSERVERS` observers on (below, the workers' start-up, about 2 s,
+    costs more than the interpreter lock does)."""
     from tpods_vision.module_config import load_module_config, load_section
     from tpods_vision.rendering.batch import BatchFrameSource, BatchRenderer
     from tpods_vision.rendering.renderer import RenderConfig, Renderer
@@ -110,8 +117,9 @@ def build_vision(sc: SwarmScenario, workers: int | None = None,
                 est.detector.others_edge = fit == "goal"
             ests[o] = est
         cams = [f"m{o}/{face}" for o in sorted(allowed) for face in SIDE_FACES]
+        procs = len(ests) >= PROCESS_MIN_OBSERVERS if processes is None else processes
         return RenderedSwarmSensor(source, ests, cams, allowed, workers=n_workers,
-                                   batched_pnp=batched_pnp)
+                                   batched_pnp=batched_pnp, processes=procs)
 
     return factory
 

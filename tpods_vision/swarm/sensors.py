@@ -18,6 +18,7 @@ plugs in with the same call shape (factory ``truth_at -> sensor``).
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -83,6 +84,150 @@ class MocapSwarmSensor:
         return SwarmSensing(out, pnp_s=time.perf_counter() - t0)
 
 
+def _pose_stage(est, fs, o: int, predicted: Predicted | None, batched: bool) -> tuple:
+    """One observer's pose stage on frame set ``fs``: with ``batched`` detection only
+    (``PoseEstimator.estimate``'s part before PnP; the caller solves), returning
+    (o, observations, detect_s, 0, detections per camera, frames, detections), else
+    ``estimate`` (o, measurements, detect_s, pnp_s, detections per camera, frames,
+    detections)."""
+    pred = (predicted or {}).get(o) or None
+    if batched:
+        frames = fs.for_module(o)
+        t0 = time.perf_counter()
+        dets = est.detect(frames, o, est.prediction(o, pred))
+        obs = est.observations(frames, dets)
+        est.last_detections = dets
+        return (o, obs, time.perf_counter() - t0, 0.0,
+                {cam: len(ds) for cam, ds in dets.items()}, len(frames), dets)
+    ms = est.estimate(fs, o, pred)
+    return (o, ms, est.last_timing.detection_s, est.last_timing.pnp_s,
+            {cam: len(ds) for cam, ds in est.last_detections.items()},
+            est.last_timing.n_frames, est.last_detections)
+
+
+class _ProcessGroup:
+    """The pose stages of a group of observers in a worker process of their own.
+
+    The worker (``python -c ... _worker_main()``, a fresh interpreter: nothing of the
+    renderer or its GL context is inherited) receives pickled copies of the group's
+    PoseEstimators once (their native AprilTag detectors re-created there, the same
+    settings: the same output) and the whole-tag fit's cache sizes of this process
+    (refine.reserve_model_cache: only the cost changes); per epoch it receives the
+    group's frames, predictions and (``batched``) the poses the caller's solve
+    remembered, runs :func:`_pose_stage` per observer in sorted order, the same code
+    on the same inputs as a thread would (the same bits, tested), and sends the
+    results back. Requests and replies are pickles on the worker's stdin and a
+    duplicate of its stdout (its fd 1 then points to stderr, so a library's print
+    cannot corrupt the stream)."""
+
+    def __init__(self, estimators: Mapping[int, object], batched: bool):
+        import pickle
+        import subprocess
+        import sys
+        from pathlib import Path
+
+        import tpods_vision
+        from tpods_vision.vision.detection import refine
+
+        env = dict(os.environ)
+        root = str(Path(tpods_vision.__file__).resolve().parent.parent)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+        self._pickle = pickle
+        self.observers = sorted(estimators)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", "from tpods_vision.swarm.sensors import _worker_main; "
+                                   "_worker_main()"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+        self._send(("init", dict(estimators), bool(batched),
+                    (refine._MODEL_PLANES_MAX, refine._UGRID_MAX_POINTS)))
+
+    def _send(self, msg) -> None:
+        try:
+            self._pickle.dump(msg, self.proc.stdin, protocol=self._pickle.HIGHEST_PROTOCOL)
+            self.proc.stdin.flush()
+        except (BrokenPipeError, OSError) as e:
+            raise RuntimeError(f"swarm pose worker (pid {self.proc.pid}) is gone: {e}") from None
+
+    def reply(self):
+        """The worker's next reply (raises RuntimeError with the worker's traceback)."""
+        try:
+            kind, payload = self._pickle.load(self.proc.stdout)
+        except (EOFError, OSError) as e:
+            raise RuntimeError(f"swarm pose worker (pid {self.proc.pid}) exited "
+                               f"(status {self.proc.poll()}): {e!r}") from None
+        if kind == "error":
+            raise RuntimeError(f"swarm pose worker (pid {self.proc.pid}) failed:\n{payload}")
+        return payload
+
+    def submit(self, fs, predicted: Predicted | None, last: Mapping) -> None:
+        """Start one epoch: the group's frames of ``fs``, their predictions and the
+        remembered poses ``last`` {observer: poses or None}."""
+        frames = {o: fs.for_module(o) for o in self.observers}
+        pred = {o: (predicted or {}).get(o) for o in self.observers}
+        self._send(("run", float(fs.t), frames, pred, dict(last)))
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self._send(("stop", None))
+                self.proc.stdin.close()
+                self.proc.wait(timeout=10)
+            except (RuntimeError, OSError, ValueError):
+                pass
+            finally:
+                if self.proc.poll() is None:
+                    self.proc.kill()
+                    self.proc.wait()
+        for f in (self.proc.stdin, self.proc.stdout):
+            try:
+                f.close()
+            except (OSError, ValueError):
+                pass
+
+
+def _worker_main() -> None:
+    """The loop of a :class:`_ProcessGroup` worker (stdin: requests, fd 1: replies)."""
+    import pickle
+    import sys
+    import traceback
+
+    from tpods_vision.vision.detection import refine
+    from tpods_vision.vision.frames import FrameSet
+
+    out = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)
+    sys.stdout = sys.stderr
+    inp = sys.stdin.buffer
+
+    def reply(kind, payload) -> None:
+        pickle.dump((kind, payload), out, protocol=pickle.HIGHEST_PROTOCOL)
+        out.flush()
+
+    ests, batched = None, False
+    while True:
+        try:
+            msg = pickle.load(inp)
+        except EOFError:
+            return
+        try:
+            if msg[0] == "stop":
+                return
+            if msg[0] == "init":
+                _, ests, batched, (tags, points) = msg
+                refine.reserve_model_cache(tags, grid_points=points)
+                reply("ok", None)
+                continue
+            _, t, frames, pred, last = msg
+            for o, poses in last.items():
+                ests[o].set_last_poses(o, poses)
+            c0 = time.process_time()
+            res = [_pose_stage(ests[o], FrameSet(t, frames[o], None), o, pred, batched)
+                   for o in sorted(frames)]
+            reply("ok", (res, time.process_time() - c0))
+        except Exception:   # noqa: BLE001 - sent to the parent, which raises it
+            reply("error", traceback.format_exc())
+
+
 class RenderedSwarmSensor:
     """Rendered cameras -> AprilTag detection -> PnP for every observer.
 
@@ -113,13 +258,24 @@ class RenderedSwarmSensor:
         ``solve``; each stage then remembers its poses as ``PoseEstimator.estimate``
         does. False (default): ``PoseEstimator.estimate`` per observer.
 
+    processes : bool
+        With ``workers`` > 1: run the groups in worker processes
+        (:class:`_ProcessGroup`) instead of threads. Threads share the interpreter's
+        lock, so the pose stages' Python and small-array NumPy work (the edge fit, the
+        fit's set-up, the ROI logic: about half of detection) runs one group at a time;
+        processes run it side by side, at the cost of sending each epoch's frames
+        (pickled, ~77 kB a QVGA frame) and starting the workers (about 2 s, once).
+        The same code on the same inputs: the same bits as threads (tests). The
+        estimators given stay in this process for the batched solve; their copies in
+        the workers detect.
+
     The epoch's ``detect_s`` and ``pnp_s`` are wall time: with ``workers`` > 1, the
     parallel section's elapsed time split in the ratio of the per-observer sums.
     """
 
     def __init__(self, source, estimators: Mapping[int, object], cameras: Sequence[str],
                  allowed: Mapping[int, set[int]], workers: int = 1,
-                 batched_pnp: bool = False):
+                 batched_pnp: bool = False, processes: bool = False):
         if int(workers) < 1:
             raise ValueError(f"workers: expected at least 1, got {workers!r}")
         self.source, self.estimators = source, dict(estimators)
@@ -134,30 +290,57 @@ class RenderedSwarmSensor:
         self.groups = [order[w::self.workers] for w in range(self.workers)]
         self.groups = [g for g in self.groups if g]
         self._pool = None
-        if len(self.groups) > 1:
+        self._procs: list[_ProcessGroup] = []
+        self.processes = bool(processes) and len(self.groups) > 1
+        #: with processes, the sums over epochs of the busiest worker's and of all
+        #: workers' CPU time in the pose stages [s] (the busiest one bounds the
+        #: parallel section's wall time from below on free cores)
+        self.pool_cpu_max_s = self.pool_cpu_sum_s = 0.0
+        #: this thread's CPU time in those sections (sending frames, taking replies) [s]
+        self.pool_main_cpu_s = 0.0
+        if self.processes:
+            try:
+                for g in self.groups:       # all start, then all are waited for
+                    self._procs.append(_ProcessGroup({o: self.estimators[o] for o in g},
+                                                     self.batched_pnp))
+                for p in self._procs:
+                    p.reply()
+            except BaseException:
+                self.close()
+                raise
+        elif len(self.groups) > 1:
             from concurrent.futures import ThreadPoolExecutor
 
             self._pool = ThreadPoolExecutor(max_workers=len(self.groups),
                                             thread_name_prefix="swarm-pose")
 
     def _run_group(self, fs, observers: Sequence[int], predicted: Predicted | None):
-        out = []
-        for o in observers:
-            est = self.estimators[o]
-            pred = (predicted or {}).get(o) or None
-            if self.batched_pnp:        # detection only (PoseEstimator.estimate's part)
-                frames = fs.for_module(o)
-                t0 = time.perf_counter()
-                dets = est.detect(frames, o, est.prediction(o, pred))
-                obs = est.observations(frames, dets)
-                est.last_detections = dets
-                out.append((o, obs, time.perf_counter() - t0, 0.0,
-                            {cam: len(ds) for cam, ds in dets.items()}, len(frames)))
-                continue
-            ms = est.estimate(fs, o, pred)
-            out.append((o, ms, est.last_timing.detection_s, est.last_timing.pnp_s,
-                        {cam: len(ds) for cam, ds in est.last_detections.items()}))
-        return out
+        return [_pose_stage(self.estimators[o], fs, o, predicted, self.batched_pnp)
+                for o in observers]
+
+    def _run_processes(self, fs, predicted: Predicted | None) -> list:
+        """Every group's pose stages in its worker process (see ``processes``)."""
+        c0 = time.thread_time()
+        for p in self._procs:
+            last = {o: self.estimators[o].last_poses(o) for o in p.observers} \
+                if self.batched_pnp else {}
+            p.submit(fs, predicted, last)
+        replies, err = [], None
+        for p in self._procs:       # every reply is taken (the streams stay in step)
+            try:
+                replies.append(p.reply())
+            except RuntimeError as e:
+                err = err or e
+        if err is not None:
+            raise err
+        cpu = [c for _, c in replies]
+        self.pool_cpu_max_s += max(cpu)
+        self.pool_cpu_sum_s += sum(cpu)
+        results = [r for res, _ in replies for r in res]
+        for r in results:       # this process's copies see what the workers detected
+            self.estimators[r[0]].last_detections = r[6]
+        self.pool_main_cpu_s += time.thread_time() - c0
+        return results
 
     def _solve_batched(self, results: list, t: float) -> list:
         """Observations -> measurements for every observer (``batched_pnp``)."""
@@ -188,7 +371,7 @@ class RenderedSwarmSensor:
         pnp_s = time.perf_counter() - t0
         n_obs = sum(len(v) for _, obs, *_ in results for v in obs.values()) or 1
         out = []
-        for o, obs, det_s, _, ncam, n_frames in results:
+        for o, obs, det_s, _, ncam, n_frames, _ in results:
             ms = sorted(solved[o], key=lambda m: m.target)
             share = pnp_s * sum(len(v) for v in obs.values()) / n_obs
             est = self.estimators[o]
@@ -202,7 +385,9 @@ class RenderedSwarmSensor:
         fs = self.source.frames_at(t, cameras=self.cameras)
         t1 = time.perf_counter()
         out = SwarmSensing({}, render_s=t1 - t0, cameras=len(self.cameras))
-        if self._pool is None:
+        if self._procs:
+            results = self._run_processes(fs, predicted)
+        elif self._pool is None:
             results = [r for g in self.groups for r in self._run_group(fs, g, predicted)]
         else:
             futs = [self._pool.submit(self._run_group, fs, g, predicted) for g in self.groups]
@@ -216,21 +401,45 @@ class RenderedSwarmSensor:
             pnp_batched = time.perf_counter() - t2
         det = sum(r[2] for r in results)
         pnp = sum(r[3] for r in results)
+        parallel = self._pool is not None or bool(self._procs)
         if self.batched_pnp:        # the parallel section detected only
-            out.detect_s = det if self._pool is None else elapsed
+            out.detect_s = elapsed if parallel else det
             out.pnp_s = pnp_batched
-        elif self._pool is None:
+        elif not parallel:
             out.detect_s, out.pnp_s = det, pnp
         else:       # wall time of the parallel section, split like the per-observer sums
             share = det / (det + pnp) if det + pnp > 0 else 1.0
             out.detect_s, out.pnp_s = elapsed * share, elapsed * (1.0 - share)
-        for o, ms, _, _, ncam in results:
+        for o, ms, _, _, ncam, *_ in results:
             out.measurements[o] = [m for m in ms if m.target in self.allowed[o]]
             out.detections.update(ncam)
         return out
 
+    def worker_cpu_s(self) -> float:
+        """CPU time [s] the worker processes used so far (user + system, from
+        /proc/<pid>/stat; 0 without processes or without /proc). This process's
+        ``time.process_time()`` does not include it."""
+        total = 0.0
+        for p in self._procs:
+            try:
+                with open(f"/proc/{p.proc.pid}/stat") as f:
+                    st = f.read().rsplit(")", 1)[1].split()
+                total += (int(st[11]) + int(st[12])) / os.sysconf("SC_CLK_TCK")
+            except (OSError, IndexError, ValueError):
+                pass
+        return total
+
     def close(self) -> None:
-        """Stop the worker threads (idempotent)."""
+        """Stop the worker threads or processes (idempotent)."""
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None
+        procs, self._procs = self._procs, []
+        for p in procs:
+            p.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:   # noqa: BLE001 - interpreter shutdown
+            pass

@@ -347,6 +347,18 @@ class PoseEstimator:
                 best[m.target] = (m.n_tags, m.best.T_o_t)
         self._last_pose[observer] = {k: v[1] for k, v in best.items()}
 
+    def last_poses(self, observer: int) -> dict[int, np.ndarray] | None:
+        """The poses :meth:`remember` kept for ``observer`` (None: none yet)."""
+        return self._last_pose.get(observer)
+
+    def set_last_poses(self, observer: int, poses: Mapping[int, np.ndarray] | None) -> None:
+        """Take another estimator's :meth:`last_poses` (a copy of this stage in another
+        process whose solve ran there)."""
+        if poses is None:
+            self._last_pose.pop(observer, None)
+        else:
+            self._last_pose[observer] = dict(poses)
+
     def estimate(self, frameset: FrameSet, observer: int,
                  predicted: Mapping[int, np.ndarray] | None = None) -> list[PoseMeasurement]:
         """PoseMeasurements of every target the observer's cameras see.

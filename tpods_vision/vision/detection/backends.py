@@ -257,10 +257,23 @@ class AprilTagDetector(_RoiDetector):
 
     def __init__(self, cfg: DetectorConfig | None = None, instance: int = 0):
         self.cfg = cfg or DetectorConfig()
+        self._instance = int(instance)
+        self._det = self._native()
+
+    def _native(self):
         c = self.cfg
-        self._det = pupil_detector(c.family, c.threads, c.quad_decimate, c.quad_sigma,
-                                   bool(c.refine_edges), c.decode_sharpening,
-                                   instance=instance)
+        return pupil_detector(c.family, c.threads, c.quad_decimate, c.quad_sigma,
+                              bool(c.refine_edges), c.decode_sharpening,
+                              instance=self._instance)
+
+    def __getstate__(self) -> dict:
+        # the native detector stays behind; unpickling takes this process's own one
+        # (pupil_detector) of the same settings and instance: the same output
+        return {k: v for k, v in self.__dict__.items() if k != "_det"}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._det = self._native()
 
     def _detect_gray(self, gray: np.ndarray, camera: str) -> list[Detection]:
         out = []
@@ -284,6 +297,16 @@ class ArucoDetector(_RoiDetector):
 
     def __init__(self, cfg: DetectorConfig | None = None):
         self.cfg = cfg or DetectorConfig(backend="aruco")
+        self._det = self._native()
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k != "_det"}   # see AprilTag's
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._det = self._native()
+
+    def _native(self):
         dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
         params = cv2.aruco.DetectorParameters()
         params.cornerRefinementMethod = _ARUCO_REFINE[self.cfg.aruco_refine]
@@ -293,7 +316,7 @@ class ArucoDetector(_RoiDetector):
         params.markerBorderBits = 1
         params.maxErroneousBitsInBorderRate = 0.2
         params.errorCorrectionRate = 0.0 if self.cfg.max_hamming == 0 else 0.6
-        self._det = cv2.aruco.ArucoDetector(dictionary, params)
+        return cv2.aruco.ArucoDetector(dictionary, params)
 
     def _detect_gray(self, gray: np.ndarray, camera: str) -> list[Detection]:
         corners, ids, _ = self._det.detectMarkers(gray)
