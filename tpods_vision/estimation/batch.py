@@ -240,11 +240,23 @@ class BatchRelativeEKF:
         The observers' model (thrust -> input, :meth:`predict_thrust`).
     capacity : int
         Initial number of rows (grows as tracks are added).
+    compiled : bool
+        Prediction compiled (see the attribute); false: numpy (the reference).
     """
 
     def __init__(self, cfg: EstimatorConfig | None = None, plant: Plant | None = None,
-                 capacity: int = 8):
+                 capacity: int = 8, compiled: bool = False):
         self.cfg = cfg or EstimatorConfig()
+        #: prediction sub-steps compiled (``_batch_kernels.propagate_rows``: the same
+        #: steps, products as plain loops, equal to the numpy path to rounding)
+        self.compiled = bool(compiled)
+        if self.compiled:
+            from tpods_vision.estimation._batch_kernels import propagate_rows
+
+            propagate_rows(np.zeros((1, 7)), np.zeros((1, 7, 7)), np.zeros(0, dtype=np.int64),
+                           np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0),
+                           np.zeros(0, dtype=np.int64), np.zeros((7, 7)),
+                           np.zeros(0, dtype=np.int64))        # numba's one-time load
         if not self.supports(self.cfg):
             raise ValueError("BatchRelativeEKF: only the cv target model without gyro and "
                              "pose-bias states (use estimation.imm.make_filter)")
@@ -370,7 +382,17 @@ class BatchRelativeEKF:
             nsub = np.maximum(1, np.ceil(Tm / self.cfg.max_dt_s - 1e-9)).astype(np.int64)
             h = Tm / nsub
             um, utm = u[go][move], ut[go][move]
-            for j in range(int(nsub.max())):
+            if self.compiled:       # compiled sub-steps; rows that need expm finish below
+                from tpods_vision.estimation._batch_kernels import propagate_rows
+
+                done = np.zeros(len(rm), dtype=np.int64)
+                propagate_rows(self.x, self.P, rm, np.ascontiguousarray(um, dtype=np.float64),
+                               np.ascontiguousarray(utm, dtype=np.float64), h, nsub, self._Qc,
+                               done)
+                left = done < nsub
+                rm, h, um, utm, nsub = rm[left], h[left], um[left], utm[left], \
+                    (nsub - done)[left]
+            for j in range(int(nsub.max()) if len(nsub) else 0):
                 act = nsub > j
                 ra = rm[act]
                 x0 = self.x[ra]

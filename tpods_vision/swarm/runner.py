@@ -280,9 +280,12 @@ class SwarmRunner:
             if self.sensor_factory is not None else None
         # all tracks in one batched filter when the filter is the cv-model EKF and the
         # schedule never delivers a measurement captured before a track's time (the
-        # batch has no replay): else one make_filter filter per track
+        # batch has no replay): else one make_filter filter per track. Its prediction
+        # compiled when the sensor asks (``compiled_filter``: the projection path's
+        # ``compiled_ekf``; equal to the numpy prediction to rounding)
         probe = self.ekf_factory()
-        self.batch = BatchRelativeEKF(probe.cfg, probe.plant) \
+        self.batch = BatchRelativeEKF(probe.cfg, probe.plant, compiled=bool(
+            getattr(self.sensor, "compiled_filter", False))) \
             if (type(probe) is RelativeEKF and BatchRelativeEKF.supports(probe.cfg)
                 and self.in_order()) else None
         self.monitor.check(0.0, self.states)

@@ -169,6 +169,12 @@ class ProjectionConfig:
         ``lm_loops = false`` at rounding level, compared over seeds in
         bench/scaling.py ``--lm-seeds``); false: the BLAS kernel (the bits of
         ``solve_single_batch(compiled=True)``).
+    compiled_ekf : bool
+        The swarm runner's batched filter predicts with its compiled kernel
+        (``BatchRelativeEKF(compiled=True)``, ``estimation._batch_kernels``: the same
+        sub-steps, products as loops, equal to the numpy prediction to rounding; runs
+        differ at rounding level, compared over seeds in bench/scaling.py
+        ``--lm-seeds``); false: numpy.
     compiled_occlusion : bool
         The occlusion ray casts compiled (:func:`segments_blocked_compiled`, the same
         booleans); false: :func:`segments_blocked_batch` in numpy.
@@ -184,6 +190,7 @@ class ProjectionConfig:
     batched_pnp: bool = True
     compiled_pnp: bool = True
     lm_loops: bool = True
+    compiled_ekf: bool = True
     compiled_occlusion: bool = True
 
     def __post_init__(self) -> None:
@@ -818,6 +825,8 @@ class ProjectionSwarmSensor:
         self._array_ok: bool | None = None
         #: the runner need not predict the tracks' poses for this sensor (unused)
         self.uses_prediction = False
+        #: the runner's batched filter with its compiled prediction (``compiled_ekf``)
+        self.compiled_filter = bool(projector.cfg.compiled_ekf)
         if projector.cfg.batched_pnp and projector.cfg.compiled_pnp:
             from tpods_vision.vision.pnp_batch import warm_up_compiled
 
