@@ -82,7 +82,9 @@ def test_sharp_images_unbiased() -> None:
         img = synth(T, 0.0, seed=100 + i)
         (d,) = [x for x in EDGE_DET.detect(img) if x.tag_id == TAG]
         f = fit_tag_psf(img, d.corners_px, TAG)
-        assert not f.failed and f.sigma_px < 0.3
+        # below the detector's hand-over to the fixed-blur fit (the PSF estimate of a
+        # sharp tag is bounded below by the model textures' prefilter, <= 0.34 px)
+        assert not f.failed and f.sigma_px < DetectorConfig().psf_sharp_px
         errs.append(range_error_per_m(f.corners_px, T))
     assert abs(np.mean(errs)) < 0.5
 

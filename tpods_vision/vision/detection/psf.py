@@ -25,6 +25,24 @@ zone's outer border by more than -``band_cells`` cells (0.15 by default: the rea
 surround is uniform only close to the tag: the rig's tags sit 3 mm above the face's
 lower edge, with the table below; on rendered frames the border pixels cost 0.05 px).
 
+Sampling. The model textures are sampled at points (N x N a pixel, spacing h = 1/N px)
+before the PSF is applied on that grid, so a texture edge sharper than h is a step
+between two sub-samples: the model's edge then moves only when it crosses a sub-sample
+and the fitted corners carry an error that depends on where the edge falls between them
+(period h; +-0.02-0.03 px on exact area-integral images, ``tpods_vision.testing.
+exact_tags``, at sigma 0.7 px and 0.8 m: a side of a tag at one height has one phase in
+every frame, so it does not average out: +1.3 mm/m of range on the rendered table
+tags). The textures are therefore blurred in the tag plane by a Gaussian of
+``PSF_PREFILTER_SPACING`` (0.6) times h in cells along the tag's shortest side
+(:func:`prefilter_cells`): the aliased part of a Gaussian-sampled edge is
+exp(-2 pi^2 0.6^2) = 8e-4 of the step. It is part of the model's blur, so the fitted
+image Gaussian is the rest of the PSF and ``TagFit.sigma_px`` reports both,
+``sqrt(sigma_fit^2 + (prefilter x cell px)^2)``; it cannot go below the prefilter
+(0.6 / N px, at most 0.34 px: sharp tags still fall under the detector's
+``psf_sharp_px`` hand-over). On exact images over 8-12 sub-pixel phases
+(0.25-0.8 m, sigma 0-1.5 px) the corner RMS falls from 0.031-0.039 px to 0.010-0.013
+px and the phase scatter of a side from 0.02 to 0.004 px.
+
 When its assumptions fail it says so (:class:`TagFit.status`): ``failed:<reason>``
 (too small, at the image border, no contrast, diverged or moved more than
 ``max_move_px``), or ``occluded`` (the robust fit converged but more than 3 % of the
@@ -60,9 +78,11 @@ from tpods_vision.vision.tagfamily import tag_image
 PSF_PX_PER_CELL = 16
 #: cells of "beyond the quiet zone" around the 10 x 10 cell model texture
 PSF_PAD_CELLS = 2
-#: anti-aliasing blur of the model textures [cells]
+#: least anti-aliasing blur of the model textures [cells]
 PSF_PREBLUR_CELLS = 0.03
-_PLANES: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+#: anti-aliasing blur of the model textures per sub-sample spacing (module doc)
+PSF_PREFILTER_SPACING = 0.6
+_PLANES: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}
 _PLANES_MAX = 64
 # black square corners TL, TR, BR, BL in model cells (origin: the quiet zone's outer
 # corner, x right, y down; the 1-cell quiet zone of tag_image)
@@ -114,9 +134,21 @@ class TagFit:
         return self.status.startswith("failed")
 
 
-def _planes(tag_id: int) -> tuple[np.ndarray, np.ndarray]:
-    """(T, S) model textures with their x / y derivatives per texel: (H, W, 3) float32."""
-    if tag_id not in _PLANES:
+def prefilter_cells(n_sub: int, min_side_px: float) -> float:
+    """Anti-aliasing blur [cells] of the model textures for ``n_sub`` sub-samples a pixel
+    axis on a tag whose shortest side is ``min_side_px``: ``PSF_PREFILTER_SPACING``
+    times the sub-sample spacing in cells, ``8 / (n_sub min_side_px)``, rounded up to
+    0.01 cell (a bounded set of cached textures), at least ``PSF_PREBLUR_CELLS``."""
+    h = 8.0 / (n_sub * min_side_px)
+    return max(PSF_PREBLUR_CELLS, float(np.ceil(100.0 * PSF_PREFILTER_SPACING * h)) / 100.0)
+
+
+def _planes(tag_id: int, pre_cells: float = PSF_PREBLUR_CELLS
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """(T, S) model textures blurred by ``pre_cells`` with their x / y derivatives per
+    texel: (H, W, 3) float32."""
+    key = (int(tag_id), float(pre_cells))
+    if key not in _PLANES:
         if len(_PLANES) >= _PLANES_MAX:
             _PLANES.pop(next(iter(_PLANES)))
         R = PSF_PX_PER_CELL
@@ -125,11 +157,11 @@ def _planes(tag_id: int) -> tuple[np.ndarray, np.ndarray]:
         out = []
         for X in (np.pad(t, p, constant_values=1.0),
                   np.pad(np.zeros_like(t), p, constant_values=1.0)):
-            X = cv2.GaussianBlur(X, (0, 0), PSF_PREBLUR_CELLS * R)
+            X = cv2.GaussianBlur(X, (0, 0), pre_cells * R)
             gy, gx = np.gradient(X)
             out.append(np.ascontiguousarray(np.stack([X, gx, gy], axis=-1), np.float32))
-        _PLANES[tag_id] = (out[0], out[1])
-    return _PLANES[tag_id]
+        _PLANES[key] = (out[0], out[1])
+    return _PLANES[key]
 
 
 def _blur(x: np.ndarray, s_sub: float) -> np.ndarray:
@@ -186,8 +218,9 @@ def fit_tag_psf(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
         return _failed(c, "not gray")
     h, w = gray.shape
     R = PSF_PX_PER_CELL
-    TT, SS = _planes(int(tag_id))
     N = int(np.clip(np.ceil(8.0 / (0.13 * sides.min())), 2, 4))
+    pre = prefilter_cells(N, float(sides.min()))
+    TT, SS = _planes(int(tag_id), pre)
     cu = _normalised(c, intrinsics)
     Hq = _homography(_QB, cu)
     lo, hi = -band_cells, 10.0 + band_cells
@@ -355,6 +388,10 @@ def fit_tag_psf(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
                                                - out[i:i + 1]) / 1e-5).ravel()
     M = Dd @ D
     cov = M @ C @ M.T + floor_px ** 2 * np.eye(8)
-    return TagFit(out, status, sigma, float(np.sqrt(np.mean((r * ww) ** 2))), s_r,
+    # the PSF estimate: the fitted image-space Gaussian and the textures' prefilter
+    # (``pre`` cells at the tag's mean cell size; the textures carry it in the tag plane)
+    pre_px = pre * float(sides.mean()) / 8.0
+    sigma_psf = float(np.sqrt(u2 + pre_px * pre_px))
+    return TagFit(out, status, sigma_psf, float(np.sqrt(np.mean((r * ww) ** 2))), s_r,
                   tuple(co), (float(a), float(a + b), float(a + b + cs)),
                   0.5 * (cov + cov.T), it)
