@@ -242,3 +242,46 @@ def test_model_fit_failure_dropped_on_request(start: str) -> None:
             np.testing.assert_array_equal(kept[0].corners_px, edge[0].corners_px)
         assert (TAG in d_ids) == (not failed)
     assert failures >= 1
+
+
+def test_psf_fit_independent_of_subpixel_phase() -> None:
+    """Exact area-integral images (tpods_vision.testing.exact_tags) of one tag at 0.8 m,
+    sigma 0.7 px, moved over a pixel in 8 steps: the fitted sides' offsets do not follow
+    the sub-sample phase (with point-sampled model textures they swung +-0.02-0.03 px,
+    corner RMS 0.036 px) and the range is unbiased."""
+    from tpods_vision.testing.exact_tags import exact_tag_image
+
+    intr = openmv_h7("QVGA", distorted=True)
+    quad = np.array([[-1, 1, 0], [1, 1, 0], [1, -1, 0], [-1, -1, 0]]) * EDGE / 2
+    offs, rms, bias = [], [], []
+    for k in range(8):
+        T = tag_pose(0.8, 0.0, 0.02 + k / 8 * 0.9 / intr.fx, 0.05 + k / 8 * 1.3 / intr.fy)
+        tc = intr.project(quad @ T[:3, :3].T + T[:3, 3])
+        x0, y0 = np.floor(tc.min(axis=0)).astype(int) - 14
+        x1, y1 = np.ceil(tc.max(axis=0)).astype(int) + 14
+        img = exact_tag_image(intr, TAG, EDGE, T, 0.7, black=0.0, white=115.0, face=40.0,
+                              background=60.0, face_m=(-0.05, 0.05, -0.038, 0.062),
+                              roi=(x0, y0, x1, y1))
+        noise = np.random.default_rng(k).standard_normal(img.shape)
+        g = np.clip(np.round(img + noise), 0, 255).astype(np.uint8)
+        start = tc + np.array([[0.2, -0.1], [-0.1, 0.15], [0.1, 0.2], [-0.2, -0.1]])
+        f = fit_tag_psf(g, start, TAG, intr)
+        assert f.ok, f.status
+        assert abs(f.sigma_px - 0.7) < 0.03
+        c = f.corners_px
+        sides = []
+        for i in range(4):      # outward offset of each side (top, right, bottom, left)
+            a, b = tc[i], tc[(i + 1) % 4]
+            n = np.array([b[1] - a[1], a[0] - b[0]]) / np.linalg.norm(b - a)
+            n = n if n @ (0.5 * (a + b) - tc.mean(axis=0)) > 0 else -n
+            sides.append(0.5 * ((c[i] - a) + (c[(i + 1) % 4] - b)) @ n)
+        offs.append(sides)
+        rms.append(np.sqrt(np.mean(np.sum((c - tc) ** 2, axis=1))))
+        r0 = np.linalg.norm(T[:3, 3])
+        _, _, tv = cv2.solvePnP(tag_corners_g(EDGE), c.reshape(-1, 1, 2), intr.K, intr.D,
+                                flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        bias.append((np.linalg.norm(tv) - r0) / r0 * 1000.0)
+    offs = np.array(offs)
+    assert np.all(offs.std(axis=0) < 0.008), offs.std(axis=0)
+    assert np.sqrt(np.mean(np.square(rms))) < 0.02
+    assert abs(np.mean(bias)) < 0.3, bias
