@@ -196,12 +196,12 @@ class StateFeedbackController:
                 u = u - self.KT @ (self.P_range @ self.T_hat - T_ref_now)
         z_prev = self.z.copy()
         if self.integral:
-            e_w = np.r_[x[0:2] - x_ref[0:2], wrap_angle(x[2] - x_ref[2])]
+            e_w = np.concatenate((x[0:2] - x_ref[0:2], [wrap_angle(x[2] - x_ref[2])]))
             if self.prev_e_int is not None and not big:   # trapezoid rule between samples
                 self.z = self.z + 0.5 * self.period_s * (e_w + self.prev_e_int)
             self.prev_e_int = e_w
             R = rot2(x[2])
-            zb = np.r_[R.T @ self.z[0:2], self.z[2]]
+            zb = np.concatenate((R.T @ self.z[0:2], [self.z[2]]))
             u = u - self.Ki @ zb
         alloc = self.allocator.allocate(self.plant.B @ u)
         self.last_scale = alloc.scale

@@ -98,7 +98,7 @@ class Tracker(StateFeedbackController):
         if self._plan is None:
             p0 = x[0:3].copy()
             vw = rot2(x[2]) @ x[3:5]
-            v0, a0 = np.r_[vw, x[5]], np.zeros(3)
+            v0, a0 = np.array([vw[0], vw[1], x[5]]), np.zeros(3)
         else:
             p0, v0, a0 = self._shaped(t)
         tgt = target.copy()
@@ -122,7 +122,7 @@ class Tracker(StateFeedbackController):
             pp, vp, ap = tgt[2:], np.zeros(1), np.zeros(1)
         else:
             pp, vp, ap = eval_poly(c_psi, max(s, 0.0))
-        return np.r_[pxy, pp], np.r_[vxy, vp], np.r_[axy, ap]
+        return np.concatenate((pxy, pp)), np.concatenate((vxy, vp)), np.concatenate((axy, ap))
 
     def _ref_world(self, t: float, ref: Reference) -> tuple[np.ndarray, np.ndarray,
                                                             np.ndarray]:
@@ -130,12 +130,12 @@ class Tracker(StateFeedbackController):
         if ref.smooth:
             xr, a = ref.at(t)
             vw = rot2(xr[2]) @ xr[3:5]
-            return xr[0:3], np.r_[vw, xr[5]], a
+            return xr[0:3], np.array([vw[0], vw[1], xr[5]]), a
         return self._shaped(t)
 
     def _ff_thrust(self, psi: float, a_w: np.ndarray) -> np.ndarray:
         m, izz = self.plant.params.mass_kg, self.plant.params.izz
-        w = np.r_[m * (rot2(psi).T @ a_w[0:2]), izz * a_w[2]]
+        w = np.concatenate((m * (rot2(psi).T @ a_w[0:2]), [izz * a_w[2]]))
         return self.B_pinv @ w
 
     #: ``update(..., frame_accel=a_f)``: the acceleration (ax, ay, alpha) of the
@@ -157,7 +157,7 @@ class Tracker(StateFeedbackController):
         p, vw, a_now = self._ref_world(t, ref)
         _, _, a_lead = self._ref_world(t + self.lead_s, ref)
         vb = rot2(p[2]).T @ vw[0:2]
-        x_ref = np.r_[p, vb, vw[2]]
+        x_ref = np.concatenate((p, vb, [vw[2]]))
         a_now, a_lead = a_now + a_f, a_lead + a_f
         return x_ref, self._ff_thrust(x[2], a_now), self._ff_thrust(x[2], a_lead)
 
