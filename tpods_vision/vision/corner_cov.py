@@ -4,8 +4,10 @@ The whole-tag fit (:func:`~tpods_vision.vision.detection.refine.fit_tag_model`) 
 the pixels inside the quiet zone as ``I = a + sum_k b_k M_k(G p) + n``: the tag's known
 code texture M_k (blur levels k) seen through the homography G (8 parameters, model
 cells <- normalised undistorted pixels), black level a and blur weights b_k >= 0
-linear. At its solution this module evaluates the model once more (the compiled pass
-:func:`~tpods_vision.vision.detection._kernels.model_accumulate`) and forms the
+linear. At its solution this module evaluates the model once more, on the fit's own
+pixels and N x N sub-samples (:func:`~tpods_vision.vision.detection.refine.tag_samples`,
+N from ``refine.MODEL_SPACING_CELLS``; the compiled pass
+:func:`~tpods_vision.vision.detection._kernels.model_accumulate`), and forms the
 Gauss-Newton covariance of the 8 + 1 + K' unknowns (K' the blur weights the NNLS keeps
 positive),
 
@@ -67,12 +69,6 @@ class FitCovariance:
     dof: int
 
 
-def _subsamples(side_px: float) -> int:
-    """Sub-samples per pixel axis: spacing <= 0.13 cell along the shortest side (the
-    whole-tag fit's bound of its original form), 2..8."""
-    return int(np.clip(np.ceil(8.0 / (0.13 * side_px)), 2, 8))
-
-
 def fit_covariance(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
                    intrinsics: CameraIntrinsics | None = None, floor_px: float = 0.0,
                    margin_px: float = 0.75, min_side_px: float = 8.0
@@ -94,42 +90,15 @@ def fit_covariance(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
     sides = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)
     if sides.min() < min_side_px:
         return None
-    h, w = gray.shape
-    cu = refine._normalised(c, intrinsics)
-    H = refine._homography(refine._Q_BLACK, cu)
-    s = 8.0 + 2.0 * refine.MODEL_QUIET_CELLS
-    outer = np.array([[0.0, 0.0], [s, 0.0], [s, s], [0.0, s]])
-    op = cv2.perspectiveTransform(outer.reshape(-1, 1, 2), H).reshape(-1, 2)
-    if not np.all(np.isfinite(op)):
+    # the fit's own pixels and sub-samples (refine.tag_samples: N from
+    # refine.MODEL_SPACING_CELLS, as the fit that gave the corners)
+    ts = refine.tag_samples(gray, c, intrinsics, margin_px)
+    if ts is None:
         return None
-    opd = refine._distort(op, intrinsics)
-    x0, y0 = np.floor(opd.min(axis=0)).astype(int)
-    x1, y1 = np.ceil(opd.max(axis=0)).astype(int)
-    if x0 < 0 or y0 < 0 or x1 >= w or y1 >= h:
-        return None
-    xs, ys = np.meshgrid(np.arange(x0, x1 + 1), np.arange(y0, y1 + 1))
-    pix = np.column_stack([xs.ravel(), ys.ravel()])
-    pu = refine._undistorted_block(intrinsics, 1, x0, y0, x1, y1).reshape(-1, 2)
-    inside = np.ones(len(pix), dtype=bool)
-    mid = op.mean(axis=0)
-    for i in range(4):
-        a, b = op[i], op[(i + 1) % 4]
-        d = (b - a) / np.linalg.norm(b - a)
-        n = np.array([-d[1], d[0]])
-        if n @ (mid - a) < 0:
-            n = -n
-        inside &= (pu - a) @ n > margin_px
-    pix = pix[inside]
-    P = len(pix)
-    if P < 64:
-        return None
-    img = gray[pix[:, 1], pix[:, 0]].astype(np.float64)
-    N = _subsamples(float(sides.min()))
-    sub = refine._undistorted_block(intrinsics, N, x0, y0, x1, y1).reshape(-1, N * N, 2)
-    c0, s0 = cu.mean(axis=0), 0.5 * float(sides.mean())
+    P, N, H, img, sx, sy = ts.pixels, ts.n_sub, ts.H_img_q, ts.img, ts.sx, ts.sy
+    c0, s0 = ts.c0, ts.s0
     Tn = np.array([[1.0 / s0, 0.0, -c0[0] / s0], [0.0, 1.0 / s0, -c0[1] / s0],
                    [0.0, 0.0, 1.0]])
-    sx, sy = ((sub[inside].reshape(-1, 2) - c0) / s0).T
     G = np.linalg.inv(Tn @ H)
     G = G / G[2, 2]
     tex = refine._model_texture(int(tag_id))

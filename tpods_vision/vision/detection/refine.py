@@ -5,6 +5,8 @@ ArUco order, pixel centres at integers (OpenCV).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 from scipy.optimize import nnls
@@ -225,6 +227,119 @@ def _homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return (h / h[8]).reshape(3, 3)
 
 
+def model_subsamples(min_side_px: float) -> int:
+    """Sub-samples N per pixel axis of the whole-tag fit: a spacing of at most
+    ``MODEL_SPACING_CELLS`` cell along the tag's shortest side ``min_side_px``,
+    ``N = clip(ceil(8 / (MODEL_SPACING_CELLS min_side_px)), 2, 8)``."""
+    return int(np.clip(np.ceil(8.0 / (MODEL_SPACING_CELLS * min_side_px)), 2, 8))
+
+
+@dataclass(frozen=True)
+class TagSamples:
+    """The pixels and sub-samples of one tag that the whole-tag fit uses
+    (:func:`tag_samples`).
+
+    Attributes
+    ----------
+    n_sub : int
+        Sub-samples N per pixel axis.
+    corners_u : ndarray (4, 2)
+        The corners undistorted (ideal pixels of the same K).
+    H_img_q : ndarray (3, 3)
+        Homography from model cells (:data:`_Q_BLACK`) to undistorted pixels.
+    img : ndarray (P,)
+        Grey levels of the P pixels used, block order (row-major from (x0, y0)).
+    sx, sy : ndarray (P N^2,)
+        Their sub-samples, undistorted and normalised about the tag,
+        ``(p - c0) / s0``, pixel-major.
+    sx_c, sy_c : ndarray (P,)
+        Their centres, normalised the same way.
+    c0 : ndarray (2,)
+        Mean of the undistorted corners.
+    s0 : float
+        Half the mean side [px].
+    """
+
+    n_sub: int
+    corners_u: np.ndarray
+    H_img_q: np.ndarray
+    img: np.ndarray
+    sx: np.ndarray
+    sy: np.ndarray
+    sx_c: np.ndarray
+    sy_c: np.ndarray
+    c0: np.ndarray
+    s0: float
+
+    @property
+    def pixels(self) -> int:
+        """P."""
+        return len(self.img)
+
+
+def tag_samples(gray: np.ndarray, corners_px: np.ndarray,
+                intrinsics: CameraIntrinsics | None, margin_px: float,
+                subsamples: int | None = None) -> TagSamples | None:
+    """The whole-tag fit's data for corners ``corners_px`` (4, 2) (distorted pixels,
+    finite, sides >= 8 px): the pixels whose centre lies more than ``margin_px`` inside
+    the quiet zone's outer border (undistorted: the four lines of the border's image
+    under the corners' homography), their grey levels and their N x N sub-samples
+    (N = ``subsamples`` or :func:`model_subsamples`), undistorted and normalised about
+    the tag. None when the border's image is not finite, the block of pixels around it
+    touches the image border, or fewer than 64 pixels are inside. The compiled gather
+    (``_kernels.fit_samples``) when :data:`_FAST_MODEL`, else NumPy: the same numbers
+    (the same operations per element)."""
+    c = np.asarray(corners_px, dtype=np.float64)
+    sides = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)
+    h, w = gray.shape
+    N = int(subsamples or model_subsamples(float(sides.min())))
+    cu = _normalised(c, intrinsics)
+    H_img_q = _homography(_Q_BLACK, cu)
+    s = 8.0 + 2.0 * MODEL_QUIET_CELLS
+    outer = np.array([[0.0, 0.0], [s, 0.0], [s, s], [0.0, s]])
+    op = cv2.perspectiveTransform(outer.reshape(-1, 1, 2), H_img_q).reshape(-1, 2)
+    if not np.all(np.isfinite(op)):
+        return None
+    opd = _distort(op, intrinsics)
+    x0, y0 = np.floor(opd.min(axis=0)).astype(int)
+    x1, y1 = np.ceil(opd.max(axis=0)).astype(int)
+    if x0 < 0 or y0 < 0 or x1 >= w or y1 >= h:
+        return None
+    pu = _undistorted_block(intrinsics, 1, x0, y0, x1, y1).reshape(-1, 2)
+    mid = op.mean(axis=0)
+    lines = np.empty((4, 4))
+    for i in range(4):
+        a, b = op[i], op[(i + 1) % 4]
+        d = (b - a) / np.linalg.norm(b - a)
+        n = np.array([-d[1], d[0]])
+        if n @ (mid - a) < 0:
+            n = -n
+        lines[i] = n[0], n[1], a[0], a[1]
+    sub_all = _undistorted_block(intrinsics, N, x0, y0, x1, y1).reshape(-1, N * N, 2)
+    # Sub-sample coordinates normalised about the tag (conditioning of the 8 unknowns).
+    c0, s0 = cu.mean(axis=0), 0.5 * float(sides.mean())
+    if _FAST_MODEL and _kernels is not None:
+        img, sx, sy, sx_c, sy_c = _kernels.fit_samples(
+            gray, np.ascontiguousarray(pu), np.ascontiguousarray(sub_all), int(x0), int(y0),
+            int(x1 - x0 + 1), lines, float(margin_px), float(c0[0]), float(c0[1]), s0)
+    else:
+        inside = np.ones(len(pu), dtype=bool)
+        for nx, ny, ax, ay in lines:
+            inside &= (pu[:, 0] - ax) * nx + (pu[:, 1] - ay) * ny > margin_px
+        idx = np.flatnonzero(inside)
+        bw = x1 - x0 + 1                  # pixels of the block, row-major
+        img = gray[y0 + idx // bw, x0 + idx % bw].astype(np.float64)
+        sub_u = sub_all[idx]
+        sx = ((sub_u[:, :, 0] - c0[0]) / s0).ravel()
+        sy = ((sub_u[:, :, 1] - c0[1]) / s0).ravel()
+        pc = pu[idx]
+        sx_c = (pc[:, 0] - c0[0]) / s0
+        sy_c = (pc[:, 1] - c0[1]) / s0
+    if len(img) < 64:
+        return None
+    return TagSamples(N, cu, H_img_q, img, sx, sy, sx_c, sy_c, c0, s0)
+
+
 def reserve_model_cache(tag_ids: int, grid_points: int | None = None) -> None:
     """Let the whole-tag fit's caches hold at least ``tag_ids`` tag ids' model textures
     (10.6 MB an id: planes and interleaved texture) and, with ``grid_points``,
@@ -312,60 +427,18 @@ def fit_tag_model(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
     sides = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)
     if sides.min() < min_side_px or not np.all(np.isfinite(c)):
         return c
-    h, w = gray.shape
     R = MODEL_PX_PER_CELL
     off = MODEL_QUIET_CELLS - 1 + _MODEL_PAD_CELLS     # model cells -> texture cells
     planes = _model_planes(int(tag_id))
-    # Sub-samples per pixel axis: spacing at most 0.13 cell along the shortest side
-    # (0.16 cell gave 0.01 px corner biases on oblique flat renders, 0.13 cell 0.002).
-    N = int(subsamples or np.clip(np.ceil(8.0 / (MODEL_SPACING_CELLS * sides.min())), 2, 8))
-    cu = _normalised(c, intrinsics)
-    H_img_q = _homography(_Q_BLACK, cu)
-    s = 8.0 + 2.0 * MODEL_QUIET_CELLS
-    outer = np.array([[0.0, 0.0], [s, 0.0], [s, s], [0.0, s]])
-    op = cv2.perspectiveTransform(outer.reshape(-1, 1, 2), H_img_q).reshape(-1, 2)
-    if not np.all(np.isfinite(op)):
+    # Sub-samples per pixel axis: spacing at most MODEL_SPACING_CELLS along the shortest
+    # side (0.16 cell gave 0.01 px corner biases on oblique flat renders, 0.13 cell 0.002).
+    ts = tag_samples(gray, c, intrinsics, margin_px, subsamples)
+    if ts is None:
         return c
-    opd = _distort(op, intrinsics)
-    x0, y0 = np.floor(opd.min(axis=0)).astype(int)
-    x1, y1 = np.ceil(opd.max(axis=0)).astype(int)
-    if x0 < 0 or y0 < 0 or x1 >= w or y1 >= h:
-        return c
-    pu = _undistorted_block(intrinsics, 1, x0, y0, x1, y1).reshape(-1, 2)
-    mid = op.mean(axis=0)
-    lines = np.empty((4, 4))
-    for i in range(4):
-        a, b = op[i], op[(i + 1) % 4]
-        d = (b - a) / np.linalg.norm(b - a)
-        n = np.array([-d[1], d[0]])
-        if n @ (mid - a) < 0:
-            n = -n
-        lines[i] = n[0], n[1], a[0], a[1]
-    sub_all = _undistorted_block(intrinsics, N, x0, y0, x1, y1).reshape(-1, N * N, 2)
-    # Sub-sample coordinates normalised about the tag (conditioning of the 8 unknowns).
-    c0, s0 = cu.mean(axis=0), 0.5 * float(sides.mean())
+    N, cu, H_img_q, c0, s0 = ts.n_sub, ts.corners_u, ts.H_img_q, ts.c0, ts.s0
+    img, sx, sy, sx_c, sy_c = ts.img, ts.sx, ts.sy, ts.sx_c, ts.sy_c
+    npix = ts.pixels
     fast = _FAST_MODEL and _kernels is not None
-    if fast:
-        img, sx, sy, sx_c, sy_c = _kernels.fit_samples(
-            gray, np.ascontiguousarray(pu), np.ascontiguousarray(sub_all), int(x0), int(y0),
-            int(x1 - x0 + 1), lines, float(margin_px), float(c0[0]), float(c0[1]), s0)
-        npix = len(img)
-    else:
-        inside = np.ones(len(pu), dtype=bool)
-        for nx, ny, ax, ay in lines:
-            inside &= (pu[:, 0] - ax) * nx + (pu[:, 1] - ay) * ny > margin_px
-        idx = np.flatnonzero(inside)
-        npix = len(idx)
-        bw = x1 - x0 + 1                  # pixels of the block, row-major
-        img = gray[y0 + idx // bw, x0 + idx % bw].astype(np.float64)
-        sub_u = sub_all[idx]
-        sx = ((sub_u[:, :, 0] - c0[0]) / s0).ravel()
-        sy = ((sub_u[:, :, 1] - c0[1]) / s0).ravel()
-        pc = pu[idx]
-        sx_c = (pc[:, 0] - c0[0]) / s0
-        sy_c = (pc[:, 1] - c0[1]) / s0
-    if npix < 64:
-        return c
     Tn = np.array([[1.0 / s0, 0.0, -c0[0] / s0], [0.0, 1.0 / s0, -c0[1] / s0], [0, 0, 1.0]])
     # the coarse steps' samples: the pixel centres (they pay from N = 3: at N = 2 a
     # coarse step costs about what the fine step it saves does)
