@@ -69,8 +69,9 @@ def timed_run(sc, pipeline: bool = True, fast_render: bool = True, compiled: boo
     ``overlap`` False: the loop as before issue 20's overlap pass: the renderer's one-off
     resources built in the first frame (``Renderer.prepare_resources``), the images
     formed before the capture returns (``VisionSensor.defer_formation``), the draw
-    calls holding the GIL (``Renderer.draw_without_gil``) and Python's 5 ms switch
-    interval (``ClosedLoopRunner.switch_interval_s``); the same bits."""
+    calls holding the GIL (``Renderer.draw_without_gil``), Python's 5 ms switch
+    interval (``ClosedLoopRunner.switch_interval_s``) and every camera's ground truth
+    computed (``VisionSensor.observer_truth_only``); the same bits."""
     from tpods_vision.rendering import imaging
     from tpods_vision.rendering.renderer import Renderer
 
@@ -82,13 +83,14 @@ def timed_run(sc, pipeline: bool = True, fast_render: bool = True, compiled: boo
     saved = (Renderer.reuse_still, Renderer.prefetch_noise, imaging.COMPILED,
              Plant.unrolled_step, ThrusterBank.lean_step, VisionSensor.observer_cameras_only,
              Renderer.prepare_resources, VisionSensor.defer_formation,
-             Renderer.draw_without_gil, ClosedLoopRunner.switch_interval_s)
+             Renderer.draw_without_gil, ClosedLoopRunner.switch_interval_s,
+             VisionSensor.observer_truth_only)
     Renderer.reuse_still = Renderer.prefetch_noise = bool(fast_render)
     imaging.COMPILED = Plant.unrolled_step = ThrusterBank.lean_step = bool(compiled)
     VisionSensor.observer_cameras_only = bool(observer_only)
     if not overlap:
         Renderer.prepare_resources = VisionSensor.defer_formation = False
-        Renderer.draw_without_gil = False
+        Renderer.draw_without_gil = VisionSensor.observer_truth_only = False
         ClosedLoopRunner.switch_interval_s = None
     try:
         c0, w0 = cpu_seconds(), time.perf_counter()
@@ -99,7 +101,8 @@ def timed_run(sc, pipeline: bool = True, fast_render: bool = True, compiled: boo
         (Renderer.reuse_still, Renderer.prefetch_noise, imaging.COMPILED,
          Plant.unrolled_step, ThrusterBank.lean_step, VisionSensor.observer_cameras_only,
          Renderer.prepare_resources, VisionSensor.defer_formation,
-         Renderer.draw_without_gil, ClosedLoopRunner.switch_interval_s) = saved
+         Renderer.draw_without_gil, ClosedLoopRunner.switch_interval_s,
+         VisionSensor.observer_truth_only) = saved
     return o, cpu / max(wall, 1e-9), cpu
 
 
@@ -217,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
         for key, what in (("overlap_speedup", "now / previous (one-off resources in "
                                               "the first frame, images formed before "
                                               "the capture returns, draws with the "
-                                              "GIL, 5 ms switch interval)"),
+                                              "GIL, 5 ms switch interval, every "
+                                              "camera's truth)"),
                           ("pipeline_speedup", "pipelined / sequential"),
                           ("speedup_vs_baseline", "all on / baseline (pipeline, still-camera "
                                                   "reuse, noise ahead off)"),

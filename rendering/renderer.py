@@ -860,7 +860,8 @@ class Renderer:
     # ----------------------------------------------------------------- public API
     def render(self, scene: SceneConfig, t: float = 0.0,
                rng: np.random.Generator | None = None,
-               cameras: Iterable[str] | None = None, truth: bool = True) -> RenderResult:
+               cameras: Iterable[str] | None = None,
+               truth: bool | Iterable[str] = True) -> RenderResult:
         """Render all cameras of all modules of ``scene`` at time ``t`` [s].
 
         Module states in ``scene`` hold at ``t`` (mid-exposure); during the exposure
@@ -883,6 +884,10 @@ class Renderer:
             False: no ground truth (``truth`` and ``frameset.truth`` are None; the
             images are the same bits), for callers that never read it (the swarm
             loop's sensor: at 64 cameras the truth was ~20 % of the render's CPU).
+            A collection of camera names: the truth of those of the rendered cameras
+            only (``truth["cameras"]`` holds them; each the same as in a full truth),
+            for callers that read some cameras' truth (the closed loop: its
+            observer's, for the corner errors).
 
         Returns
         -------
@@ -896,8 +901,8 @@ class Renderer:
         return self._finish(self._submit(scene, t, rng, cameras, truth=truth))
 
     def render_deferred(self, scene: SceneConfig, t: float = 0.0,
-                        cameras: Iterable[str] | None = None, truth: bool = True
-                        ) -> DeferredRender:
+                        cameras: Iterable[str] | None = None,
+                        truth: bool | Iterable[str] = True) -> DeferredRender:
         """:meth:`render` in two halves: the rasterisation and read-back now (this
         thread: the GL context's), the images' formation (distortion, box filter,
         vignetting, noise) left running on the pool; the returned
@@ -929,7 +934,8 @@ class Renderer:
             yield self._finish(pending)
 
     def _submit(self, scene: SceneConfig, t: float, rng: np.random.Generator | None,
-                cameras: Iterable[str] | None = None, truth: bool = True) -> tuple:
+                cameras: Iterable[str] | None = None,
+                truth: bool | Iterable[str] = True) -> tuple:
         """Rasterise and read back one instant; image formation queued (see render)."""
         for f in self._inflight:        # a deferred render's formation still running
             f.result()
@@ -983,14 +989,18 @@ class Renderer:
         still = {c: self._pool.submit(expose, reuse[c], self.cfg.sensor, rngs[c])
                  for c in reuse}
         out_cams = cams if slots is None else [cams[i] for i in slots]
-        want_truth = truth
+        truth_cams = out_cams
+        if not isinstance(truth, bool):       # some cameras' truth only
+            names = set(truth)
+            truth_cams = [cam for cam in out_cams if cam.name in names]
+        want_truth = bool(truth) if isinstance(truth, bool) else True
         truth: list = [] if want_truth else [None, 0.0]
 
         def truth_now() -> None:    # while the rasteriser works (this thread is idle)
             if not want_truth:
                 return
             t1 = time.perf_counter()
-            truth.append(self._truth(scene, float(t), out_cams, T_w_b))
+            truth.append(self._truth(scene, float(t), truth_cams, T_w_b))
             truth.append(time.perf_counter() - t1)
 
         formed: list[Future] = []
@@ -1010,7 +1020,8 @@ class Renderer:
         futures = [still[c] if c in reuse else next(it) for c in want]
         if rng is None:
             self._prefetch_next(scene.seed, key_us, len(cams), drawn)
-        return scene, float(t), out_cams, T_w_b, futures, dict(self.last_timing), truth
+        return (scene, float(t), out_cams, T_w_b, futures, dict(self.last_timing), truth,
+                truth_cams)
 
     # ------------------------------------------------------------ noise prefetch
     def _noise_shape(self) -> tuple[int, ...] | None:
@@ -1134,12 +1145,12 @@ class Renderer:
         """Ground truth (this thread) and the formed images of a submitted instant
         (``record``: it becomes ``last_timing``; a deferred render's, finished on
         another thread, keeps its timing to itself)."""
-        scene, t, cams, T_w_b, futures, timing, early = job
+        scene, t, cams, T_w_b, futures, timing, early, truth_cams = job
         if early:       # computed while the raster ran (_submit)
             truth, timing["truth_s"] = early
         else:
             t1 = time.perf_counter()
-            truth = self._truth(scene, t, cams, T_w_b)
+            truth = self._truth(scene, t, truth_cams, T_w_b)
             timing["truth_s"] = time.perf_counter() - t1
         t2 = time.perf_counter()
         images = {cam.name: f.result() for cam, f in zip(cams, futures, strict=True)}

@@ -57,13 +57,15 @@ class RenderedFrameSource:
         return self.renderer.render(self.scene_fn(float(t)), float(t),
                                     cameras=cameras).frameset
 
-    def frames_deferred(self, t: float, cameras: Iterable[str] | None = None
-                        ) -> DeferredFrames:
+    def frames_deferred(self, t: float, cameras: Iterable[str] | None = None,
+                        truth_cameras: Iterable[str] | None = None) -> DeferredFrames:
         """:meth:`frames_at` whose images finish forming in the background
         (:meth:`Renderer.render_deferred`): this thread returns once the cameras are
-        rasterised; ``result()`` (any thread) waits for the images: the same bits."""
+        rasterised; ``result()`` (any thread) waits for the images: the same bits.
+        ``truth_cameras``: the ground truth of these cameras only (None: of all)."""
         return DeferredFrames(self.renderer.render_deferred(
-            self.scene_fn(float(t)), float(t), cameras=cameras))
+            self.scene_fn(float(t)), float(t), cameras=cameras,
+            truth=True if truth_cameras is None else tuple(truth_cameras)))
 
     def frames_iter(self, times: Iterable[float]) -> Iterator[FrameSet]:
         """Frame sets at ``times`` in order, pipelined (:meth:`Renderer.render_iter`);

@@ -86,6 +86,22 @@ def test_deferred_render_is_render(renderer) -> None:
         np.testing.assert_array_equal(got.images[cam], want.images[cam])
 
 
+def test_truth_of_some_cameras_is_their_full_truth(renderer) -> None:
+    """truth=<names>: those cameras' entries of the full truth, the same values."""
+    full = renderer.render(_scene(), 0.1).truth
+    names = ("m0/+x", "m0/-x", "m1/+y")
+    for t_kw in (names, list(names)):
+        got = renderer.render(_scene(), 0.1, truth=t_kw)
+        assert [c["name"] for c in got.truth["cameras"]] == list(names)
+        by_name = {c["name"]: c for c in full["cameras"]}
+        assert got.truth["cameras"] == [by_name[n] for n in names]
+        assert got.truth["modules"] == full["modules"]
+        assert len(got.images) == len(full["cameras"])       # every camera drawn
+    src = RenderedFrameSource(renderer, _scene())
+    fs = src.frames_deferred(0.1, truth_cameras=names).result()
+    assert [c["name"] for c in fs.truth["cameras"]] == list(names)
+
+
 def test_deferred_frames_resolve_on_another_thread(renderer) -> None:
     """The source's pending frame set, resolved on a worker thread, is frames_at's."""
     src = RenderedFrameSource(renderer, _scene())
@@ -108,11 +124,12 @@ def _loop(overlap: bool):
     sc = dataclasses.replace(sc, duration_s=0.6,
                              sensing=dataclasses.replace(sc.sensing, mode="vision"))
     saved = (Renderer.prepare_resources, VisionSensor.defer_formation,
-             Renderer.draw_without_gil, ClosedLoopRunner.switch_interval_s)
+             Renderer.draw_without_gil, ClosedLoopRunner.switch_interval_s,
+             VisionSensor.observer_truth_only)
     try:
         if not overlap:
             Renderer.prepare_resources = VisionSensor.defer_formation = False
-            Renderer.draw_without_gil = False
+            Renderer.draw_without_gil = VisionSensor.observer_truth_only = False
             ClosedLoopRunner.switch_interval_s = None
         switch = sys.getswitchinterval()
         runner = build_runner(sc, progress=False)
@@ -121,7 +138,8 @@ def _loop(overlap: bool):
         assert sys.getswitchinterval() == switch          # restored after the run
     finally:
         (Renderer.prepare_resources, VisionSensor.defer_formation,
-         Renderer.draw_without_gil, ClosedLoopRunner.switch_interval_s) = saved
+         Renderer.draw_without_gil, ClosedLoopRunner.switch_interval_s,
+         VisionSensor.observer_truth_only) = saved
     return out
 
 
@@ -134,6 +152,8 @@ def test_overlapped_loop_is_bit_identical() -> None:
     for k in ca:
         np.testing.assert_array_equal(ca[k], cb[k], err_msg=k)
     assert a.summary["detection_rate"] > 0.8
+    # the corner errors from the observer's truth only = from every camera's truth
+    assert a.summary["corner_rms_px"] == b.summary["corner_rms_px"] is not None
     for sa, sb in zip(a.snapshots, b.snapshots, strict=True):
         for cam in sa.images:
             np.testing.assert_array_equal(sa.images[cam], sb.images[cam])

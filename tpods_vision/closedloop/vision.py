@@ -92,6 +92,10 @@ class VisionSensor:
     #: so the loop's own thread goes on meanwhile; the same images (False: capture
     #: waits for them, as before)
     defer_formation: bool = True
+    #: with ``defer_formation``: ask the source for the ground truth of the observer's
+    #: cameras only (the corner errors read no other; the images and every camera's
+    #: truth that is computed are the same bits; False: every camera's truth)
+    observer_truth_only: bool = True
 
     def __init__(self, source: FrameSource, estimator: PoseEstimator, observer: int,
                  keep_images: bool = True):
@@ -101,6 +105,7 @@ class VisionSensor:
         self.keep_images = keep_images
         self._worker: ThreadPoolExecutor | None = None
         self._observer_cams: tuple[str, ...] | None = None
+        self._truth_cams: tuple[str, ...] | None = None   # the observer's camera names
         # the corner-error helper's module (_corner_sq) loaded while the loop is set
         # up, not in its first epoch (~10 ms); imported here, it imports this module
         import tpods_vision.closedloop.sensing  # noqa: F401
@@ -114,21 +119,28 @@ class VisionSensor:
         """The frame set at ``t`` and the wall time it took [s] (the frame source's
         thread: a GL renderer stays on the thread that owns its context). With
         ``defer_formation`` and a source that has ``frames_deferred``, a pending frame
-        set (an object with ``result() -> FrameSet``) that :meth:`process` resolves."""
+        set (an object with ``result() -> FrameSet``) that :meth:`process` resolves;
+        with ``observer_truth_only`` its ground truth is the observer's cameras'
+        (what :meth:`process` reads) from the second epoch on."""
         t0 = time.perf_counter()
         subset = self._observer_cams if self.observer_cameras_only else None
         deferred = getattr(self.source, "frames_deferred", None) \
             if self.defer_formation else None
-        if self.observer_cameras_only and self._observer_cams is None:
+        if self._truth_cams is None or (self.observer_cameras_only
+                                        and self._observer_cams is None):
             deferred = None            # the first epoch: the names from its frame set
         if deferred is not None:
-            fs = deferred(t, cameras=subset or None)
+            fs = deferred(t, cameras=subset or None,
+                          truth_cameras=self._truth_cams if self.observer_truth_only
+                          else None)
         elif subset:
             fs = self.source.frames_at(t, cameras=subset)
         else:
             fs = self.source.frames_at(t)
             if self._observer_cams is None and self.observer_cameras_only:
                 self._observer_cams = _subset_names(self.source, fs, self.observer)
+        if self._truth_cams is None:
+            self._truth_cams = tuple(f.camera for f in fs.for_module(self.observer))
         return fs, time.perf_counter() - t0
 
     def process(self, fs: FrameSet | PendingFrames,
