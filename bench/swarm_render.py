@@ -183,44 +183,8 @@ def run_one(config: str, n: int, duration: float, seed: int = 0,
             "load_1min": os.getloadavg()[0]}
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--n", type=int, default=16, help="modules (default 16)")
-    ap.add_argument("--duration", type=float, default=1.0, help="simulated s (default 1)")
-    ap.add_argument("--repeats", type=int, default=2, help="alternating rounds (default 2)")
-    ap.add_argument("--configs", nargs="+", default=["plain", "now", "cull", "goal-cull"],
-                    choices=list(CONFIGS))
-    ap.add_argument("--scenario", default=None,
-                    help="a shipped swarm scenario (e.g. formation-4) instead of the convoy")
-    ap.add_argument("--json", action="store_true", help="print one JSON object")
-    ap.add_argument("--one", choices=list(CONFIGS), help=argparse.SUPPRESS)
-    args = ap.parse_args(argv)
-    if args.n < 2:
-        print("swarm_render: error: --n: expected at least 2 modules", file=sys.stderr)
-        return 2
-    if not (np.isfinite(args.duration) and args.duration > 0):
-        print(f"swarm_render: error: --duration: expected a positive number of seconds, "
-              f"got {args.duration}", file=sys.stderr)
-        return 2
-    if args.repeats < 1:
-        print("swarm_render: error: --repeats: expected at least 1", file=sys.stderr)
-        return 2
-    if args.one:
-        print(json.dumps(run_one(args.one, args.n, args.duration, scenario=args.scenario)))
-        return 0
-    info = machine_info()
-    runs: dict[str, list[dict]] = {c: [] for c in args.configs}
-    for _ in range(args.repeats):
-        for c in args.configs:      # alternating, each in a fresh process
-            extra = ["--scenario", args.scenario] if args.scenario else []
-            p = subprocess.run([sys.executable, __file__, "--one", c, "--n", str(args.n),
-                                "--duration", repr(args.duration)] + extra,
-                               capture_output=True, text=True, check=False)
-            if p.returncode != 0:
-                print(f"swarm_render: error: config {c!r} failed:\n{p.stderr[-2000:]}",
-                      file=sys.stderr)
-                return 1
-            runs[c].append(json.loads(p.stdout.strip().splitlines()[-1]))
+def _rows(runs: dict[str, list[dict]]) -> list[dict]:
+    """Best (wall) run per config, its digests and the comparison with ``plain``."""
     best = {c: min(rs, key=lambda r: r["wall_s_per_sim_s"]) for c, rs in runs.items()}
     ref = best.get("plain")
     rows = []
@@ -232,28 +196,133 @@ def main(argv: list[str] | None = None) -> int:
                          speedup_vs_plain=(None if ref is None
                                            else ref["wall_s_per_sim_s"]
                                            / b["wall_s_per_sim_s"])))
+    return rows
+
+
+def scaling_rows(rows_by_n: dict[int, list[dict]]) -> list[dict]:
+    """Per config and N: cost per camera image and per detected tag, and both relative
+    to the first N (1.0 = linear in cameras, resp. in detected tags). CPU includes the
+    worker processes."""
+    out, first = [], {}
+    for n, rows in rows_by_n.items():
+        for r in rows:
+            f = first.setdefault(r["config"], r)
+            out.append({"config": r["config"], "n": n, "cameras": r["cameras"],
+                        "images_per_sim_s": r["images_per_sim_s"],
+                        "tags_per_sim_s": r["tags_per_sim_s"],
+                        "tags_per_image": r["tags_per_sim_s"] / max(r["images_per_sim_s"], 1),
+                        "cpu_s_per_sim_s": r["cpu_s_per_sim_s"],
+                        "cpu_ms_per_image": r["cpu_ms_per_image"],
+                        "cpu_ms_per_tag": r["cpu_ms_per_tag"],
+                        "per_image_vs_first": r["cpu_ms_per_image"] / f["cpu_ms_per_image"],
+                        "per_tag_vs_first": r["cpu_ms_per_tag"] / f["cpu_ms_per_tag"]})
+    return out
+
+
+def cost_model(scaling: list[dict]) -> list[dict]:
+    """Per config, the least-squares fit CPU [s/s] = a * images/s + b * tags/s over the
+    N values (a: ms per camera image, render and search; b: ms per detected tag, the
+    fits and PnP) and the largest relative residual: cost linear in images and tags
+    when the residuals are small, whatever the tags per image do."""
+    out = []
+    for c in dict.fromkeys(r["config"] for r in scaling):
+        rs = [r for r in scaling if r["config"] == c]
+        if len(rs) < 2:
+            continue
+        A = np.array([[r["images_per_sim_s"], r["tags_per_sim_s"]] for r in rs])
+        y = np.array([r["cpu_s_per_sim_s"] for r in rs])
+        ab = np.linalg.lstsq(A, y, rcond=None)[0]
+        out.append({"config": c, "ms_per_image": 1e3 * float(ab[0]),
+                    "ms_per_tag": 1e3 * float(ab[1]),
+                    "max_rel_residual": float(np.max(np.abs(A @ ab - y) / y))})
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, nargs="+", default=[16],
+                    help="modules (default 16; several: a scaling table too)")
+    ap.add_argument("--duration", type=float, default=1.0, help="simulated s (default 1)")
+    ap.add_argument("--repeats", type=int, default=2, help="alternating rounds (default 2)")
+    ap.add_argument("--configs", nargs="+", default=["plain", "now", "cull", "goal-cull"],
+                    choices=list(CONFIGS))
+    ap.add_argument("--scenario", default=None,
+                    help="a shipped swarm scenario (e.g. formation-4) instead of the convoy")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--one", choices=list(CONFIGS), help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if any(n < 2 for n in args.n):
+        print("swarm_render: error: --n: expected at least 2 modules", file=sys.stderr)
+        return 2
+    if not (np.isfinite(args.duration) and args.duration > 0):
+        print(f"swarm_render: error: --duration: expected a positive number of seconds, "
+              f"got {args.duration}", file=sys.stderr)
+        return 2
+    if args.repeats < 1:
+        print("swarm_render: error: --repeats: expected at least 1", file=sys.stderr)
+        return 2
+    if args.one:
+        print(json.dumps(run_one(args.one, args.n[0], args.duration, scenario=args.scenario)))
+        return 0
+    info = machine_info()
+    rows_by_n: dict[int, list[dict]] = {}
+    for n in args.n:
+        runs: dict[str, list[dict]] = {c: [] for c in args.configs}
+        for _ in range(args.repeats):
+            for c in args.configs:      # alternating, each in a fresh process
+                extra = ["--scenario", args.scenario] if args.scenario else []
+                p = subprocess.run([sys.executable, __file__, "--one", c, "--n", str(n),
+                                    "--duration", repr(args.duration)] + extra,
+                                   capture_output=True, text=True, check=False)
+                if p.returncode != 0:
+                    print(f"swarm_render: error: config {c!r} failed:\n{p.stderr[-2000:]}",
+                          file=sys.stderr)
+                    return 1
+                runs[c].append(json.loads(p.stdout.strip().splitlines()[-1]))
+        rows_by_n[n] = _rows(runs)
+    scaling = scaling_rows(rows_by_n) if len(rows_by_n) > 1 else []
+    model = cost_model(scaling)
     info["load_1min_end"] = os.getloadavg()[0]
     if args.json:
         emit_json({"machine": info, "n": args.n, "scenario": args.scenario,
-                   "duration_s": args.duration, "configs": rows})
+                   "duration_s": args.duration,
+                   "configs": [r for rows in rows_by_n.values() for r in rows],
+                   "scaling": scaling, "cost_model": model})
         return 0
     print(f"machine: {info}")
-    heads = ["config", "workers"] + [f"{s} s/s" for s in STAGES[:3]] + \
-        ["stages s/s", "wall s/s", "cpu s/s", "RTF", "vs plain", "same bits",
-         "goal err med/p95 mm", "other err med/p95 mm", "load"]
+    heads = ["config", "workers", "procs"] + [f"{s} s/s" for s in STAGES[:3]] + \
+        ["stages s/s", "wall s/s", "cpu s/s", "busiest worker cpu s/s", "RTF", "vs plain",
+         "same bits", "goal err med/p95 mm", "other err med/p95 mm", "load"]
 
     def err(e):
         return "-" if not e["n"] else f"{e['median_mm']:.3g} / {e['p95_mm']:.3g} ({e['n']})"
 
-    body = [[r["config"], r["workers"]] + [r["stages_s_per_sim_s"][s] for s in STAGES[:3]]
-            + [r["total_s_per_sim_s"], r["wall_s_per_sim_s"], r["cpu_s_per_sim_s"], r["rtf"],
-               r["speedup_vs_plain"], r["same_bits_as_plain"], err(r["err_goal"]),
-               err(r["err_other"]), r["load_1min"]]
-            for r in rows]
-    what = args.scenario or f"convoy of {args.n}"
-    print(table(heads, body, title=f"rendered swarm sensor, {what} ({rows[0]['cameras']} "
-                                   f"cameras), {args.duration:g} s simulated, best of "
-                                   f"{args.repeats} alternating (wall); CPU of the same run"))
+    for n, rows in rows_by_n.items():
+        body = [[r["config"], r["workers"], r["processes"]]
+                + [r["stages_s_per_sim_s"][s] for s in STAGES[:3]]
+                + [r["total_s_per_sim_s"], r["wall_s_per_sim_s"], r["cpu_s_per_sim_s"],
+                   r["pool_busiest_cpu_s_per_sim_s"] if r["processes"] else "-", r["rtf"],
+                   r["speedup_vs_plain"], r["same_bits_as_plain"], err(r["err_goal"]),
+                   err(r["err_other"]), r["load_1min"]]
+                for r in rows]
+        what = args.scenario or f"convoy of {n}"
+        print(table(heads, body, title=f"rendered swarm sensor, {what} ({rows[0]['cameras']} "
+                                       f"cameras), {args.duration:g} s simulated, best of "
+                                       f"{args.repeats} alternating (wall); CPU of the same "
+                                       f"run (with the worker processes)"))
+    if scaling:
+        print(table(["config", "N", "cams", "images/s", "tags/s", "tags/image", "cpu s/s",
+                     "cpu ms/image", "cpu ms/tag", "per image vs N0", "per tag vs N0"],
+                    [[r["config"], r["n"], r["cameras"], r["images_per_sim_s"],
+                      r["tags_per_sim_s"], r["tags_per_image"], r["cpu_s_per_sim_s"],
+                      r["cpu_ms_per_image"], r["cpu_ms_per_tag"], r["per_image_vs_first"],
+                      r["per_tag_vs_first"]] for r in scaling],
+                    title="cost against N: CPU per camera image and per detected tag "
+                          "(1.0 = linear in cameras / in tags)"))
+        print(table(["config", "ms per image", "ms per tag", "max rel residual"],
+                    [[m["config"], m["ms_per_image"], m["ms_per_tag"],
+                      m["max_rel_residual"]] for m in model],
+                    title="CPU = a * images + b * tags, least squares over N"))
     return 0
 
 

@@ -5,6 +5,7 @@ optional corner refinement of :mod:`.refine`.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 from dataclasses import replace
 
@@ -192,6 +193,7 @@ def _psf_fit(gray: np.ndarray, d: Detection, intrinsics: CameraIntrinsics | None
 
 
 _PUPIL_DETECTORS: dict[tuple, object] = {}
+_PUPIL_LOCK = threading.Lock()
 
 
 def _release_pupil_detectors() -> None:
@@ -231,17 +233,19 @@ def pupil_detector(family: str = "tag36h11", threads: int = 1, quad_decimate: fl
            float(decode_sharpening))
     if int(instance) != 0:
         key = key + (int(instance),)
-    if key not in _PUPIL_DETECTORS:
-        if not _PUPIL_DETECTORS:
-            import atexit
+    with _PUPIL_LOCK:       # two threads asking at once get one detector, none destroyed
+        det = _PUPIL_DETECTORS.get(key)
+        if det is None:
+            if not _PUPIL_DETECTORS:
+                import atexit
 
-            atexit.unregister(_release_pupil_detectors)   # registered once
-            atexit.register(_release_pupil_detectors)
-        _PUPIL_DETECTORS[key] = pupil_apriltags.Detector(
-            families=family, nthreads=int(threads), quad_decimate=float(quad_decimate),
-            quad_sigma=float(quad_sigma), refine_edges=int(bool(refine_edges)),
-            decode_sharpening=float(decode_sharpening))
-    return _PUPIL_DETECTORS[key]
+                atexit.unregister(_release_pupil_detectors)   # registered once
+                atexit.register(_release_pupil_detectors)
+            det = _PUPIL_DETECTORS[key] = pupil_apriltags.Detector(
+                families=family, nthreads=int(threads), quad_decimate=float(quad_decimate),
+                quad_sigma=float(quad_sigma), refine_edges=int(bool(refine_edges)),
+                decode_sharpening=float(decode_sharpening))
+    return det
 
 
 class AprilTagDetector(_RoiDetector):
