@@ -124,10 +124,11 @@ LM_FIELDS = ("est_rmse_pos_mm", "est_rmse_yaw_deg", "nees_mean", "goal_rms_mm")
 
 def lm_seeds(n: int, duration: float, seeds: list[int]) -> dict:
     """The projection path at ``n`` modules per seed with the reference numerics (the
-    compiled LM through BLAS and the numpy filter prediction:
-    ``ProjectionConfig(lm_loops=False, compiled_ekf=False)``) and the default ones (LM
-    without BLAS, compiled prediction): the pooled estimation figures and the mean goal
-    RMS of each run, their means +- sem over the seeds, and the largest relative
+    compiled LM through BLAS, the numpy filter prediction and projector geometry:
+    ``ProjectionConfig(lm_loops=False, compiled_ekf=False, compiled_projection=False)``)
+    and the default ones (LM without BLAS, compiled prediction and geometry): the pooled
+    estimation figures and the mean goal RMS of each run, their means +- sem over the
+    seeds, and the largest relative
     difference (both equal to rounding: a difference is the loop's sensitivity, not a
     bias)."""
     from tpods_vision.swarm.assemble import build_runner
@@ -139,7 +140,8 @@ def lm_seeds(n: int, duration: float, seeds: list[int]) -> dict:
         for loops in (False, True):
             sc = convoy_scenario(n, mode="vision", duration_s=duration, seed=seed)
             s = build_runner(sc, sensor_factory=build_projection_swarm(
-                sc, ProjectionConfig(lm_loops=loops, compiled_ekf=loops))).run().summary
+                sc, ProjectionConfig(lm_loops=loops, compiled_ekf=loops,
+                                    compiled_projection=loops))).run().summary
             g = [v["goal_rms_mm"] for v in s["goals"].values()]
             rows.append({"seed": seed, "lm_loops": loops,
                          **{k: float(s[k]) for k in LM_FIELDS[:3]},
@@ -259,8 +261,9 @@ def main(argv: list[str] | None = None) -> int:
                          "per N (alternating, best of 2)")
     ap.add_argument("--lm-seeds", type=int, nargs="+", default=None, metavar="SEED",
                     help="also the projection path with the reference numerics (BLAS LM, "
-                         "numpy filter prediction) vs the default (lm_loops, compiled_ekf) "
-                         "over these seeds, at the largest --n")
+                         "numpy filter prediction and projector geometry) vs the default "
+                         "(lm_loops, compiled_ekf, compiled_projection) over these seeds, "
+                         "at the largest --n")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
     if any(n < 2 for n in args.n):
@@ -324,8 +327,8 @@ def main(argv: list[str] | None = None) -> int:
                         + [f"{ms[k][0]:.4g} +- {ms[k][1]:.2g}" for k in LM_FIELDS])
         print(table(["seed", "numerics"] + list(LM_FIELDS), body,
                     title=f"projection path N = {lms['n']}: reference numerics (BLAS LM, "
-                          f"numpy prediction) vs compiled (LM loops, compiled prediction; "
-                          f"equal to rounding); max rel diff {lms['max_rel_diff']:.3g}"))
+                          f"numpy prediction and geometry) vs compiled (equal to "
+                          f"rounding); max rel diff {lms['max_rel_diff']:.3g}"))
     print(table(["N", "batched s/s", "per-module s/s", "speedup", "max |diff|"],
                 [[d["n"], d["batched_s_per_sim_s"], d["separate_s_per_sim_s"], d["speedup"],
                   d["max_state_diff"]] for d in dyn],

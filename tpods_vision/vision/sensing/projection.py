@@ -175,6 +175,12 @@ class ProjectionConfig:
         sub-steps, products as loops, equal to the numpy prediction to rounding; runs
         differ at rounding level, compared over seeds in bench/scaling.py
         ``--lm-seeds``); false: numpy.
+    compiled_projection : bool
+        The swarm sensor's projector (:func:`build_projection_swarm`) runs its
+        geometric tests (facing, in front, inside the monotonic radius) and transforms
+        compiled (``_projection_kernels.candidate_pairs``, products as loops: corners
+        equal to the numpy ones to rounding); false: numpy. The two-module sensors
+        always use numpy (their bits).
     compiled_occlusion : bool
         The occlusion ray casts compiled (:func:`segments_blocked_compiled`, the same
         booleans); false: :func:`segments_blocked_batch` in numpy.
@@ -191,6 +197,7 @@ class ProjectionConfig:
     compiled_pnp: bool = True
     lm_loops: bool = True
     compiled_ekf: bool = True
+    compiled_projection: bool = True
     compiled_occlusion: bool = True
 
     def __post_init__(self) -> None:
@@ -400,12 +407,17 @@ class CornerProjector:
     seed : int
         Scene seed (mounting errors, as the renderer's).
     cfg : ProjectionConfig, optional
+    compiled : bool
+        The geometric tests compiled (:meth:`_pairs_compiled`, equal to numpy to
+        rounding; the swarm sensor's, ``ProjectionConfig.compiled_projection``); false:
+        numpy (the two-module sensors keep their bits).
     """
 
     def __init__(self, n_modules: int, intrinsics: CameraIntrinsics,
                  rig: RigConfig | None = None, edge_m: float = 0.10, seed: int = 0,
                  cfg: ProjectionConfig | None = None, rolling_shutter=None,
-                 frame_height: int | None = None, row_offset: int = 0):
+                 frame_height: int | None = None, row_offset: int = 0,
+                 compiled: bool = False):
         self.cfg = cfg or ProjectionConfig()
         #: RollingShutterConfig (enabled) or None; rows of the full sensor-mode frame
         #: (``frame_height``; the processed window starts at ``row_offset``)
@@ -437,6 +449,18 @@ class CornerProjector:
         self.T_b_g = self._T_b_g
         self.tag_edge = np.array([s.edge_m for s in self.tags], dtype=np.float64)
         self.r_max = monotonic_radius(intrinsics.dist)
+        self._T_b_c = np.ascontiguousarray(self._T_b_c)
+        self._T_b_g = np.ascontiguousarray(self._T_b_g)
+        K = intrinsics.K
+        self._Kc = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], dtype=np.float64)
+        self._D5 = np.zeros(5)
+        d = np.asarray(intrinsics.D, dtype=np.float64).reshape(-1)
+        self._D5[:min(5, d.size)] = d[:5]
+        self._project_unit_depth(np.zeros((1, 2)))                 # numba's one-time load
+        self.compiled = bool(compiled)
+        if self.compiled:                                          # numba's one-time load
+            self._pairs_compiled(module_poses(np.zeros((self.n, 6)), self.edge_m),
+                                 np.zeros(0, dtype=np.intp), 0.0)
         if self.cfg.occlusion and self.cfg.compiled_occlusion:     # numba's one-time load
             segments_blocked_compiled(np.zeros((1, 3)), np.ones((1, 3)),
                                       np.eye(4)[None], np.ones((1, 1), dtype=bool), 0.05)
@@ -451,27 +475,15 @@ class CornerProjector:
             np.asarray(cameras, dtype=np.intp).reshape(-1)
         T_w_g = T_w_b[self.tag_module] @ self._T_b_g                 # (T, 4, 4)
         T_w_c = T_w_b[self.cam_module[cams]] @ self._T_b_c[cams]     # (C, 4, 4)
-        T_c_w = invert(T_w_c)
-        # every (camera, tag of another module) pair: cheap tests first
-        ci, ti = np.nonzero(self.cam_module[cams][:, None] != self.tag_module[None, :])
-        cam_w = T_w_c[ci, :3, 3]
-        centre_w = T_w_g[ti, :3, 3]
-        los = cam_w - centre_w
-        dist = np.linalg.norm(los, axis=1)
-        cosang = np.einsum("ni,ni->n", T_w_g[ti, :3, 2], los) / np.maximum(dist, 1e-300)
-        keep = cosang > max(0.0, math.cos(math.radians(cfg.max_view_angle_deg)) - 1e-15)
-        ci, ti, dist, cosang = ci[keep], ti[keep], dist[keep], cosang[keep]
-        T_c_g = T_c_w[ci] @ T_w_g[ti]                                 # (R, 4, 4)
-        p_c = self._corners_g[ti] @ np.swapaxes(T_c_g[:, :3, :], 1, 2)        # (R, 4, 3)
-        z = p_c[..., 2]
-        front = np.all(z > cfg.near_m, axis=1)
-        ci, ti, dist, cosang, p_c = ci[front], ti[front], dist[front], cosang[front], \
-            p_c[front]
-        xy = p_c[..., :2] / p_c[..., 2:3]
-        in_cover = np.all(np.hypot(xy[..., 0], xy[..., 1]) < self.r_max, axis=1)
+        cos_min = max(0.0, math.cos(math.radians(cfg.max_view_angle_deg)) - 1e-15)
+        if self.compiled:
+            ci, ti, dist, cosang, xy = self._pairs_compiled(T_w_b, cams, cos_min)
+            in_cover = np.ones(len(ci), dtype=bool)
+        else:
+            ci, ti, dist, cosang, xy, in_cover = self._pairs(T_w_g, T_w_c, cams, cos_min)
         n = len(ci)
-        uv = intr.project(np.column_stack([xy.reshape(-1, 2), np.ones(4 * n)])) \
-            .reshape(n, 4, 2) if n else np.zeros((0, 4, 2))
+        uv = self._project_unit_depth(xy.reshape(-1, 2)).reshape(n, 4, 2) if n \
+            else np.zeros((0, 4, 2))
         in_px = np.all((uv[..., 0] >= -0.5) & (uv[..., 0] <= intr.width - 0.5)
                        & (uv[..., 1] >= -0.5) & (uv[..., 1] <= intr.height - 0.5), axis=1)
         side = np.linalg.norm(uv - np.roll(uv, -1, axis=1), axis=2).min(axis=1) \
@@ -497,6 +509,58 @@ class CornerProjector:
         angle = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
         return ProjectedTags(camera=cams[ci], tag=ti, corners_px=uv, detected=detected,
                              occluded=occluded, distance_m=dist, view_angle_deg=angle)
+
+    def _project_unit_depth(self, xy: np.ndarray) -> np.ndarray:
+        """Pixels (M, 2) of the normalised points (x, y, 1): ``intrinsics.project``'s
+        ``cv2.projectPoints`` written out (``_projection_kernels.project_unit_depth``,
+        OpenCV's bits; tests/test_projection_compiled.py)."""
+        from tpods_vision.vision.sensing._projection_kernels import project_unit_depth
+
+        out = np.empty((len(xy), 2))
+        project_unit_depth(np.ascontiguousarray(xy, dtype=np.float64), self._Kc, self._D5,
+                           out)
+        return out
+
+    def _pairs(self, T_w_g: np.ndarray, T_w_c: np.ndarray, cams: np.ndarray,
+               cos_min: float):
+        """Every (camera position in ``cams``, tag of another module) pair facing the
+        camera (cosine > ``cos_min``) with its four corners in front: (ci, ti, distance,
+        cosine, normalised corners xy (R, 4, 2), inside the monotonic radius (R,))."""
+        cfg = self.cfg
+        T_c_w = invert(T_w_c)
+        # every (camera, tag of another module) pair: cheap tests first
+        ci, ti = np.nonzero(self.cam_module[cams][:, None] != self.tag_module[None, :])
+        cam_w = T_w_c[ci, :3, 3]
+        centre_w = T_w_g[ti, :3, 3]
+        los = cam_w - centre_w
+        dist = np.linalg.norm(los, axis=1)
+        cosang = np.einsum("ni,ni->n", T_w_g[ti, :3, 2], los) / np.maximum(dist, 1e-300)
+        keep = cosang > cos_min
+        ci, ti, dist, cosang = ci[keep], ti[keep], dist[keep], cosang[keep]
+        T_c_g = T_c_w[ci] @ T_w_g[ti]                                 # (R, 4, 4)
+        p_c = self._corners_g[ti] @ np.swapaxes(T_c_g[:, :3, :], 1, 2)        # (R, 4, 3)
+        z = p_c[..., 2]
+        front = np.all(z > cfg.near_m, axis=1)
+        ci, ti, dist, cosang, p_c = ci[front], ti[front], dist[front], cosang[front], \
+            p_c[front]
+        xy = p_c[..., :2] / p_c[..., 2:3]
+        in_cover = np.all(np.hypot(xy[..., 0], xy[..., 1]) < self.r_max, axis=1)
+        return ci, ti, dist, cosang, xy, in_cover
+
+    def _pairs_compiled(self, T_w_b: np.ndarray, cams: np.ndarray, cos_min: float):
+        """:meth:`_pairs` compiled (``_projection_kernels.candidate_pairs``, the pairs
+        inside the monotonic radius only): the same tests, products as loops (equal to
+        numpy to rounding)."""
+        from tpods_vision.vision.sensing._projection_kernels import candidate_pairs
+
+        cap = len(cams) * len(self.tags)
+        ci, ti = np.empty(cap, dtype=np.intp), np.empty(cap, dtype=np.intp)
+        dist, cosang, xy = np.empty(cap), np.empty(cap), np.empty((cap, 4, 2))
+        m = candidate_pairs(np.ascontiguousarray(T_w_b), np.ascontiguousarray(cams, np.intp),
+                            self.cam_module, self._T_b_c, self.tag_module, self._T_b_g,
+                            self._corners_g, float(cos_min), float(self.cfg.near_m),
+                            float(self.r_max), ci, ti, dist, cosang, xy)
+        return ci[:m], ti[:m], dist[:m], cosang[:m], xy[:m]
 
     def _rolling_shutter(self, states: np.ndarray, cam: np.ndarray, tag: np.ndarray,
                          uv: np.ndarray) -> np.ndarray:
@@ -979,7 +1043,8 @@ def build_projection_swarm(sc, cfg: ProjectionConfig | None = None):
     n = len(sc.modules)
     tag_map = build_tag_map(n, mcfg.rig, mcfg.module.edge_m)
     intr = replace(mcfg.camera, resolution=sc.sensing.resolution).intrinsics()
-    projector = CornerProjector(n, intr, mcfg.rig, mcfg.module.edge_m, sc.seed, cfg)
+    projector = CornerProjector(n, intr, mcfg.rig, mcfg.module.edge_m, sc.seed, cfg,
+                                compiled=cfg.compiled_projection)
     sigma = cfg.sigma_for(None)
 
     def factory(truth_at, allowed):
