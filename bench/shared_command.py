@@ -1,7 +1,8 @@
 """Closed loop with and without the target's shared command, per target model (issue 22).
 
 For each scenario (default ``sine`` and ``controlled-sine``) and each ``target_model``
-(cv, singer, imm) it runs the scenario twice, ``[shared_command]`` off and on (the
+(cv, singer, imm, oscillator; imm-oscillator: the IMM with the oscillator as its
+manoeuvring mode) it runs the scenario twice, ``[shared_command]`` off and on (the
 link's defaults: 50 ms latency, 10 % loss), and prints the chaser's tracking error (RMS
 over the second half, ``track_rms_mm``), the estimate's position RMSE, mean NEES, gated
 measurements and the link's counts, with the machine and the git commit. Both runs of a
@@ -28,6 +29,9 @@ from tpods_vision.closedloop.scenario import SharedCommand
 from tpods_vision.config import ConfigError
 from tpods_vision.report import emit_json, machine_info, table
 
+#: ``--models`` names that are not a ``target_model`` value (as ``tpods estimate --model``)
+MODEL_KEYS = {"imm-oscillator": {"target_model": "imm", "imm_manoeuvre_model": "oscillator"}}
+
 
 def run_pair(name: str, model: str, mode: str, duration: float, seed: int | None
              ) -> list[dict]:
@@ -36,7 +40,7 @@ def run_pair(name: str, model: str, mode: str, duration: float, seed: int | None
         sc = resolve_scenario(name)
         sc = dataclasses.replace(
             sc, duration_s=duration, seed=sc.seed if seed is None else seed,
-            estimator={**sc.estimator, "target_model": model},
+            estimator={**sc.estimator, **MODEL_KEYS.get(model, {"target_model": model})},
             sensing=dataclasses.replace(sc.sensing, mode=mode),
             shared_command=dataclasses.replace(sc.shared_command, enabled=shared)
             if sc.shared_command.enabled else SharedCommand(enabled=shared))
@@ -54,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", nargs="+", default=["sine", "controlled-sine"])
     ap.add_argument("--models", nargs="+", default=["cv", "singer", "imm"],
-                    choices=["cv", "singer", "imm"])
+                    choices=["cv", "singer", "imm", "oscillator", "imm-oscillator"])
     ap.add_argument("--mode", default="vision", choices=["vision", "mocap"])
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--seeds", type=int, nargs="+", default=[None])

@@ -17,7 +17,7 @@ from scipy.integrate import quad_vec, solve_ivp
 
 from tpods_vision.config import ConfigError, from_dict
 from tpods_vision.estimation.ekf import EstimatorConfig, RelativeEKF
-from tpods_vision.estimation.imm import make_filter
+from tpods_vision.estimation.imm import IMMRelativeEKF, make_filter, mode_configs
 from tpods_vision.estimation.measmodel import candidate
 from tpods_vision.estimation.model import (
     accel_terms,
@@ -140,8 +140,9 @@ def test_rk4_transition_matches_closed_form():
         assert np.abs(xn[idx] - Phi @ x[idx]).max() <= bound * np.abs(x[idx]).max()
 
 
-def test_jacobian_matches_finite_differences():
-    cfg = _cfg()
+@pytest.mark.parametrize("decay", [0.0, 2.0])
+def test_jacobian_matches_finite_differences(decay):
+    cfg = _cfg(osc_decay_per_s=decay)
     rng = np.random.default_rng(5)
     x = rng.standard_normal(cfg.dim_x) * 0.1
     x[cfg.accel_index + 4] = math.log(0.4)
@@ -267,11 +268,13 @@ def test_cli_oscillator_column(capsys):
     from tpods_vision.cli import main
 
     rc = main(["estimate", "--scenario", str(EST_DIR / "steps.toml"), "--runs", "2",
-               "--model", "cv", "--model", "oscillator", "--json"])
+               "--model", "cv", "--model", "oscillator", "--model", "imm-oscillator",
+               "--json"])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["target_model"] == ["cv", "oscillator"]
-    assert all(np.isfinite(out["rmse_pos_mm"])) and len(out["gated"]) == 2
+    assert out["target_model"] == ["cv", "oscillator", "imm-oscillator"]
+    assert all(np.isfinite(out["rmse_pos_mm"])) and len(out["gated"]) == 3
+    assert out["gated_modes"][0] is None and len(out["gated_modes"][2]) == 2
 
 
 @pytest.mark.slow
@@ -283,3 +286,44 @@ def test_oscillator_50_runs_consistent(name):
     assert r.nees_bounds[0] <= r.nees_mean <= r.nees_bounds[1]
     assert r.diverged == 0 and r.reinit == 0
     assert r.gated < 0.01 * r.accepted
+
+
+def test_quiet_mode_decays_as_singer():
+    """The oscillator IMM's quiet mode: a and j decay at beta = 1 / imm_quiet_tau_s, so
+    from j = 0 the acceleration follows the closed form a(t) = a0 e^{-beta t} when omega
+    is negligible (the Singer quiet mode's a), here integrated by solve_ivp."""
+    cfg = EstimatorConfig(target_model="imm", imm_manoeuvre_model="oscillator")
+    quiet, man = mode_configs(cfg)
+    assert quiet.target_model == man.target_model == "oscillator"
+    assert quiet.dim_x == man.dim_x == cfg.dim_x == 12
+    assert quiet.osc_decay_per_s == pytest.approx(1.0 / cfg.imm_quiet_tau_s)
+    i = quiet.accel_index
+    x0 = np.zeros(quiet.dim_x)
+    x0[:3] = (0.7, 0.0, 0.0)
+    x0[i:i + 2] = (0.01, -0.02)
+    x0[i + 4] = math.log(1e-4)
+    terms = accel_terms(quiet)
+    T = 1.5
+    sol = solve_ivp(lambda _t, y: f_cont(y, np.zeros(3), np.zeros(3), terms), (0.0, T), x0,
+                    method="DOP853", rtol=1e-12, atol=1e-15)
+    b = 1.0 / cfg.imm_quiet_tau_s
+    np.testing.assert_allclose(sol.y[i:i + 2, -1], x0[i:i + 2] * math.exp(-b * T), rtol=1e-6)
+
+
+def test_oscillator_imm_small_monte_carlo():
+    """4 runs: the IMM with the oscillator as its manoeuvring mode beats cv on the
+    sinusoid and stays within 10 % of cv on the static target (where the plain
+    oscillator pays for its extra states)."""
+    out = {}
+    for name in ("sinusoid", "static-0.5m"):
+        sc = load_scenario(str(EST_DIR / f"{name}.toml"))
+        for model in ("cv", "imm"):
+            est = replace(sc.estimator, target_model=model, imm_manoeuvre_model="oscillator")
+            r = run_montecarlo(replace(sc, estimator=est), 4)
+            assert r.diverged == 0
+            out[name, model] = r.rmse_pos_mm / r.raw_rmse_pos_mm
+    assert isinstance(make_filter(EstimatorConfig(target_model="imm",
+                                                  imm_manoeuvre_model="oscillator")),
+                      IMMRelativeEKF)
+    assert out["sinusoid", "imm"] < 0.8 * out["sinusoid", "cv"]
+    assert out["static-0.5m", "imm"] < 1.1 * out["static-0.5m", "cv"]

@@ -10,7 +10,7 @@ scenario file's ``[estimator]`` table.
 ``raw_rmse_pos_mm``, ``gated``, ``runs`` and more, see
 :meth:`tpods_vision.estimation.montecarlo.MCResult.summary`); for several, the same keys
 each holding a list in scenario order, plus ``scenario`` (the names). ``--model cv
---model singer`` (or ``imm``, ``oscillator``) runs every scenario once per
+--model singer`` (or ``imm``, ``oscillator``, ``imm-oscillator``) runs every scenario once per
 target-acceleration model (rows and list
 entries scenario by scenario, model by model; ``target_model`` names the model).
 ``gated`` counts the camera measurements each model's filter rejected at its gate (the
@@ -34,6 +34,9 @@ from tpods_vision.resources import config_dir
 
 SCENARIO_DIR = config_dir("estimate")
 DEFAULT_SCENARIOS = ("static-0.5m.toml", "static-1m.toml", "sinusoid.toml")
+#: ``--model`` names: the ``target_model`` values, and "imm-oscillator" (``target_model =
+#: "imm"`` with ``imm_manoeuvre_model = "oscillator"``)
+MODELS = ("cv", "singer", "imm", "oscillator", "imm-oscillator")
 JSON_KEYS = ("nees_mean", "nees_bounds", "nis_mean", "nis_bounds", "rmse_pos_mm",
              "rmse_yaw_deg", "raw_rmse_pos_mm", "gated", "runs")
 
@@ -46,8 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(default: the scenario's [scenario].runs)")
     parser.add_argument("--config", metavar="FILE", help="module TOML whose [estimator] "
                         "overrides configs/module.toml")
-    parser.add_argument("--model", action="append", choices=("cv", "singer", "imm",
-                                                          "oscillator"),
+    parser.add_argument("--model", action="append", choices=MODELS,
                         help="target-acceleration model (repeatable: one row per model and "
                         "scenario; default: [estimator] target_model)")
     parser.add_argument("--no-gyro", action="store_true", help="disable the gyro even if "
@@ -70,7 +72,9 @@ def run(args: argparse.Namespace) -> int:
         if args.no_gyro:
             sc = replace(sc, estimator=replace(sc.estimator, gyro_enabled=False))
         for model in (args.model or [sc.estimator.target_model]):
-            sc_m = replace(sc, estimator=replace(sc.estimator, target_model=model))
+            kw = ({"target_model": "imm", "imm_manoeuvre_model": "oscillator"}
+                  if model == "imm-oscillator" else {"target_model": model})
+            sc_m = replace(sc, estimator=replace(sc.estimator, **kw))
             results.append(run_montecarlo(sc_m, args.runs, plant, progress=True))
     if args.plot:
         plot_results(results, args.plot)

@@ -101,6 +101,15 @@ class EstimatorConfig:
         (both modes; mean sojourn 1 / (1 - p) updates).
     imm_p0_manoeuvre : float
         Manoeuvring mode's probability at (re)initialisation.
+    imm_manoeuvre_model : str
+        The IMM's manoeuvring mode: "singer" (default) or "oscillator" (then both modes
+        carry the oscillator's states; the quiet mode is the oscillator with ``a`` and
+        ``j`` decaying at 1 / ``imm_quiet_tau_s``, a white jerk of density 2
+        ``imm_quiet_accel_std_mps2``^2 / ``imm_quiet_tau_s`` and no white snap: the
+        Singer quiet mode's a, with theta carried unchanged).
+    osc_decay_per_s : float
+        A first-order decay [1/s] of the oscillator's a and j (0; the IMM's quiet mode
+        sets it).
     osc_zeta : float
         Damping ratio zeta of the "oscillator" model's acceleration (an assumption; the
         default 0 is the undamped limit, a random-phase sinusoid whose amplitude the
@@ -174,6 +183,9 @@ class EstimatorConfig:
     imm_p_stay: float = field(default=0.995, metadata=bounds(0.5, 1.0, hi_open=True))
     imm_p0_manoeuvre: float = field(default=0.1, metadata=bounds(0.0, 1.0,
                                                                   lo_open=True, hi_open=True))
+    imm_manoeuvre_model: str = field(default="singer",
+                                     metadata=choices("singer", "oscillator"))
+    osc_decay_per_s: float = field(default=0.0, metadata=bounds(0.0, 1.0e3))
     osc_zeta: float = field(default=0.0, metadata=bounds(0.0, 1.0, hi_open=True))
     osc_q_snap: float = field(default=1.0e-8, metadata=bounds(0.0, None))
     osc_q_jerk: float = field(default=0.0, metadata=bounds(0.0, None))
@@ -208,8 +220,10 @@ class EstimatorConfig:
 
     @property
     def oscillator(self) -> bool:
-        """Whether the state carries the oscillator's (a, j, theta) ("oscillator")."""
-        return self.target_model == "oscillator"
+        """Whether the state carries the oscillator's (a, j, theta) ("oscillator", or
+        "imm" with ``imm_manoeuvre_model = "oscillator"``)."""
+        return self.target_model == "oscillator" or (
+            self.target_model == "imm" and self.imm_manoeuvre_model == "oscillator")
 
     @property
     def dim_x(self) -> int:

@@ -9,7 +9,9 @@ Two :class:`~tpods_vision.estimation.filter.RelativeEKF` in the Singer state lay
   and tiny ``imm_quiet_accel_std_mps2`` (so a ~ 0, an acceleration mixed in from mode 1
   is forgotten within ~tau);
 * mode 1, manoeuvring: the "singer" model (``singer_tau_s``, ``singer_accel_std_mps2``,
-  ``singer_q_residual``).
+  ``singer_q_residual``), or with ``imm_manoeuvre_model = "oscillator"`` the oscillator
+  (:mod:`tpods_vision.estimation.oscillator`; both modes then carry its states, the quiet
+  one's a and j decaying at 1 / ``imm_quiet_tau_s``).
 
 IMM cycle per camera measurement (Blom & Bar-Shalom 1988; written from the algorithm,
 indices i -> j for the mode transition, Markov matrix Pi = [[p, 1-p], [1-p, p]] with
@@ -50,7 +52,16 @@ from tpods_vision.vision.measurement import PoseMeasurement
 
 
 def mode_configs(cfg: EstimatorConfig) -> tuple[EstimatorConfig, EstimatorConfig]:
-    """The quiet and manoeuvring modes' configs (both "singer" layouts, no own replay)."""
+    """The quiet and manoeuvring modes' configs (no own replay): both "singer" layouts, or
+    with ``imm_manoeuvre_model = "oscillator"`` both "oscillator" layouts (the quiet one
+    decaying, see :class:`EstimatorConfig`)."""
+    if cfg.imm_manoeuvre_model == "oscillator":
+        tq, sq = cfg.imm_quiet_tau_s, cfg.imm_quiet_accel_std_mps2
+        quiet = replace(cfg, target_model="oscillator", osc_decay_per_s=1.0 / tq,
+                        osc_q_jerk=2.0 * sq**2 / tq, osc_q_snap=0.0, osc_q_logfreq=0.0,
+                        osc_accel_std_mps2=sq, osc_jerk_std_mps3=sq / tq, history_s=0.0)
+        man = replace(cfg, target_model="oscillator", history_s=0.0)
+        return quiet, man
     quiet = replace(cfg, target_model="singer", singer_tau_s=cfg.imm_quiet_tau_s,
                     singer_accel_std_mps2=cfg.imm_quiet_accel_std_mps2,
                     singer_q_residual=cfg.singer_q_residual, history_s=0.0)

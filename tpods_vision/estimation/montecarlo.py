@@ -159,6 +159,14 @@ def load_scenario(path: str | None, estimator_base: EstimatorConfig | None = Non
     return sc
 
 
+def model_label(cfg: EstimatorConfig) -> str:
+    """The target model's name in reports: ``target_model``, "imm-oscillator" for the IMM
+    whose manoeuvring mode is the oscillator (``tpods estimate --model`` takes the same)."""
+    if cfg.target_model == "imm" and cfg.imm_manoeuvre_model == "oscillator":
+        return "imm-oscillator"
+    return cfg.target_model
+
+
 def step_accel(sc: ScenarioConfig, t: np.ndarray | float) -> np.ndarray:
     """World acceleration (..., 2) [m/s^2] of the "steps" profile at times ``t`` [s]."""
     t = np.asarray(t, dtype=np.float64)
@@ -403,7 +411,7 @@ def run_montecarlo(sc: Scenario, runs: int | None = None, plant: Plant | None = 
     settled = res.valid & (t_eval >= scn.settle_s)
     e_ro = rate_o[:, settled] - rel[:, eval_idx][:, settled, 5]
     return replace(res, rmse_rate_o_dps=float(np.rad2deg(np.sqrt(np.mean(e_ro**2)))),
-                   model=ecfg.target_model,
+                   model=model_label(ecfg),
                    gated_modes=None if gated_modes is None else tuple(int(v) for v in
                                                                       gated_modes))
 

@@ -38,39 +38,43 @@ import numpy as np
 @dataclass(frozen=True)
 class OscillatorTerms:
     """The oscillator's place in the state and its damping: ``i`` is the index of a_x
-    (a_y = i+1, j_x = i+2, j_y = i+3, theta = i+4), ``zeta`` the damping ratio."""
+    (a_y = i+1, j_x = i+2, j_y = i+3, theta = i+4), ``zeta`` the damping ratio,
+    ``decay`` an extra first-order decay beta [1/s] of both a and j (a' gains -beta a,
+    j' gains -beta j: the IMM's quiet mode, 0 otherwise)."""
 
     i: int
     zeta: float
+    decay: float = 0.0
 
 
 def osc_f(x: np.ndarray, ro: float, out: np.ndarray, terms: OscillatorTerms) -> None:
     """Add the oscillator's part of x' (module docstring) to ``out`` in place."""
-    i, z = terms.i, terms.zeta
+    i, z, b = terms.i, terms.zeta, terms.decay
     ax, ay, jx, jy, th = x[i:i + 5]
     w = math.exp(th)
     out[3] += ax
     out[4] += ay
-    out[i] = jx + ro * ay
-    out[i + 1] = jy - ro * ax
-    out[i + 2] = -w * w * ax - 2.0 * z * w * jx + ro * jy
-    out[i + 3] = -w * w * ay - 2.0 * z * w * jy - ro * jx
+    out[i] = jx - b * ax + ro * ay
+    out[i + 1] = jy - b * ay - ro * ax
+    out[i + 2] = -w * w * ax - (2.0 * z * w + b) * jx + ro * jy
+    out[i + 3] = -w * w * ay - (2.0 * z * w + b) * jy - ro * jx
     out[i + 4] = 0.0
 
 
 def osc_jac(x: np.ndarray, ro: float, A: np.ndarray, terms: OscillatorTerms) -> None:
     """Set the oscillator's entries of the Jacobian ``A`` = d x' / d x in place
     (d omega / d theta = omega)."""
-    i, z = terms.i, terms.zeta
+    i, z, b = terms.i, terms.zeta, terms.decay
     ax, ay, jx, jy, th = x[i:i + 5]
     w = math.exp(th)
+    d = -2.0 * z * w - b
     A[3, i] = A[4, i + 1] = 1.0
     A[i, i + 2] = A[i + 1, i + 3] = 1.0
+    A[i, i], A[i + 1, i + 1] = -b, -b
     A[i, i + 1], A[i, 5] = ro, ay
     A[i + 1, i], A[i + 1, 5] = -ro, -ax
-    A[i + 2, i], A[i + 2, i + 2], A[i + 2, i + 3], A[i + 2, 5] = -w * w, -2.0 * z * w, ro, jy
-    A[i + 3, i + 1], A[i + 3, i + 3], A[i + 3, i + 2], A[i + 3, 5] = (-w * w, -2.0 * z * w,
-                                                                      -ro, -jx)
+    A[i + 2, i], A[i + 2, i + 2], A[i + 2, i + 3], A[i + 2, 5] = -w * w, d, ro, jy
+    A[i + 3, i + 1], A[i + 3, i + 3], A[i + 3, i + 2], A[i + 3, 5] = -w * w, d, -ro, -jx
     A[i + 2, i + 4] = -2.0 * w * w * ax - 2.0 * z * w * jx
     A[i + 3, i + 4] = -2.0 * w * w * ay - 2.0 * z * w * jy
 
