@@ -414,7 +414,7 @@ def test_processes_same_bits(convoy4, plain):
     s = _sensor(convoy4, workers=2, processes=True)
     procs = list(s._procs)
     try:
-        assert s.processes and len(procs) == 2
+        assert s.processes and len(procs) == 1      # the first group in this thread
         assert _measure(s) == plain
         assert s.pool_cpu_sum_s >= s.pool_cpu_max_s > 0.0 and s.worker_cpu_s() > 0.0
     finally:
@@ -438,13 +438,18 @@ def test_processes_batched_same_bits(convoy4, workers):
 
 
 def test_process_worker_failure_is_reported(convoy4):
-    """An exception in a worker comes back as a RuntimeError with its traceback; close
-    is idempotent and stops the workers."""
+    """An exception in a worker comes back as a RuntimeError with its traceback, one
+    in this thread's group as itself, and the workers' streams stay in step (the next
+    epoch runs); close is idempotent and stops the workers."""
     s = _sensor(convoy4, workers=2, processes=True)
     procs = list(s._procs)
     try:
+        assert procs[0].observers == [1, 3]
         with pytest.raises(RuntimeError, match=r"swarm pose worker .*failed"):
-            s(0.0, {0: {1: np.zeros((3, 3))}})          # not a 4x4 pose
+            s(0.0, {1: {0: np.zeros((3, 3))}})          # not a 4x4 pose
+        with pytest.raises(ValueError):
+            s(0.1, {0: {1: np.zeros((3, 3))}})          # in this thread's group
+        assert sum(s(0.2, {}).detections.values()) > 0
     finally:
         s.close()
         s.close()

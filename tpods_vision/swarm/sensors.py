@@ -105,6 +105,25 @@ def _pose_stage(est, fs, o: int, predicted: Predicted | None, batched: bool) -> 
             est.last_timing.n_frames, est.last_detections)
 
 
+def _warm_up(est) -> None:
+    """Load a pose stage's compiled parts (the whole-tag fit's kernels, ~0.13 s CPU on
+    their first call in a process) before the first epoch: ``est``'s detector on a
+    synthetic frame (one 56 mm tag of an id it fits, 0.4 m ahead of an undistorted QVGA
+    camera, rendering of tpods_vision.testing.planar_tags). The detector keeps no state
+    and the caches gain that tag's texture: only the cost moves."""
+    from tpods_vision.testing.planar_tags import render_planar_tags
+    from tpods_vision.vision.camera import openmv_h7
+
+    ids = sorted(est.detector.fit_only if est.detector.fit_only else est.tag_map)
+    if not ids:
+        return
+    intr = openmv_h7("QVGA", distorted=False)
+    T_c_g = np.diag([1.0, -1.0, -1.0, 1.0])     # facing the camera
+    T_c_g[2, 3] = 0.4
+    est.detector.detect(render_planar_tags(intr, [(ids[0], 0.056, T_c_g)]), "",
+                        intrinsics=intr)
+
+
 class _ProcessGroup:
     """The pose stages of a group of observers in a worker process of their own.
 
@@ -215,6 +234,8 @@ def _worker_main() -> None:
             if msg[0] == "init":
                 _, ests, batched, (tags, points) = msg
                 refine.reserve_model_cache(tags, grid_points=points)
+                if ests:
+                    _warm_up(ests[min(ests)])
                 reply("ok", None)
                 continue
             _, t, frames, pred, last = msg
@@ -259,15 +280,16 @@ class RenderedSwarmSensor:
         does. False (default): ``PoseEstimator.estimate`` per observer.
 
     processes : bool
-        With ``workers`` > 1: run the groups in worker processes
-        (:class:`_ProcessGroup`) instead of threads. Threads share the interpreter's
-        lock, so the pose stages' Python and small-array NumPy work (the edge fit, the
-        fit's set-up, the ROI logic: about half of detection) runs one group at a time;
-        processes run it side by side, at the cost of sending each epoch's frames
-        (pickled, ~77 kB a QVGA frame) and starting the workers (about 2 s, once).
-        The same code on the same inputs: the same bits as threads (tests). The
-        estimators given stay in this process for the batched solve; their copies in
-        the workers detect.
+        With ``workers`` > 1: the first group runs in this thread and every other group
+        in a worker process of its own (:class:`_ProcessGroup`), instead of threads.
+        Threads share the interpreter's lock, so the pose stages' Python and
+        small-array NumPy work (the edge fit, the fit's set-up, the ROI logic: about
+        half of detection) runs one group at a time; processes run it side by side, at
+        the cost of sending each epoch's frames to the workers (pickled, ~77 kB a QVGA
+        frame) and starting them (about 2 s, once). The same code on the same inputs:
+        the same bits as threads (tests). The estimators given stay in this process
+        (the first group's detect here; the others' are used for the batched solve and
+        their copies in the workers detect).
 
     The epoch's ``detect_s`` and ``pnp_s`` are wall time: with ``workers`` > 1, the
     parallel section's elapsed time split in the ratio of the per-observer sums.
@@ -300,9 +322,10 @@ class RenderedSwarmSensor:
         self.pool_main_cpu_s = 0.0
         if self.processes:
             try:
-                for g in self.groups:       # all start, then all are waited for
+                for g in self.groups[1:]:   # all start, then all are waited for
                     self._procs.append(_ProcessGroup({o: self.estimators[o] for o in g},
                                                      self.batched_pnp))
+                _warm_up(self.estimators[self.groups[0][0]])    # while they start
                 for p in self._procs:
                     p.reply()
             except BaseException:
@@ -319,13 +342,21 @@ class RenderedSwarmSensor:
                 for o in observers]
 
     def _run_processes(self, fs, predicted: Predicted | None) -> list:
-        """Every group's pose stages in its worker process (see ``processes``)."""
+        """The first group's pose stages in this thread, every other group's in its
+        worker process at the same time (see ``processes``)."""
         c0 = time.thread_time()
         for p in self._procs:
             last = {o: self.estimators[o].last_poses(o) for o in p.observers} \
                 if self.batched_pnp else {}
             p.submit(fs, predicted, last)
-        replies, err = [], None
+        c1 = time.thread_time()
+        local, err = [], None
+        try:
+            local = self._run_group(fs, self.groups[0], predicted)
+        except Exception as e:  # noqa: BLE001 - raised once the workers have replied
+            err = e
+        c2 = time.thread_time()
+        replies = []
         for p in self._procs:       # every reply is taken (the streams stay in step)
             try:
                 replies.append(p.reply())
@@ -333,14 +364,14 @@ class RenderedSwarmSensor:
                 err = err or e
         if err is not None:
             raise err
-        cpu = [c for _, c in replies]
+        cpu = [c2 - c1] + [c for _, c in replies]
         self.pool_cpu_max_s += max(cpu)
         self.pool_cpu_sum_s += sum(cpu)
-        results = [r for res, _ in replies for r in res]
-        for r in results:       # this process's copies see what the workers detected
+        remote = [r for res, _ in replies for r in res]
+        for r in remote:        # this process's copies see what the workers detected
             self.estimators[r[0]].last_detections = r[6]
-        self.pool_main_cpu_s += time.thread_time() - c0
-        return results
+        self.pool_main_cpu_s += (c1 - c0) + (time.thread_time() - c2)
+        return local + remote
 
     def _solve_batched(self, results: list, t: float) -> list:
         """Observations -> measurements for every observer (``batched_pnp``)."""
