@@ -125,3 +125,26 @@ def test_lm_without_blas_equals_blas_lm_to_rounding(sigma):
     for i in range(0, 120, 7):
         ref = solve_single(obs[i], PnpConfig(), 0.0)
         np.testing.assert_allclose(b.planar[b.start[i]], ref.candidates[0].planar, atol=2e-6)
+
+
+def test_compiled_finish_equals_numpy_and_falls_back_when_singular():
+    """pnp_batch._finish_compiled (finish_batch) against _finish on refined candidates
+    (to rounding), and a singular J^T J through the numpy path (pinv)."""
+    from tpods_vision.vision.pnp_batch import _finish, _finish_compiled, solve_single_arrays
+
+    obs = observations(60, np.random.default_rng(5), 0.1)
+    cfg = PnpConfig()
+    sol, _ = solve_single_arrays(
+        np.array([o.corners_px for o in obs]), np.array([o.edge_m for o in obs]),
+        np.array([o.T_o_c for o in obs]), np.array([o.T_t_g for o in obs]),
+        obs[0].intrinsics.K, obs[0].intrinsics.D, cfg)
+    rng = np.random.default_rng(6)
+    J = rng.normal(size=(len(sol.T_o_t), 8, 6)) * 300.0
+    J[3, :, 5] = 0.0                                   # singular J^T J
+    r = rng.normal(size=(len(sol.T_o_t), 8)) * 0.1
+    a = _finish(sol.T_o_t, r, J, cfg)
+    b = _finish_compiled(sol.T_o_t, r, J, cfg)
+    ok = np.arange(len(J)) != 3
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_allclose(y[ok], x[ok], rtol=1e-9, atol=1e-20)
+        assert np.array_equal(x[3], y[3])               # the numpy path itself

@@ -598,3 +598,87 @@ def lm_batch_loops(P, Z, T_c_o, T0, Kc, D, max_iterations, T_out, r_out, J_out):
             if (not improved) or converged:
                 break
         T_out[c] = T
+
+
+@njit(cache=True, nogil=True)
+def finish_batch(T, r, J, sigma2, cov6_out, rms_out, pl_out, c3_out, ok_out):
+    """``pnp_batch._finish`` compiled, per candidate: cov6 = sigma^2 (J^T J)^-1
+    (Gauss-Jordan with partial pivoting; ok_out False where singular: the caller's
+    numpy path), symmetrised; rms = sqrt(2 mean(r^2)); the planar pose (x, y,
+    atan2(R10, R00)) and its covariance J3 cov6 J3^T (``pnp_batch._planar_batch``'s J3:
+    d(x, y) / d rho = rows 0-1 of R, d psi / d omega = (0, (R10 R02 - R00 R12) / den,
+    (R00 R11 - R10 R01) / den), den = R00^2 + R10^2), symmetrised. Products as loops:
+    equal to the numpy path to rounding."""
+    A = np.empty((6, 6))
+    Inv = np.empty((6, 6))
+    C = np.empty((6, 6))
+    J3 = np.zeros((3, 6))
+    M = np.empty((3, 6))
+    for c in range(T.shape[0]):
+        Jc = J[c]
+        for a in range(6):
+            for b in range(6):
+                s = 0.0
+                for k in range(8):
+                    s += Jc[k, a] * Jc[k, b]
+                A[a, b] = s
+                Inv[a, b] = 1.0 if a == b else 0.0
+        ok = True
+        for col in range(6):
+            p = col
+            best = abs(A[col, col])
+            for i in range(col + 1, 6):
+                if abs(A[i, col]) > best:
+                    best, p = abs(A[i, col]), i
+            if best == 0.0:
+                ok = False
+                break
+            if p != col:
+                for j in range(6):
+                    A[col, j], A[p, j] = A[p, j], A[col, j]
+                    Inv[col, j], Inv[p, j] = Inv[p, j], Inv[col, j]
+            piv = A[col, col]
+            for j in range(6):
+                A[col, j] /= piv
+                Inv[col, j] /= piv
+            for i in range(6):
+                if i != col:
+                    f = A[i, col]
+                    if f != 0.0:
+                        for j in range(6):
+                            A[i, j] -= f * A[col, j]
+                            Inv[i, j] -= f * Inv[col, j]
+        ok_out[c] = ok
+        if not ok:
+            continue
+        for a in range(6):
+            for b in range(6):
+                C[a, b] = 0.5 * (sigma2 * Inv[a, b] + sigma2 * Inv[b, a])
+                cov6_out[c, a, b] = C[a, b]
+        s = 0.0
+        for k in range(8):
+            s += r[c, k] * r[c, k]
+        rms_out[c] = math.sqrt(s / 8.0 * 2.0)
+        R = T[c]
+        pl_out[c, 0], pl_out[c, 1] = R[0, 3], R[1, 3]
+        pl_out[c, 2] = math.atan2(R[1, 0], R[0, 0])
+        den = R[0, 0] * R[0, 0] + R[1, 0] * R[1, 0]
+        for j in range(3):
+            J3[0, 3 + j] = R[0, j]
+            J3[1, 3 + j] = R[1, j]
+        J3[2, 1] = (R[1, 0] * R[0, 2] - R[0, 0] * R[1, 2]) / den
+        J3[2, 2] = (R[0, 0] * R[1, 1] - R[1, 0] * R[0, 1]) / den
+        for i in range(3):
+            for b in range(6):
+                s = 0.0
+                for k in range(6):
+                    s += J3[i, k] * C[k, b]
+                M[i, b] = s
+        for i in range(3):
+            for j in range(3):
+                s1 = 0.0
+                s2 = 0.0
+                for k in range(6):
+                    s1 += M[i, k] * J3[j, k]
+                    s2 += M[j, k] * J3[i, k]
+                c3_out[c, i, j] = 0.5 * (s1 + s2)

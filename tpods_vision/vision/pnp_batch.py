@@ -252,9 +252,18 @@ def _lm_compiled(b: _Batch, T0: np.ndarray, max_iterations: int, loops: bool = F
 
 
 def warm_up_compiled() -> None:
-    """Load (or compile) the compiled kernels (both LMs, IPPE) without solving anything
-    (empty batches): their one-time cost outside a loop."""
-    from tpods_vision.vision._pnp_kernels import ippe_square_batch, lm_batch, lm_batch_loops
+    """Load (or compile) the compiled kernels (both LMs, IPPE, the candidates' finish)
+    without solving anything (empty batches): their one-time cost outside a loop."""
+    from tpods_vision.vision._pnp_kernels import (
+        finish_batch,
+        ippe_square_batch,
+        lm_batch,
+        lm_batch_loops,
+    )
+
+    finish_batch(np.zeros((0, 4, 4)), np.zeros((0, 8)), np.zeros((0, 8, 6)), 1.0,
+                 np.zeros((0, 6, 6)), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3, 3)),
+                 np.zeros(0, dtype=np.bool_))
 
     for f in (lm_batch, lm_batch_loops):
         f(np.zeros((0, 4, 3)), np.zeros((0, 4, 2)), np.zeros((0, 4, 4)),
@@ -342,8 +351,9 @@ def solve_single_arrays(Z: np.ndarray, edge: np.ndarray, T_o_c: np.ndarray,
     T_t_g (n, 4, 4), one camera model (K, D); ``compiled_supported(cfg)`` must hold.
     IPPE compiled (:func:`_ippe_compiled`, OpenCV's bits), then the operations of
     :func:`solve_single_batch` on the same arrays (the same bits as
-    ``solve_single_batch(compiled=True)``; ``lm_loops``: the LM without BLAS, equal to
-    rounding, see :func:`_lm_compiled`). Returns the solutions and a mask (n,) of the
+    ``solve_single_batch(compiled=True)``; ``lm_loops``: the LM without BLAS and the
+    covariances / planar poses compiled, :func:`_finish_compiled`, equal to rounding,
+    see :func:`_lm_compiled`). Returns the solutions and a mask (n,) of the
     tags IPPE could not solve (degenerate: the caller's one-by-one path)."""
     n = len(Z)
     Z = np.asarray(Z, dtype=np.float64)
@@ -361,7 +371,7 @@ def solve_single_arrays(Z: np.ndarray, edge: np.ndarray, T_o_c: np.ndarray,
     P = (corners @ np.swapaxes(Tt[:, :3, :3], 1, 2) + Tt[:, None, :3, 3])[owner]
     b = _Batch(P, Z[owner], invert(T_o_c_k), K, D)
     T, r, J = _lm_compiled(b, T0, cfg.max_iterations, lm_loops)
-    cov6, rms, pl, c3 = _finish(T, r, J, cfg)
+    cov6, rms, pl, c3 = (_finish_compiled if lm_loops else _finish)(T, r, J, cfg)
     start = np.searchsorted(owner, np.arange(n + 1))
     order = np.arange(len(owner))
     for i in sel:                          # each tag's two candidates by RMS, stable
@@ -391,6 +401,23 @@ def _finish(T, r, J, cfg):
     cov6 = 0.5 * (cov6 + np.swapaxes(cov6, 1, 2))
     rms = np.sqrt(np.mean(r ** 2, axis=1) * 2.0)
     pl, c3 = _planar_batch(T, cov6)
+    return cov6, rms, pl, c3
+
+
+def _finish_compiled(T, r, J, cfg):
+    """:func:`_finish` compiled (``_pnp_kernels.finish_batch``, equal to rounding; the
+    candidates with a singular J^T J through :func:`_finish`)."""
+    from tpods_vision.vision._pnp_kernels import finish_batch
+
+    n = len(T)
+    cov6, rms = np.empty((n, 6, 6)), np.empty(n)
+    pl, c3 = np.empty((n, 3)), np.empty((n, 3, 3))
+    ok = np.empty(n, dtype=np.bool_)
+    finish_batch(np.ascontiguousarray(T), np.ascontiguousarray(r), np.ascontiguousarray(J),
+                 float(cfg.corner_sigma_px) ** 2, cov6, rms, pl, c3, ok)
+    if not ok.all():
+        bad = np.flatnonzero(~ok)
+        cov6[bad], rms[bad], pl[bad], c3[bad] = _finish(T[bad], r[bad], J[bad], cfg)
     return cov6, rms, pl, c3
 
 
