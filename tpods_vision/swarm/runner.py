@@ -234,6 +234,9 @@ class SwarmRunner:
             if m.observes:
                 self.allowed[i] = ({names.index(s) for s in m.sees} if m.sees is not None
                                    else set(range(n)) - {i})
+        self._allowed_mask = np.zeros((n, n), dtype=bool)     # [observer, target]
+        for o, tgs in self.allowed.items():
+            self._allowed_mask[o, sorted(tgs)] = True
         # goal frames: index, or -1 for the table
         self.goal_frame: dict[int, int] = {}
         self.hold: dict[int, np.ndarray] = {}
@@ -356,8 +359,7 @@ class SwarmRunner:
                     self.pending.append((due, o, m))
         blk = getattr(res, "block", None)
         if blk is not None and len(blk):
-            ok = np.array([int(tg) in self.allowed.get(int(o), ())
-                           for o, tg in zip(blk.observer, blk.target, strict=True)])
+            ok = self._allowed_mask[blk.observer, blk.target]
             if ok.any():
                 self.pending.append((due, -1, blk if ok.all() else blk.take(ok)))
 
