@@ -937,6 +937,8 @@ class Renderer:
                 cameras: Iterable[str] | None = None,
                 truth: bool | Iterable[str] = True) -> tuple:
         """Rasterise and read back one instant; image formation queued (see render)."""
+        if getattr(self, "_released", False):
+            raise RuntimeError("render: this Renderer was released (Renderer.release)")
         for f in self._inflight:        # a deferred render's formation still running
             f.result()
         self._inflight = []
@@ -1353,12 +1355,51 @@ class Renderer:
             del self._optics[key]
         sizes = {(t.width, t.height) for t, _, _ in self._optics.values()}
         for key in [k for k in self._atlases if (k[1], k[2]) not in sizes]:
-            draw, read, *_ = self._atlases.pop(key)
-            for fb in {draw, read}:
-                for a in (*fb.color_attachments, fb.depth_attachment):
-                    if a is not None:
-                        a.release()
-                fb.release()
+            self._release_atlas(self._atlases.pop(key))
+
+    def release(self) -> None:
+        """Free this renderer's GL objects (programs, textures, vertex buffers and
+        arrays, atlas framebuffers) and stop its thread pool; idempotent. The process's
+        GL context is shared and moderngl does not free an object when its Python
+        wrapper is collected (``gc_mode`` None), so without this a process that runs
+        many closed loops (a campaign worker, ``eval.py``, the benches) kept every
+        finished run's renderer, ~45 MB each (tests/test_memory_renderer.py). A
+        released renderer cannot render (``RuntimeError``)."""
+        if getattr(self, "_released", False):
+            return
+        self._released = True
+        for f in self._inflight:
+            f.result()
+        self._inflight = []
+        self._pool.shutdown(wait=True)
+        for key in list(self._atlases):
+            self._release_atlas(self._atlases.pop(key))
+        self._release_modules()
+        if self._table is not None:
+            for r in self._table:
+                r.release()
+            self._table, self._table_key = None, None
+        for vao, vbo, _ in getattr(self, "_distractors", []):
+            vao.release()
+            vbo.release()
+        self._distractors, self._distractor_key = [], ()
+        if self._tag_tex is not None:
+            self._tag_tex.release()
+            self._tag_tex, self._n_tag_modules = None, 0
+        for prog in (self.prog_scene, self.prog_plane):
+            prog.release()
+        self._still.clear()
+        self._prefetch = None
+
+    @staticmethod
+    def _release_atlas(entry: tuple) -> None:
+        """Release an atlas' framebuffers and their attachments."""
+        draw, read, *_ = entry
+        for fb in {draw, read}:
+            for a in (*fb.color_attachments, fb.depth_attachment):
+                if a is not None:
+                    a.release()
+            fb.release()
 
     def use_module_geometry(self, geometry: ModuleGeometry) -> None:
         """Replace the module geometry (cube, rig: tag sizes and layout) from the next

@@ -67,6 +67,11 @@ class RenderedFrameSource:
             self.scene_fn(float(t)), float(t), cameras=cameras,
             truth=True if truth_cameras is None else tuple(truth_cameras)))
 
+    def release(self) -> None:
+        """Free the renderer's GL objects and threads (:meth:`Renderer.release`): the
+        source cannot draw afterwards. The closed loop calls it when its run ends."""
+        self.renderer.release()
+
     def frames_iter(self, times: Iterable[float]) -> Iterator[FrameSet]:
         """Frame sets at ``times`` in order, pipelined (:meth:`Renderer.render_iter`);
         each is bit-identical to ``frames_at(t)``. Only for scene functions that do not

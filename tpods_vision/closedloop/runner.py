@@ -235,6 +235,10 @@ class ClosedLoopRunner:
     #: thread runs Python (dynamics, the renderer's set-up). Scheduling only: the same
     #: bits (every thread's work is the same, whoever runs when).
     switch_interval_s: float | None = 0.0005
+    #: at the end of :meth:`run`, release the vision sensor (``VisionSensor.release``:
+    #: the renderer's GL objects and threads) instead of only stopping its worker;
+    #: False: the sensor stays usable after the run (and its renderer's memory held)
+    release_vision: bool = True
 
     def __init__(self, scenario: Scenario, plant: Plant, actuators, controller_factory,
                  ekf_factory, vision: VisionFactory | None = None, dt_s: float = 1e-3,
@@ -617,7 +621,12 @@ class ClosedLoopRunner:
             if bar is not None:
                 bar.close()
             self._job = None              # (an error: the epoch in process is dropped)
-            close = getattr(ls.parts.vision, "close", None)
+            # the sensor's worker stopped and, with release_vision, its frame source's
+            # resources freed (the renderer's GL objects: ~45 MB a run otherwise kept
+            # by a process that runs many)
+            vis = ls.parts.vision
+            close = (getattr(vis, "release", None) if self.release_vision else None) \
+                or getattr(vis, "close", None)
             if close is not None:
                 close()
         wall = time.perf_counter() - wall0

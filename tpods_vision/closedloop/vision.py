@@ -184,6 +184,15 @@ class VisionSensor:
             self._worker.shutdown(wait=True)
             self._worker = None
 
+    def release(self) -> None:
+        """:meth:`close`, and free the frame source's resources if it has a
+        ``release`` (the renderer's GL objects and threads): the end of the sensor's
+        run (``ClosedLoopRunner.run``); it cannot capture afterwards."""
+        self.close()
+        release = getattr(self.source, "release", None)
+        if release is not None:
+            release()
+
 
 def _subset_names(source, fs: FrameSet, observer: int) -> tuple[str, ...]:
     """The observer's camera names, if ``source.frames_at`` takes ``cameras=`` (else
