@@ -154,8 +154,9 @@ class _ProcessGroup:
         self._pickle = pickle
         self.observers = sorted(estimators)
         self.proc = subprocess.Popen(
-            [sys.executable, "-c", "from tpods_vision.swarm.sensors import _worker_main; "
-                                   "_worker_main()"],
+            [sys.executable, "-c", "import signal; signal.signal(signal.SIGINT, signal."
+                                   "SIG_IGN); from tpods_vision.swarm.sensors import "
+                                   "_worker_main; _worker_main()"],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
         self._send(("init", dict(estimators), bool(batched),
                     (refine._MODEL_PLANES_MAX, refine._UGRID_MAX_POINTS)))
@@ -207,12 +208,15 @@ class _ProcessGroup:
 def _worker_main() -> None:
     """The loop of a :class:`_ProcessGroup` worker (stdin: requests, fd 1: replies)."""
     import pickle
+    import signal
     import sys
     import traceback
 
     from tpods_vision.vision.detection import refine
     from tpods_vision.vision.frames import FrameSet
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)    # Ctrl-C is the parent's to handle
+    # (also set before the imports, in the command line of _ProcessGroup)
     out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)
     sys.stdout = sys.stderr
