@@ -176,14 +176,12 @@ def _grid(n: int, w: int, h: int, max_size: int) -> tuple[int, int]:
 _GL_FNS: dict = {}
 
 
-def _gl_call_without_gil(name: str) -> None:
-    """``glFlush`` / ``glFinish`` through ctypes with the GIL released (foreign calls
-    drop it; moderngl's blocking read-back keeps it), so Python threads (the closed
-    loop's detection of the previous epoch) run while llvmpipe rasterises on its own
-    threads. The function comes from ``eglGetProcAddress`` (the context is EGL's);
-    where that fails it is a no-op (the read-back then waits as before). Changes no
-    pixel."""
-    fn = _GL_FNS.get(name, 0)
+def _gl_proc(name: str, *argtypes):
+    """The GL function ``name`` as a ctypes function of ``argtypes`` returning void
+    (from ``eglGetProcAddress``: the context is EGL's), cached; None where it cannot
+    be had. A ctypes foreign call releases the GIL for its duration."""
+    key = (name, argtypes)
+    fn = _GL_FNS.get(key, 0)
     if fn == 0:
         fn = None
         try:
@@ -194,42 +192,33 @@ def _gl_call_without_gil(name: str) -> None:
             egl.eglGetProcAddress.argtypes = [ctypes.c_char_p]
             addr = egl.eglGetProcAddress(name.encode())
             if addr:
-                fn = ctypes.CFUNCTYPE(None)(addr)
+                fn = ctypes.CFUNCTYPE(None, *argtypes)(addr)
         except (OSError, AttributeError):
             fn = None
-        _GL_FNS[name] = fn
+        _GL_FNS[key] = fn
+    return fn
+
+
+def _gl_call_without_gil(name: str) -> None:
+    """``glFlush`` / ``glFinish`` through ctypes with the GIL released (foreign calls
+    drop it; moderngl's blocking read-back keeps it), so Python threads (the closed
+    loop's detection of the previous epoch) run while llvmpipe rasterises on its own
+    threads (:func:`_gl_proc`); where the function cannot be had it is a no-op (the
+    read-back then waits as before). Changes no pixel."""
+    fn = _gl_proc(name)
     if fn is not None:
         fn()
 
 
-_GL_DRAW: list = []
-
-
 def _gl_draw_fns():
-    """(glUseProgram, glBindVertexArray, glDrawArrays) through ctypes (foreign calls
-    release the GIL), from ``eglGetProcAddress``; None where that fails."""
-    if not _GL_DRAW:
-        fns = None
-        try:
-            import ctypes
+    """(glUseProgram, glBindVertexArray, glDrawArrays) through ctypes
+    (:func:`_gl_proc`); None where one cannot be had."""
+    import ctypes
 
-            egl = ctypes.CDLL("libEGL.so.1")
-            egl.eglGetProcAddress.restype = ctypes.c_void_p
-            egl.eglGetProcAddress.argtypes = [ctypes.c_char_p]
-            u, i = ctypes.c_uint, ctypes.c_int
-            sig = {"glUseProgram": (u,), "glBindVertexArray": (u,),
-                   "glDrawArrays": (u, i, i)}
-            got = []
-            for name, args in sig.items():
-                addr = egl.eglGetProcAddress(name.encode())
-                if not addr:
-                    raise OSError(name)
-                got.append(ctypes.CFUNCTYPE(None, *args)(addr))
-            fns = tuple(got)
-        except (OSError, AttributeError):
-            fns = None
-        _GL_DRAW.append(fns)
-    return _GL_DRAW[0]
+    u, i = ctypes.c_uint, ctypes.c_int
+    fns = (_gl_proc("glUseProgram", u), _gl_proc("glBindVertexArray", u),
+           _gl_proc("glDrawArrays", u, i, i))
+    return None if None in fns else fns
 
 
 _GL_TRIANGLES = 0x0004
@@ -244,7 +233,7 @@ def _render_without_gil(vao, prog, first: int, count: int) -> None:
     vertex shader and bins the triangles on the calling thread (~0.15 ms a draw, 15 a
     frame), time in which the closed loop's detection thread could not run Python.
     The same GL calls here through ctypes, which drops the GIL: the same commands, the
-    same pixels (tests/test_speed_render.py compares the images bit for bit); where
+    same pixels (tests/test_speed_overlap.py compares the images bit for bit); where
     the functions cannot be had, moderngl's call."""
     fns = _gl_draw_fns() if Renderer.draw_without_gil else None
     if fns is None or vao.index_buffer is not None:
