@@ -24,7 +24,9 @@ that both give the same booleans.
 
 Goals (issue 14): rendered RTF >= 0.3 and projection RTF >= 20 at N = 16; cost no worse
 than linear in cameras. The machine is shared: figures are wall times under the load
-printed with the machine line.
+printed with the machine line; "CPU s/s" and "RTF by CPU" are the process CPU time of
+the run (``time.process_time``, every thread), less sensitive to the load (the goal is
+judged on the wall RTF of a quiet machine).
 
 Usage::
 
@@ -74,16 +76,17 @@ def run_path(n: int, path: str, duration: float, seed: int = 0, fast: bool = Tru
     runner = build_runner(sc, sensor_factory=factory)
     if not fast:
         runner.batch, runner.compiled = None, False
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     out = runner.run()
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     per = {k: float(out.summary["s_per_sim_s"].get(k, 0.0)) for k in STAGES}
     total = sum(per.values())
     rmse = [v.get("est_rmse_pos_mm") for v in out.summary["tracks"].values()]
     rmse = [r for r in rmse if r is not None and np.isfinite(r)]
     return {"n": n, "cameras": 4 * n, "path": path, "stages_s_per_sim_s": per,
             "total_s_per_sim_s": total, "rtf": float(out.summary["rtf"]),
-            "wall_s": wall, "tracks": len(out.summary["tracks"]),
+            "wall_s": wall, "cpu_s_per_sim_s": cpu / duration, "rtf_cpu": duration / cpu,
+            "tracks": len(out.summary["tracks"]),
             "est_rmse_pos_mm_median": float(np.median(rmse)) if rmse else None,
             "summary": out.summary}
 
@@ -285,11 +288,14 @@ def main(argv: list[str] | None = None) -> int:
     lms = lm_seeds(max(args.n), args.duration, args.lm_seeds) if args.lm_seeds else None
     dyn = [dynamics_cost(n) for n in args.n]
     truth = [truth_cost(n) for n in args.n]
-    base = {}
+    base, base_cpu = {}, {}
     for r in rows:
         per_cam = r["total_s_per_sim_s"] / r["cameras"]
         base.setdefault(r["path"], per_cam)
         r["per_camera_vs_first"] = per_cam / base[r["path"]]
+        per_cam_cpu = r["cpu_s_per_sim_s"] / r["cameras"]
+        base_cpu.setdefault(r["path"], per_cam_cpu)
+        r["cpu_per_camera_vs_first"] = per_cam_cpu / base_cpu[r["path"]]
         r["goal_rtf"] = GOALS[r["path"]] if r["n"] == 16 else None
         r["goal_met"] = (r["rtf"] >= GOALS[r["path"]]) if r["n"] == 16 else None
     info["load_1min_end"] = os.getloadavg()[0]
@@ -299,14 +305,16 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(f"machine: {info}")
     heads = ["path", "N", "cams"] + [f"{s} s/s" for s in STAGES] + \
-        ["total s/s", "RTF", "per cam vs N0", "goal", "tracks", "pos RMSE mm"]
+        ["total s/s", "RTF", "CPU s/s", "RTF by CPU", "per cam vs N0", "CPU per cam vs N0",
+         "goal", "tracks", "pos RMSE mm"]
     body = []
     for r in rows:
         st = r["stages_s_per_sim_s"]
         goal = "" if r["goal_met"] is None else \
             (f">= {r['goal_rtf']:g}: " + ("met" if r["goal_met"] else "NOT met"))
         body.append([r["path"], r["n"], r["cameras"]] + [st[s] for s in STAGES]
-                    + [r["total_s_per_sim_s"], r["rtf"], r["per_camera_vs_first"], goal,
+                    + [r["total_s_per_sim_s"], r["rtf"], r["cpu_s_per_sim_s"], r["rtf_cpu"],
+                       r["per_camera_vs_first"], r["cpu_per_camera_vs_first"], goal,
                        r["tracks"], r["est_rmse_pos_mm_median"]])
     print(table(heads, body, title=f"tpods scaling: cost per simulated second by stage "
                                    f"({args.duration:g} s simulated per run)"))
