@@ -131,7 +131,7 @@ def run_one(config: str, n: int, duration: float, seed: int = 0,
     goals = assemble.goal_targets(sc)
     h = hashlib.sha256()
     errs: list[tuple[int, int, float]] = []
-    counts = [0, 0]         # tags detected, camera images
+    counts = [0, 0, 0]      # tags detected, camera images, images drawn (not culled)
     edge = 0.10
 
     def wrapped(truth_at, allowed):
@@ -141,6 +141,8 @@ def run_one(config: str, n: int, duration: float, seed: int = 0,
             res = s(t, predicted)
             counts[0] += sum(res.detections.values())
             counts[1] += res.cameras
+            last = getattr(s.source, "last", None)      # BatchFrameSource: drawn, not culled
+            counts[2] += last.rendered if last is not None else res.cameras
             _digest(h, res)
             res.t_capture = t
             errs.extend(_pos_err_mm(truth_at, edge, res))
@@ -172,6 +174,7 @@ def run_one(config: str, n: int, duration: float, seed: int = 0,
             "cpu_s_per_sim_s": cpu / duration, "rtf": float(out.summary["rtf"]),
             "cpu_workers_s_per_sim_s": cpu_workers / duration,
             "tags_per_sim_s": counts[0] / duration, "images_per_sim_s": counts[1] / duration,
+            "drawn_per_sim_s": counts[2] / duration,
             "cpu_ms_per_image": 1e3 * cpu / max(counts[1], 1),
             "cpu_ms_per_tag": 1e3 * cpu / max(counts[0], 1),
             "processes": bool(sensor.processes),
@@ -209,6 +212,7 @@ def scaling_rows(rows_by_n: dict[int, list[dict]]) -> list[dict]:
             f = first.setdefault(r["config"], r)
             out.append({"config": r["config"], "n": n, "cameras": r["cameras"],
                         "images_per_sim_s": r["images_per_sim_s"],
+                        "drawn_per_sim_s": r["drawn_per_sim_s"],
                         "tags_per_sim_s": r["tags_per_sim_s"],
                         "tags_per_image": r["tags_per_sim_s"] / max(r["images_per_sim_s"], 1),
                         "cpu_s_per_sim_s": r["cpu_s_per_sim_s"],
@@ -220,19 +224,20 @@ def scaling_rows(rows_by_n: dict[int, list[dict]]) -> list[dict]:
 
 
 def cost_model(scaling: list[dict]) -> list[dict]:
-    """Per config, the least-squares fit CPU [s/s] = a * images/s + b * tags/s over the
-    N values (a: ms per camera image, render and search; b: ms per detected tag, the
-    fits and PnP) and the largest relative residual: cost linear in images and tags
-    when the residuals are small, whatever the tags per image do."""
+    """Per config, the least-squares fit CPU [s/s] = a * drawn/s + b * tags/s over the
+    N values (a: ms per drawn camera image, rendering and search; b: ms per detected
+    tag, the fits and PnP; culled cameras' flat placeholders cost next to nothing) and
+    the largest relative residual: cost linear in images and tags when the residuals
+    are small, whatever the tags per image do."""
     out = []
     for c in dict.fromkeys(r["config"] for r in scaling):
         rs = [r for r in scaling if r["config"] == c]
         if len(rs) < 2:
             continue
-        A = np.array([[r["images_per_sim_s"], r["tags_per_sim_s"]] for r in rs])
+        A = np.array([[r["drawn_per_sim_s"], r["tags_per_sim_s"]] for r in rs])
         y = np.array([r["cpu_s_per_sim_s"] for r in rs])
         ab = np.linalg.lstsq(A, y, rcond=None)[0]
-        out.append({"config": c, "ms_per_image": 1e3 * float(ab[0]),
+        out.append({"config": c, "ms_per_drawn_image": 1e3 * float(ab[0]),
                     "ms_per_tag": 1e3 * float(ab[1]),
                     "max_rel_residual": float(np.max(np.abs(A @ ab - y) / y))})
     return out
@@ -311,18 +316,20 @@ def main(argv: list[str] | None = None) -> int:
                                        f"{args.repeats} alternating (wall); CPU of the same "
                                        f"run (with the worker processes)"))
     if scaling:
-        print(table(["config", "N", "cams", "images/s", "tags/s", "tags/image", "cpu s/s",
-                     "cpu ms/image", "cpu ms/tag", "per image vs N0", "per tag vs N0"],
+        print(table(["config", "N", "cams", "images/s", "drawn/s", "tags/s", "tags/image",
+                     "cpu s/s", "cpu ms/image", "cpu ms/tag", "per image vs N0",
+                     "per tag vs N0"],
                     [[r["config"], r["n"], r["cameras"], r["images_per_sim_s"],
+                      r["drawn_per_sim_s"],
                       r["tags_per_sim_s"], r["tags_per_image"], r["cpu_s_per_sim_s"],
                       r["cpu_ms_per_image"], r["cpu_ms_per_tag"], r["per_image_vs_first"],
                       r["per_tag_vs_first"]] for r in scaling],
                     title="cost against N: CPU per camera image and per detected tag "
                           "(1.0 = linear in cameras / in tags)"))
-        print(table(["config", "ms per image", "ms per tag", "max rel residual"],
-                    [[m["config"], m["ms_per_image"], m["ms_per_tag"],
+        print(table(["config", "ms per drawn image", "ms per tag", "max rel residual"],
+                    [[m["config"], m["ms_per_drawn_image"], m["ms_per_tag"],
                       m["max_rel_residual"]] for m in model],
-                    title="CPU = a * images + b * tags, least squares over N"))
+                    title="CPU = a * drawn images + b * tags, least squares over N"))
     return 0
 
 
