@@ -21,7 +21,15 @@ second, the real-time factor and a digest of every measurement the sensor produc
   tracks' measurements; ``goal-cull``: both; ``goal-apriltag-cull``: the other tracks with
   AprilTag's own corners (no edge fit either); ``goal-cull-bpnp``: ``goal-cull`` with
   the single-tag PnP of all observers batched (equal to rounding: the shipped default);
-  a ``-1`` suffix: in one thread.
+  a ``-1`` suffix: in one thread; ``goal-cull-bpnp-proc``: with the pose stages in
+  worker processes (RenderedSwarmSensor ``processes``: the same bits as threads);
+  ``default``: build_vision's own choice (processes from 8 observers).
+
+CPU is this process's and the worker processes' (over the run only). With several
+``--n`` a last table gives the cost against N: per camera image and per detected tag,
+each relative to the first N, and the least-squares model CPU = a drawn images + b
+detected tags (the convoy's cameras see more tags as N grows: with small residuals
+the cost is linear in images and tags, the growth per camera the workload's).
 
 Each row also gives the per-measurement position error against ground truth [mm]
 (median, 95th percentile; of the candidate nearest the truth, as the filter picks it
@@ -32,6 +40,8 @@ convoy.
 Usage::
 
     .venv/bin/python bench/swarm_render.py --n 16 --duration 1 --repeats 2
+    .venv/bin/python bench/swarm_render.py --n 2 4 8 16 --duration 2 --repeats 1 \
+        --configs goal-cull-bpnp default
     .venv/bin/python bench/swarm_render.py --n 4 --configs plain now --json
 """
 
