@@ -8,6 +8,13 @@ Rows: PSF sigma 0, 0.7, 1.5 px x refinement
 * model fit  - + ``fit_tag_model`` (the default: fixed blur planes, white surround)
 * psf fit    - + ``fit_tag_psf`` (``model_psf = true``: estimated PSF and surround)
 
+Whose fit: the default ``DetectorConfig()`` (the ideal profile's central ``[pose]``
+detector) is "model fit"; the openmv-h7 profile runs no whole-tag fit on the camera
+(``vision.sensing.onboard.onboard_detector_config``): its message (a) sends the
+"apriltag" corners rounded to integers, its message (c) (``corners-subpix`` with
+``edge_refine``) the "edge fit" corners; "psf fit" is the blur-aware option, shipped
+off.
+
 Images: "independent" = :mod:`tpods_vision.testing.blurred_tags` (cv2 warp + GaussianBlur,
 undistorted QVGA, 1 DN noise; tag 56 mm at 0.3 / 0.5 / 0.8 m, yaw 0 / 30 / 50 deg, random
 offsets); "rendered" = ``Renderer`` with ``RenderConfig.optics.psf_sigma_px`` (distorted
@@ -17,6 +24,11 @@ QVGA, all sensor effects; the target 0.25-0.8 m ahead, turned up to +-35 deg). R
 corners [px]. The occlusion rows cut one corner off the tag (15 % / 25 % of the sides)
 and count how each refinement ends: corner error of the hidden corner, and for the PSF
 fit how many came back (kept within 0.2 px) or were dropped.
+
+The default 400 rendered scenes per sigma give a standard error of the range bias below
+0.2 mm/m for every row at sigma 0.7 and 1.5 (psf fit ~0.03, edge fit ~0.1, model fit
+~0.1-0.17; fewer tags are found at sigma 1.5); ``--quick`` (12 scenes) is a smoke run
+whose rendered rows are not figures. Cost ~2 min CPU.
 
 Usage::
 
@@ -211,14 +223,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer images per row")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--scenes", type=int, default=None,
-                    help="rendered scenes per sigma (default 40, --quick 12); 40 gives a "
-                         "standard error of ~0.25 mm/m on the range bias, 160 ~0.1")
+                    help="rendered scenes per sigma (default 400, --quick 12); 200 gave "
+                         "standard errors of 0.04-0.05 mm/m (psf fit), 0.1-0.14 (edge "
+                         "fit), 0.14-0.24 (model fit) on the range bias")
     args = ap.parse_args(argv)
     if args.scenes is not None and args.scenes < 1:
         print("bench/detection_blur.py: --scenes must be >= 1", file=sys.stderr)
         return 2
     sigmas = (0.0, 0.7, 1.5)
-    n_sc = args.scenes or (12 if args.quick else 40)
+    n_sc = args.scenes or (12 if args.quick else 400)
     rows = independent(sigmas, 1 if args.quick else 3) + rendered(sigmas, n_sc)
     occ = occlusion(sigmas, 4 if args.quick else 8)
     if args.json:

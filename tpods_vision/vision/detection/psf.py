@@ -9,21 +9,27 @@ zone. Both bias the fitted tag to look smaller: +2.8 mm per metre of range at si
 +7.9 mm/m at 1.5 on independent images (cv2-blurred analytic tags), worse than the
 unrefined AprilTag corners. This fit models the image formation instead:
 
-    I(x) = a + b [box * G_sigma * T](x) + c [box * G_sigma * S](x)
+    I(x) = a + b [box * G_sigma * T](x) + sum_k c_k [box * G_sigma * S_k](x)
 
-T is the tag's known texture (black square, code, white quiet zone; white beyond), S the
-indicator of "beyond the quiet zone" (its level a + b + c, the surround, is free: grey
-module face, table, anything uniform), both seen through the homography of the corners
-(after undistortion) and sampled on an N x N sub-sample grid per pixel; G_sigma an
-isotropic Gaussian PSF of sigma px *in the image* (sub-sample grid, i.e. on the sensor)
-and ``box`` the pixel footprint. Unknowns: the homography (8), sigma, and a, b, c
-(linear, solved at each Gauss-Newton step; the nonlinear step is taken with the linear
-columns in the same least-squares problem, which keeps sigma and the contrast from
-zig-zagging). Residuals are Huber-weighted (2.5 robust sigmas), so an occluder or a
-glint inside the tag costs little; pixels are those whose centre lies inside the quiet
-zone's outer border by more than -``band_cells`` cells (0.15 by default: the real
-surround is uniform only close to the tag: the rig's tags sit 3 mm above the face's
-lower edge, with the table below; on rendered frames the border pixels cost 0.05 px).
+T is the tag's known texture (black square, code, white quiet zone; white beyond), S_k
+the indicator of "beyond the quiet zone" on side k of the tag (above, right, below,
+left; the corners split along the diagonals; ``PSF_SURROUND_SIDES = False``: one S),
+each side's level a + b + c_k free (grey module face, table, anything uniform near
+the tag: on the rig the face lies above and beside the tag but only 3 mm of it below,
+then the table; one level for all four sides left the rendered tags' lower side
++0.02-0.03 px outward under sigma 1.5 px, -0.43 mm/m of range, per side -0.19), all
+seen through the homography of the corners (after undistortion) and sampled on an
+N x N sub-sample grid per pixel; G_sigma an isotropic Gaussian PSF of sigma px *in the
+image* (sub-sample grid, i.e. on the sensor) and ``box`` the pixel footprint.
+Unknowns: the homography (8), sigma, and a, b, c_k (linear, solved by least squares
+at each Gauss-Newton step: a side that no fitted pixel sees keeps c_k = 0; the
+nonlinear step is taken with the linear columns in the same least-squares problem,
+which keeps sigma and the contrast from zig-zagging). Residuals are Huber-weighted
+(2.5 robust sigmas), so an occluder or a glint inside the tag costs little; pixels are
+those whose centre lies inside the quiet zone's outer border by more than
+-``band_cells`` cells (0.15 by default: the real surround is uniform only close to the
+tag: the rig's tags sit 3 mm above the face's lower edge, with the table below; on
+rendered frames the border pixels cost 0.05 px).
 
 Sampling. The model textures are sampled at points (N x N a pixel, spacing h = 1/N px)
 before the PSF is applied on that grid, so a texture edge sharper than h is a step
@@ -82,6 +88,8 @@ PSF_PAD_CELLS = 2
 PSF_PREBLUR_CELLS = 0.03
 #: anti-aliasing blur of the model textures per sub-sample spacing (module doc)
 PSF_PREFILTER_SPACING = 0.6
+#: one free surround level per side of the tag (module doc); False: one level
+PSF_SURROUND_SIDES = True
 _PLANES: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}
 _PLANES_MAX = 64
 # black square corners TL, TR, BR, BL in model cells (origin: the quiet zone's outer
@@ -144,23 +152,35 @@ def prefilter_cells(n_sub: int, min_side_px: float) -> float:
 
 
 def _planes(tag_id: int, pre_cells: float = PSF_PREBLUR_CELLS
-            ) -> tuple[np.ndarray, np.ndarray]:
-    """(T, S) model textures blurred by ``pre_cells`` with their x / y derivatives per
-    texel: (H, W, 3) float32."""
-    key = (int(tag_id), float(pre_cells))
+            ) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+    """The model textures blurred by ``pre_cells``, each with its x / y derivatives per
+    texel ((H, W, 3) float32): T, and the surround's indicator planes S_k (one, or
+    with ``PSF_SURROUND_SIDES`` one per side of the tag: above, right, below, left,
+    the corners split along the diagonals)."""
+    key = (int(tag_id), float(pre_cells), bool(PSF_SURROUND_SIDES))
     if key not in _PLANES:
         if len(_PLANES) >= _PLANES_MAX:
             _PLANES.pop(next(iter(_PLANES)))
         R = PSF_PX_PER_CELL
         t = tag_image(tag_id, px_per_cell=R).astype(np.float32) / 255.0
         p = PSF_PAD_CELLS * R
+        T = np.pad(t, p, constant_values=1.0)
+        S = np.pad(np.zeros_like(t), p, constant_values=1.0)
+        if PSF_SURROUND_SIDES:
+            n = S.shape[0]
+            u = (np.arange(n) + 0.5) / R - PSF_PAD_CELLS - 5.0     # cells from the centre
+            X, Y = np.meshgrid(u, u)
+            side = np.where(np.abs(Y) >= np.abs(X), np.where(Y < 0, 0, 2),
+                            np.where(X > 0, 1, 3))
+            Ss = [S * (side == k) for k in range(4)]
+        else:
+            Ss = [S]
         out = []
-        for X in (np.pad(t, p, constant_values=1.0),
-                  np.pad(np.zeros_like(t), p, constant_values=1.0)):
-            X = cv2.GaussianBlur(X, (0, 0), pre_cells * R)
-            gy, gx = np.gradient(X)
-            out.append(np.ascontiguousarray(np.stack([X, gx, gy], axis=-1), np.float32))
-        _PLANES[key] = (out[0], out[1])
+        for X_ in [T, *Ss]:
+            X_ = cv2.GaussianBlur(X_.astype(np.float32), (0, 0), pre_cells * R)
+            gy, gx = np.gradient(X_)
+            out.append(np.ascontiguousarray(np.stack([X_, gx, gy], axis=-1), np.float32))
+        _PLANES[key] = (out[0], tuple(out[1:]))
     return _PLANES[key]
 
 
@@ -276,11 +296,12 @@ def fit_tag_psf(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
         mx = ((qx + PSF_PAD_CELLS) * R - 0.5).reshape(shape)
         my = ((qy + PSF_PAD_CELLS) * R - 0.5).reshape(shape)
         TTv = cv2.remap(TT, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        SSv = cv2.remap(SS, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        Tv, Sv = TTv[..., 0], SSv[..., 0]
+        SSv = [cv2.remap(Sk, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+               for Sk in SS]
+        Tv = TTv[..., 0]
         sN = sigma * N
         BT = boxdown(_blur(Tv, sN)).ravel()
-        BS = boxdown(_blur(Sv, sN)).ravel()
+        BS = [boxdown(_blur(Sk[..., 0], sN)).ravel() for Sk in SSv]
         if use is None or it <= 3:
             # the fitted pixels: centres inside the band (model cells), frozen after
             # the third step so that the objective stays smooth
@@ -290,20 +311,24 @@ def fit_tag_psf(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
             use = (qpx > lo) & (qpx < hi) & (qpy > lo) & (qpy < hi)
             if use.sum() < 64:
                 return _failed(c, "pixels")
-        A = np.column_stack([np.ones(use.sum()), BT[use], BS[use]])
+        A = np.column_stack([np.ones(use.sum()), BT[use], *(b_[use] for b_ in BS)])
         ww = wts[use]
         Aw = A * ww[:, None]
         try:
-            lin = np.linalg.solve(Aw.T @ Aw, Aw.T @ (y[use] * ww))
+            # least squares (minimum norm): a side whose surround no fitted pixel sees
+            # (a sharp tag's thin band) leaves its level at 0 instead of a singular solve
+            lin = np.linalg.lstsq(Aw, y[use] * ww, rcond=None)[0]
         except np.linalg.LinAlgError:
             return _failed(c, "levels")
-        a, b, cs = lin
+        a, b, cs = lin[0], lin[1], lin[2:]
         if not b > 1.0:
             return _failed(c, "contrast")
         r = y[use] - A @ lin
-        fb, fc = float(b) * R, float(cs) * R
-        gx = (fb * TTv[..., 1] + fc * SSv[..., 1]).ravel()
-        gy = (fb * TTv[..., 2] + fc * SSv[..., 2]).ravel()
+        fb = float(b) * R
+        gx = (fb * TTv[..., 1] + sum(float(ck) * R * Sk[..., 1]
+                                     for ck, Sk in zip(cs, SSv, strict=True))).ravel()
+        gy = (fb * TTv[..., 2] + sum(float(ck) * R * Sk[..., 2]
+                                     for ck, Sk in zip(cs, SSv, strict=True))).ravel()
         ex, ey = gx / den, gy / den
         qq = ex * qx + ey * qy
         J8 = np.concatenate([ex[:, None] * S3, ey[:, None] * S3, -qq[:, None] * S3[:, :2]],
@@ -312,7 +337,7 @@ def fit_tag_psf(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
         # the pixel grid: N^2 fewer samples than the model itself
         Jp = _blur(boxdown(J8).astype(np.float32), sigma).reshape(-1, 8)[use] \
             .astype(np.float64)
-        mod = float(b) * Tv + float(cs) * Sv
+        mod = float(b) * Tv + sum(float(ck) * Sk[..., 0] for ck, Sk in zip(cs, SSv, strict=True))
         du = 0.02                      # [px^2]
         u_lo = max(u2 - du, 0.0)
         Js = (boxdown(_blur(mod, np.sqrt(u2 + du) * N)).ravel()[use]
@@ -326,15 +351,16 @@ def fit_tag_psf(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
         ww = wts[use]
         Jw = Jall * ww[:, None]
         JtJ = Jw.T @ Jw
+        nu = JtJ.shape[0]
         try:
-            step = np.linalg.solve(JtJ + 1e-9 * np.eye(12), Jw.T @ (r * ww))
+            step = np.linalg.solve(JtJ + 1e-9 * np.eye(nu), Jw.T @ (r * ww))
         except np.linalg.LinAlgError:
             return _failed(c, "singular")
         if u2 <= 0.0 and step[8] < 0.0:
             # the PSF variance at its bound 0 and pushed below: solve without it
-            keep = np.r_[0:8, 9:12]
+            keep = np.r_[0:8, 9:nu]
             try:
-                sk = np.linalg.solve(JtJ[np.ix_(keep, keep)] + 1e-9 * np.eye(11),
+                sk = np.linalg.solve(JtJ[np.ix_(keep, keep)] + 1e-9 * np.eye(nu - 1),
                                      (Jw.T @ (r * ww))[keep])
             except np.linalg.LinAlgError:
                 return _failed(c, "singular")
@@ -367,11 +393,17 @@ def fit_tag_psf(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
     srt = sorted(co)
     # one corner disagreeing, the others not (a model mismatch spreads over all four)
     status = "occluded" if srt[3] > 0.03 and srt[3] > 3.0 * srt[2] + 0.02 else "ok"
-    # covariance: s^2 (J^T W J)^-1 of the 12 unknowns -> corners (numerical Jacobians)
-    dof = max(int(use.sum()) - 12, 1)
+    # covariance: s^2 (J^T W J)^-1 of the unknowns -> corners (numerical Jacobians)
+    dof = max(int(use.sum()) - JtJ.shape[0], 1)
     s2 = float(np.sum((r * ww) ** 2)) / dof
+    # unknowns no fitted pixel depends on (an unseen side's surround level) are left
+    # out of the inverse: their rows and columns of J^T W J are zero
+    dg = np.diag(JtJ)
+    seen = np.flatnonzero(dg > 1e-12 * float(dg.max()))
     try:
-        C = s2 * np.linalg.inv(JtJ)[:8, :8]
+        if not np.all(np.isin(np.arange(8), seen)):
+            raise np.linalg.LinAlgError
+        C = s2 * np.linalg.inv(JtJ[np.ix_(seen, seen)])[:8, :8]
     except np.linalg.LinAlgError:
         return _failed(c, "covariance")
     D = np.zeros((8, 8))
@@ -393,5 +425,5 @@ def fit_tag_psf(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
     pre_px = pre * float(sides.mean()) / 8.0
     sigma_psf = float(np.sqrt(u2 + pre_px * pre_px))
     return TagFit(out, status, sigma_psf, float(np.sqrt(np.mean((r * ww) ** 2))), s_r,
-                  tuple(co), (float(a), float(a + b), float(a + b + cs)),
+                  tuple(co), (float(a), float(a + b), float(a + b + np.mean(cs))),
                   0.5 * (cov + cov.T), it)
