@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 import pytest
+from test_swarm_speed import _numbers
 
 from tpods_vision.estimation.batch import BatchRelativeEKF, PoseBlock
 from tpods_vision.estimation.config import EstimatorConfig
@@ -55,14 +56,6 @@ def blocks(n_tracks=10, steps=40, seed=5):
             np.broadcast_to(np.eye(6), (K, 2, 6, 6)).copy(), cnt,
             tuple(f"m0/+x{i}" for i in rows))))
     return ev
-
-
-def _numbers(d, p=""):
-    for k, v in d.items():
-        if isinstance(v, dict):
-            yield from _numbers(v, p + k + ".")
-        elif isinstance(v, int | float) and not isinstance(v, bool):
-            yield p + k, v
 
 
 @pytest.mark.parametrize("init_confirm", [1, 2])

@@ -434,10 +434,10 @@ class BatchRelativeEKF:
             todo = later
         return out   # type: ignore[return-value]
 
-    def _update_round(self, items, sink) -> None:
-        out, where = sink
-        rows = np.array([int(r) for r, _ in items], dtype=np.int64)
-        tm = np.array([float(m.t) for _, m in items])
+    def _to_capture(self, rows: np.ndarray, tm: np.ndarray) -> None:
+        """Rows (unique) predicted to their measurements' capture times tm (the last
+        inputs held; a capture before a row's time is refused: no replay), then the
+        loss check."""
         old = self.t[rows]
         late = np.isfinite(old) & (tm < old - EPS_T)
         if late.any():
@@ -449,6 +449,11 @@ class BatchRelativeEKF:
             ra = rows[ahead]
             self._propagate(ra, tm[ahead], self.last_u[ra], self.last_ut[ra])
         self._check_loss(rows)
+
+    def _update_round(self, items, sink) -> None:
+        out, where = sink
+        rows = np.array([int(r) for r, _ in items], dtype=np.int64)
+        self._to_capture(rows, np.array([float(m.t) for _, m in items]))
         upd: list[tuple[int, int, PoseMeasurement, list]] = []
         for j, (r, m) in enumerate(items):
             r = int(r)
@@ -579,18 +584,7 @@ class BatchRelativeEKF:
                 and np.all(np.isfinite(block.cov3[block.count > 1, 1]))):
             raise ValueError("PoseCandidate.cov3 / planar of a PoseBlock must be finite")
         tb = float(block.t)
-        tm = np.full(K, tb)
-        old = self.t[rows]
-        late = np.isfinite(old) & (tm < old - EPS_T)
-        if late.any():
-            k = int(np.flatnonzero(late)[0])
-            raise ValueError(f"BatchRelativeEKF.update: measurement at t={tm[k]} is before "
-                             f"the track's time {old[k]} (no replay in the batch filter)")
-        ahead = ~np.isfinite(old) | (tm > old + EPS_T)
-        if ahead.any():                  # predict to the capture time, last input held
-            ra = rows[ahead]
-            self._propagate(ra, tm[ahead], self.last_u[ra], self.last_ut[ra])
-        self._check_loss(rows)
+        self._to_capture(rows, np.full(K, tb))
         count = np.asarray(block.count, dtype=np.int64)
         none = count == 0
         for a in np.flatnonzero(none):

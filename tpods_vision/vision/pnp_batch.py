@@ -477,15 +477,7 @@ def solve_single_batch(obs: Sequence[TagObservation], cfg: PnpConfig | None = No
     T_c_o = invert(np.array([obs[i].T_o_c for i in owner]))
     b = _Batch(P, Z, T_c_o, intr.K, intr.D)
     T, r, J = (_lm_compiled if compiled else _lm)(b, np.array(T0), cfg.max_iterations)
-    A = np.swapaxes(J, 1, 2) @ J
-    try:
-        cov6 = np.linalg.inv(A)
-    except np.linalg.LinAlgError:
-        cov6 = np.linalg.pinv(A)
-    cov6 = cfg.corner_sigma_px ** 2 * cov6
-    cov6 = 0.5 * (cov6 + np.swapaxes(cov6, 1, 2))
-    rms = np.sqrt(np.mean(r ** 2, axis=1) * 2.0)
-    pl, c3 = _planar_batch(T, cov6)
+    cov6, rms, pl, c3 = _finish(T, r, J, cfg)
     out = []
     # owner is ascending (candidates appended tag by tag): each tag's candidates are a
     # contiguous run

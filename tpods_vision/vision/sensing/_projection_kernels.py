@@ -8,6 +8,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from tpods_vision.vision._pnp_kernels import _mul44
+
 
 @njit(cache=True, nogil=True)
 def segments_blocked(o_w, q_w, T_b_w, centres, box_ok, half, eps, out):
@@ -46,14 +48,6 @@ def segments_blocked(o_w, q_w, T_b_w, centres, box_ok, half, eps, out):
             if t_in <= t_out and t_out > eps and t_in < 1.0 - eps:
                 out[s] = True
                 break
-
-
-@njit(cache=True, nogil=True)
-def _mul44(A, B, out):
-    for i in range(4):
-        for j in range(4):
-            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j] \
-                + A[i, 3] * B[3, j]
 
 
 @njit(cache=True, nogil=True)
