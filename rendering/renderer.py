@@ -245,6 +245,37 @@ def _render_without_gil(vao, prog, first: int, count: int) -> None:
     draw(_GL_TRIANGLES, first, count)
 
 
+_GL_READ = {1: 0x1903, 3: 0x1907}        # GL_RED, GL_RGB by component count
+
+
+def _read_without_gil(read_fbo, bound_fbo, nc: int, viewport: tuple):
+    """``read_fbo.read(components=nc, viewport=viewport)`` (uint8) with the GIL
+    released, into a (h, w, nc) uint8 array: what moderngl's read does
+    (``glBindFramebuffer``, ``glReadBuffer(GL_COLOR_ATTACHMENT0)``,
+    ``glPixelStorei(GL_PACK_ALIGNMENT, 1)``, ``glReadPixels(x, y, w, h, format,
+    GL_UNSIGNED_BYTE)``) through ctypes, which drops the GIL for the copy (llvmpipe:
+    ~3 MB a frame, 0.2-1 ms), then the framebuffer moderngl has bound is bound again.
+    The same pixels (tests/test_speed_overlap.py); moderngl's read (bytes) where the
+    functions cannot be had or with ``Renderer.draw_without_gil`` off."""
+    import ctypes
+
+    u, i, p = ctypes.c_uint, ctypes.c_int, ctypes.c_void_p
+    fns = (_gl_proc("glBindFramebuffer", u, u), _gl_proc("glReadBuffer", u),
+           _gl_proc("glPixelStorei", u, i), _gl_proc("glReadPixels", i, i, i, i, u, u, p))
+    if not Renderer.draw_without_gil or None in fns or nc not in _GL_READ:
+        return read_fbo.read(components=nc, viewport=viewport)
+    bind, read_buffer, store, read_pixels = fns
+    x, y, w, h = viewport
+    out = np.empty((h, w, nc), dtype=np.uint8)
+    GL_FRAMEBUFFER, GL_COLOR_ATTACHMENT0, GL_PACK_ALIGNMENT = 0x8D40, 0x8CE0, 0x0D05
+    bind(GL_FRAMEBUFFER, read_fbo.glo)
+    read_buffer(GL_COLOR_ATTACHMENT0)
+    store(GL_PACK_ALIGNMENT, 1)
+    read_pixels(x, y, w, h, _GL_READ[nc], 0x1401, out.ctypes.data)   # GL_UNSIGNED_BYTE
+    bind(GL_FRAMEBUFFER, bound_fbo.glo)
+    return out
+
+
 def _finish_gl_without_gil() -> None:
     """Wait for the GL queue without the GIL (:func:`_gl_call_without_gil`)."""
     _gl_call_without_gil("glFinish")
@@ -813,7 +844,7 @@ class Renderer:
         if len(slots) == n_cams:
             bx0, by0, bx1, by1 = 0, 0, size[0], size[1]
         bw, bh = bx1 - bx0, by1 - by0
-        raw = read_fbo.read(components=nc, viewport=(bx0, by0, bw, bh))
+        raw = _read_without_gil(read_fbo, scene_fbo, nc, (bx0, by0, bw, bh))
         optics = self.cfg.optics
         depth = None
         if optics.needs_depth:
@@ -822,7 +853,8 @@ class Renderer:
                                         attachment=-1, dtype="f4")
             depth = np.frombuffer(draw_depth, dtype=np.float32).reshape(bh, bw)
         t_read = time.perf_counter()
-        atlas = np.frombuffer(raw, dtype=np.uint8).reshape(bh, bw, nc)
+        atlas = raw if isinstance(raw, np.ndarray) else \
+            np.frombuffer(raw, dtype=np.uint8).reshape(bh, bw, nc)
         if not color:
             atlas = atlas[..., 0]
         near, far = self.cfg.near_m, self.cfg.far_m

@@ -47,16 +47,29 @@ def _equal(a: list[dict], b: list[dict]) -> None:
             np.testing.assert_array_equal(x[k], y[k], err_msg=k)
 
 
-def test_draws_without_gil_are_the_same_pixels(renderer) -> None:
-    """ctypes glUseProgram / glBindVertexArray / glDrawArrays = moderngl's render."""
+@pytest.mark.parametrize("kind", ["default", "msaa", "rgb565"])
+def test_draws_without_gil_are_the_same_pixels(renderer, kind) -> None:
+    """ctypes glUseProgram / glBindVertexArray / glDrawArrays and glReadPixels =
+    moderngl's render and read: grayscale, multisampled (resolved into another
+    framebuffer), colour."""
+    if kind == "default":
+        r = renderer
+    elif kind == "msaa":
+        r = Renderer(RenderConfig(supersample=1, msaa=4))
+    else:
+        base = RenderConfig()
+        r = Renderer(dataclasses.replace(base, sensor=dataclasses.replace(
+            base.sensor, color="rgb565")))
     saved = Renderer.draw_without_gil
     try:
         Renderer.draw_without_gil = False
-        ref = _images(renderer)
+        ref = _images(r)
         Renderer.draw_without_gil = True
-        _equal(_images(renderer), ref)
+        _equal(_images(r), ref)
     finally:
         Renderer.draw_without_gil = saved
+        if r is not renderer:
+            r.release()
 
 
 def test_prepared_renderer_gives_the_same_bits() -> None:
