@@ -269,13 +269,7 @@ def test_psf_fit_independent_of_subpixel_phase() -> None:
         assert f.ok, f.status
         assert abs(f.sigma_px - 0.7) < 0.03
         c = f.corners_px
-        sides = []
-        for i in range(4):      # outward offset of each side (top, right, bottom, left)
-            a, b = tc[i], tc[(i + 1) % 4]
-            n = np.array([b[1] - a[1], a[0] - b[0]]) / np.linalg.norm(b - a)
-            n = n if n @ (0.5 * (a + b) - tc.mean(axis=0)) > 0 else -n
-            sides.append(0.5 * ((c[i] - a) + (c[(i + 1) % 4] - b)) @ n)
-        offs.append(sides)
+        offs.append(_side_offsets(c, tc))
         rms.append(np.sqrt(np.mean(np.sum((c - tc) ** 2, axis=1))))
         r0 = np.linalg.norm(T[:3, 3])
         _, _, tv = cv2.solvePnP(tag_corners_g(EDGE), c.reshape(-1, 1, 2), intr.K, intr.D,
@@ -285,3 +279,48 @@ def test_psf_fit_independent_of_subpixel_phase() -> None:
     assert np.all(offs.std(axis=0) < 0.008), offs.std(axis=0)
     assert np.sqrt(np.mean(np.square(rms))) < 0.02
     assert abs(np.mean(bias)) < 0.3, bias
+
+
+def _side_offsets(c: np.ndarray, tc: np.ndarray) -> list[float]:
+    """Outward offset of each side of ``c`` from the true square ``tc`` (top, right,
+    bottom, left) [px]: the mean of its two corners' errors along the outward normal."""
+    out = []
+    for i in range(4):
+        a, b = tc[i], tc[(i + 1) % 4]
+        n = np.array([b[1] - a[1], a[0] - b[0]]) / np.linalg.norm(b - a)
+        n = n if n @ (0.5 * (a + b) - tc.mean(axis=0)) > 0 else -n
+        out.append(float(0.5 * ((c[i] - a) + (c[(i + 1) % 4] - b)) @ n))
+    return out
+
+
+@pytest.mark.parametrize("sides", [False, True])
+def test_psf_fit_surround_per_side(sides: bool, monkeypatch) -> None:
+    """The rig's surround on exact images (sigma 1.5 px, 0.45 m): the grey face above and
+    beside the tag, only 3 mm of it below, then a bright table. With one surround level
+    per side no side moves more than 0.006 px; with one level for all the lower side
+    moves outward (what per-side levels remove)."""
+    from tpods_vision.testing.exact_tags import exact_tag_image
+    from tpods_vision.vision.detection import psf
+
+    monkeypatch.setattr(psf, "PSF_SURROUND_SIDES", sides)
+    intr = openmv_h7("QVGA", distorted=True)
+    quad = np.array([[-1, 1, 0], [1, 1, 0], [1, -1, 0], [-1, -1, 0]]) * EDGE / 2
+    offs = []
+    for k in range(4):
+        T = tag_pose(0.45, 0.0, 0.02 + k / 4 * 0.9 / intr.fx, 0.05 + k / 4 * 1.3 / intr.fy)
+        tc = intr.project(quad @ T[:3, :3].T + T[:3, 3])
+        x0, y0 = np.floor(tc.min(axis=0)).astype(int) - 14
+        x1, y1 = np.ceil(tc.max(axis=0)).astype(int) + 14
+        img = exact_tag_image(intr, TAG, EDGE, T, 1.5, black=0.0, white=115.0, face=40.0,
+                              background=120.0, face_m=(-0.05, 0.05, -0.038, 0.062),
+                              roi=(x0, y0, x1, y1))
+        noise = np.random.default_rng(k).standard_normal(img.shape)
+        g = np.clip(np.round(img + noise), 0, 255).astype(np.uint8)
+        f = fit_tag_psf(g, tc + 0.1, TAG, intr)
+        assert f.ok, f.status
+        offs.append(_side_offsets(f.corners_px, tc))
+    mean = np.mean(offs, axis=0)
+    if sides:
+        assert np.all(np.abs(mean) < 0.006), mean
+    else:
+        assert mean[2] > 0.008, mean
