@@ -4,7 +4,10 @@ One closed-loop run is chaotic: a change in the last bits of one corner moves a 
 RMSE by several per cent. Whether a change that alters results is better or worse shows
 only over seeds. This bench runs each scenario with each seed (vision feedback, the
 sensing profile given) and prints per run and the mean (and standard error of the mean)
-over seeds of: position RMSE [mm], yaw RMSE [deg], tracking RMS [mm] and NEES.
+over seeds of: position RMSE [mm], yaw RMSE [deg], tracking RMS [mm] and NEES over the
+run (the summary's figures), and the position and yaw RMSE over the run's second half
+(``pos2_mm``, ``yaw2_deg``: the steps the tracking RMS is taken over, after the
+filter's start-up).
 
 Usage: ``.venv/bin/python bench/seeds.py [--scenarios static-0.5m sine] [--seeds 11 12 13 14]
 [--profile ideal] [--mode vision|mocap] [--duration S] [--json]``.
@@ -24,6 +27,25 @@ from tpods_vision.report import emit_json, machine_info, table
 
 FIELDS = (("pos_mm", "est_rmse_pos_mm"), ("yaw_deg", "est_rmse_yaw_deg"),
           ("track_mm", "track_rms_mm"), ("nees", "nees_mean"))
+LATE = ("pos2_mm", "yaw2_deg")          # second-half RMSE (from the log)
+ALL = tuple(k for k, _ in FIELDS) + LATE
+
+
+def second_half_rmse(cols: dict) -> tuple[float, float]:
+    """Position [mm] and yaw [deg] RMSE of the estimate over the second half of the
+    logged steps (those with an estimate; NaN if none): sqrt(mean(|p_est - p|^2)),
+    sqrt(mean(wrap(psi_est - psi)^2))."""
+    n = len(cols["t"])
+    sl = slice(n // 2, n)
+    e = np.stack([np.asarray(cols[f"est_{k}"], float)[sl] - np.asarray(cols[f"true_{k}"],
+                                                                      float)[sl]
+                  for k in ("px", "py", "psi")], axis=1)
+    e[:, 2] = (e[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    e = e[np.all(np.isfinite(e), axis=1)]
+    if not len(e):
+        return float("nan"), float("nan")
+    return (1000 * float(np.sqrt(np.mean(np.sum(e[:, :2] ** 2, axis=1)))),
+            float(np.degrees(np.sqrt(np.mean(e[:, 2] ** 2)))))
 
 
 def run_one(name: str, seed: int, profile: str, mode: str, duration: float | None) -> dict:
@@ -35,11 +57,14 @@ def run_one(name: str, seed: int, profile: str, mode: str, duration: float | Non
     sc = dataclasses.replace(sc, seed=seed, sensing=sensing)
     if duration is not None:
         sc = dataclasses.replace(sc, duration_s=duration)
-    s = execute(sc, None, progress=False).summary
+    out = execute(sc, None, progress=False)
+    s = out.summary
     row = {"scenario": name, "seed": seed}
     for key, src in FIELDS:
         v = s.get(src)
         row[key] = float(v) if v is not None else float("nan")
+    row["pos2_mm"], row["yaw2_deg"] = second_half_rmse(out.log.columns()) if out.log \
+        else (float("nan"), float("nan"))
     return row
 
 
@@ -74,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.scenarios:
         rows = [r for r in runs if r["scenario"] == name]
         m = {}
-        for key, _ in FIELDS:
+        for key in ALL:
             v = np.array([r[key] for r in rows], dtype=float)
             v = v[np.isfinite(v)]
             m[key] = float(v.mean()) if v.size else None
@@ -94,8 +119,9 @@ def main(argv: list[str] | None = None) -> int:
         sem = m[key + "_sem"]
         return f"{m[key]:.4g}" + (f" ± {sem:.2g}" if sem is not None else "")
 
-    print(table(["scenario", "pos RMSE mm", "yaw RMSE deg", "track RMS mm", "NEES"],
-                [[n, *(cell(m, k) for k, _ in FIELDS)] for n, m in means.items()]))
+    print(table(["scenario", "pos RMSE mm", "yaw RMSE deg", "track RMS mm", "NEES",
+                 "pos RMSE 2nd half", "yaw RMSE 2nd half"],
+                [[n, *(cell(m, k) for k in ALL)] for n, m in means.items()]))
     return 0
 
 

@@ -43,3 +43,21 @@ def test_seeds_json_means(capsys):
     assert _bench().main(argv) == 0
     again = json.loads(capsys.readouterr().out)["runs"]
     assert again == runs
+
+
+def test_second_half_rmse_closed_form():
+    """Second-half RMSE: a 3-4-5 position error and a yaw error across the +-pi cut in
+    the second half (the first half's large errors and the NaN steps are not counted)."""
+    n = 10
+    t = np.arange(n) * 0.1
+    cols = {"t": t, "true_px": np.zeros(n), "true_py": np.zeros(n),
+            "true_psi": np.full(n, -np.pi + 0.01)}
+    cols["est_px"] = np.r_[np.full(5, 1.0), np.full(5, 0.003)]
+    cols["est_py"] = np.r_[np.full(5, 1.0), np.full(5, 0.004)]
+    cols["est_psi"] = np.r_[np.zeros(5), np.full(5, np.pi - 0.01)]
+    cols["est_px"][-1] = np.nan                       # no estimate at that step
+    pos, yaw = _bench().second_half_rmse(cols)
+    assert pos == pytest.approx(5.0, rel=1e-12)
+    assert yaw == pytest.approx(np.degrees(0.02), rel=1e-9)
+    empty = {k: np.full(n, np.nan) if k.startswith("est") else v for k, v in cols.items()}
+    assert all(np.isnan(_bench().second_half_rmse(empty)))
