@@ -98,6 +98,14 @@ class OnCameraSensor:
     def _step_of(self, cam: str, k: int) -> int:
         return int(round(self.link.clocks[cam].capture_time(k) / self.dt))
 
+    def release(self) -> None:
+        """Free the frame source's resources at the end of the run (the renderer's GL
+        objects and threads: ``RenderedFrameSource.release``; ClosedLoopRunner.run
+        calls it)."""
+        release = getattr(self.source, "release", None)
+        if release is not None:
+            release()
+
     def due(self, t: float) -> bool:
         """Whether some camera captures at the fine step of ``t``."""
         step = int(round(t / self.dt))
