@@ -27,9 +27,10 @@ second, the real-time factor and a digest of every measurement the sensor produc
 
 CPU is this process's and the worker processes' (over the run only). With several
 ``--n`` a last table gives the cost against N: per camera image and per detected tag,
-each relative to the first N, and the least-squares model CPU = a drawn images + b
-detected tags (the convoy's cameras see more tags as N grows: with small residuals
-the cost is linear in images and tags, the growth per camera the workload's).
+each relative to the first N, and the least-squares model CPU = a images + c drawn
+images + b detected tags (the convoy's cameras see more tags, and fewer are culled,
+as N grows: with small residuals the cost is linear in those, the growth per camera
+the workload's).
 
 Each row also gives the per-measurement position error against ground truth [mm]
 (median, 95th percentile; of the candidate nearest the truth, as the filter picks it
@@ -234,22 +235,26 @@ def scaling_rows(rows_by_n: dict[int, list[dict]]) -> list[dict]:
 
 
 def cost_model(scaling: list[dict]) -> list[dict]:
-    """Per config, the least-squares fit CPU [s/s] = a * drawn/s + b * tags/s over the
-    N values (a: ms per drawn camera image, rendering and search; b: ms per detected
-    tag, the fits and PnP; culled cameras' flat placeholders cost next to nothing) and
-    the largest relative residual: cost linear in images and tags when the residuals
-    are small, whatever the tags per image do."""
+    """Per config, the least-squares fit CPU [s/s] = a * images/s + c * drawn/s +
+    b * tags/s over the N values (a: ms per camera image, drawn or culled: the loop's
+    and the search schedule's work per camera; c: ms more per image drawn, rendering
+    and search; b: ms per detected tag, the fits and PnP) and the largest relative
+    residual: the cost is linear in cameras, drawn images and tags when the residuals
+    are small, whatever the tags per image and the share drawn do (with four N and
+    three terms, one degree of freedom: a check, not a measurement of a, b, c)."""
     out = []
     for c in dict.fromkeys(r["config"] for r in scaling):
         rs = [r for r in scaling if r["config"] == c]
-        if len(rs) < 2:
+        if len(rs) < 3:
             continue
-        A = np.array([[r["drawn_per_sim_s"], r["tags_per_sim_s"]] for r in rs])
+        A = np.array([[r["images_per_sim_s"], r["drawn_per_sim_s"], r["tags_per_sim_s"]]
+                      for r in rs])
         y = np.array([r["cpu_s_per_sim_s"] for r in rs])
-        ab = np.linalg.lstsq(A, y, rcond=None)[0]
-        out.append({"config": c, "ms_per_drawn_image": 1e3 * float(ab[0]),
-                    "ms_per_tag": 1e3 * float(ab[1]),
-                    "max_rel_residual": float(np.max(np.abs(A @ ab - y) / y))})
+        acb = np.linalg.lstsq(A, y, rcond=None)[0]
+        out.append({"config": c, "ms_per_image": 1e3 * float(acb[0]),
+                    "ms_per_drawn_image": 1e3 * float(acb[1]),
+                    "ms_per_tag": 1e3 * float(acb[2]),
+                    "max_rel_residual": float(np.max(np.abs(A @ acb - y) / y))})
     return out
 
 
@@ -336,10 +341,12 @@ def main(argv: list[str] | None = None) -> int:
                       r["per_tag_vs_first"]] for r in scaling],
                     title="cost against N: CPU per camera image and per detected tag "
                           "(1.0 = linear in cameras / in tags)"))
-        print(table(["config", "ms per drawn image", "ms per tag", "max rel residual"],
-                    [[m["config"], m["ms_per_drawn_image"], m["ms_per_tag"],
-                      m["max_rel_residual"]] for m in model],
-                    title="CPU = a * drawn images + b * tags, least squares over N"))
+        print(table(["config", "ms per image", "+ ms per drawn image", "ms per tag",
+                     "max rel residual"],
+                    [[m["config"], m["ms_per_image"], m["ms_per_drawn_image"],
+                      m["ms_per_tag"], m["max_rel_residual"]] for m in model],
+                    title="CPU = a * images + c * drawn images + b * tags, least squares "
+                          "over N"))
     return 0
 
 

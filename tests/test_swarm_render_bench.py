@@ -25,12 +25,13 @@ def _row(n, drawn, tags, cpu):
 
 
 def test_cost_model_recovers_a_linear_cost():
-    """CPU = 3 ms a drawn image + 2 ms a tag exactly: the fit gives 3 and 2, no
-    residual; the per-image ratio grows as the tags per image do."""
+    """CPU = 1 ms an image + 3 ms more a drawn one + 2 ms a tag exactly: the fit gives
+    1, 3 and 2, no residual; the per-image ratio grows as the tags per image do."""
     b = _bench()
     data = {n: (d, t) for n, d, t in [(2, 60.0, 20.0), (4, 140.0, 70.0), (8, 300.0, 380.0),
                                       (16, 480.0, 1500.0)]}
-    rows = {n: [_row(n, d, t, 3e-3 * d + 2e-3 * t)] for n, (d, t) in data.items()}
+    rows = {n: [_row(n, d, t, 1e-3 * 40.0 * n + 3e-3 * d + 2e-3 * t)]
+            for n, (d, t) in data.items()}
     sc = b.scaling_rows(rows)
     assert [r["n"] for r in sc] == [2, 4, 8, 16]
     assert sc[0]["per_image_vs_first"] == 1.0 and sc[0]["per_tag_vs_first"] == 1.0
@@ -42,6 +43,7 @@ def test_cost_model_recovers_a_linear_cost():
         assert r["tags_per_image"] == pytest.approx(row["tags_per_sim_s"]
                                                     / row["images_per_sim_s"])
     (m,) = b.cost_model(sc)
+    assert m["ms_per_image"] == pytest.approx(1.0, rel=1e-9)
     assert m["ms_per_drawn_image"] == pytest.approx(3.0, rel=1e-9)
     assert m["ms_per_tag"] == pytest.approx(2.0, rel=1e-9)
     assert m["max_rel_residual"] < 1e-9
