@@ -281,6 +281,35 @@ def _finish_gl_without_gil() -> None:
     _gl_call_without_gil("glFinish")
 
 
+_OPTICS_MAPS: dict = {}
+
+
+def _optics_maps(intr: CameraIntrinsics, ss: int, vignetting: float
+                 ) -> tuple[PinholeTile, ResampleMap, tuple]:
+    """Pinhole tile, distortion / vignetting map (read-only arrays) and normalised
+    cover of a lens, computed once per process for the last few lenses: the map
+    undistorts every sub-sample (1.2 M points at QVGA x 2: ~0.5 s, most of a closed
+    loop's set-up) and depends on (intrinsics, supersample, vignetting) only, so
+    every renderer of the same lens in a process (a campaign's runs, eval.py's)
+    shares the same arrays (the same bits: the same function of the same key)."""
+    key = (intr, int(ss), float(vignetting))
+    hit = _OPTICS_MAPS.get(key)
+    if hit is None:
+        tile = pinhole_cover(intr, ss)
+        rmap = resample_map(intr, tile, vignetting)
+        for a in (rmap.map1, rmap.map2, rmap.vignette):
+            if a is not None:
+                a.flags.writeable = False
+        # normalised extent of the tile (texel edges), for visibility checks
+        cover = ((-0.5 - tile.cx) / tile.fx, (tile.width - 0.5 - tile.cx) / tile.fx,
+                 (-0.5 - tile.cy) / tile.fy, (tile.height - 0.5 - tile.cy) / tile.fy)
+        hit = (tile, rmap, cover)
+        if len(_OPTICS_MAPS) >= 4:      # (datasets draw a lens per camera: bounded)
+            _OPTICS_MAPS.pop(next(iter(_OPTICS_MAPS)))
+        _OPTICS_MAPS[key] = hit
+    return hit
+
+
 _TABLE_IMAGES: dict = {}
 
 
@@ -457,12 +486,7 @@ class Renderer:
         """Pinhole tile, distortion/vignetting map and normalised cover for intrinsics."""
         key = (intr, self.cfg.supersample, self.cfg.sensor.vignetting)
         if key not in self._optics:
-            tile = pinhole_cover(intr, self.cfg.supersample)
-            rmap = resample_map(intr, tile, self.cfg.sensor.vignetting)
-            # normalised extent of the tile (texel edges), for visibility checks
-            cover = ((-0.5 - tile.cx) / tile.fx, (tile.width - 0.5 - tile.cx) / tile.fx,
-                     (-0.5 - tile.cy) / tile.fy, (tile.height - 0.5 - tile.cy) / tile.fy)
-            self._optics[key] = (tile, rmap, cover)
+            self._optics[key] = _optics_maps(*key)
         return self._optics[key]
 
     def _atlas(self, n_tiles: int, tile: PinholeTile, color: bool) -> tuple:

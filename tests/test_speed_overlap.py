@@ -171,3 +171,18 @@ def test_overlapped_loop_is_bit_identical() -> None:
         for cam in sa.images:
             np.testing.assert_array_equal(sa.images[cam], sb.images[cam])
     assert a.summary["ms_per_step"]["render"] > 0
+
+
+def test_lens_maps_shared_across_renderers(renderer) -> None:
+    """A second renderer of the same lens takes the first's distortion maps (the same
+    read-only arrays: no recomputation at set-up) and renders the same images."""
+    from tpods_vision.rendering import renderer as rmod
+
+    other = Renderer(RenderConfig())
+    try:
+        assert other._rmap is renderer._rmap and other.tile == renderer.tile
+        assert not renderer._rmap.map1.flags.writeable
+        _equal(_images(other), _images(renderer))
+    finally:
+        other.release()
+    assert len(rmod._OPTICS_MAPS) <= 4
