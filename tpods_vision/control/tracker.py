@@ -173,3 +173,188 @@ def make_tracker(plant: Plant, period_s: float, cfg: ControllerConfig,
     K, _ = sdr(model.A, model.B, Q, R, period_s)
     return Tracker(plant, period_s, cfg, K, n_lag, cfg.tracker_integral, model.state_names,
                    actuators)
+
+
+def _eval_poly_rows(c: np.ndarray, s: np.ndarray):
+    """:func:`eval_poly` of each row: coefficients c (K, 6, k), times s (K,)."""
+    j = np.arange(6)[:, None]
+    S = s[:, None, None]
+    p = (c * S ** j).sum(1)
+    v = (c[:, 1:] * j[1:] * S ** (j[1:] - 1)).sum(1)
+    a = (c[:, 2:] * j[2:] * (j[2:] - 1) * S ** (j[2:] - 2)).sum(1)
+    return p, v, a
+
+
+def _rot2_rows(psi: np.ndarray) -> np.ndarray:
+    """``rot2`` of each angle (K,) -> (K, 2, 2)."""
+    c, s = np.cos(psi), np.sin(psi)
+    return np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)
+
+
+def _mv(M: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Each row's M @ v: M (K, a, b) or (a, b), v (K, b) -> (K, a)."""
+    M = np.broadcast_to(M, (len(v),) + M.shape[-2:])
+    return (M @ v[:, :, None])[:, :, 0]
+
+
+def _batchable(trackers: list) -> bool:
+    """Whether :func:`update_many` covers these controllers: trackers of one design
+    (gains, plant, allocator, PWM compensator), PI with the thrust-lag states, the error
+    limit, the closed-form allocation and the free-running PWM compensator."""
+    a = trackers[0]
+    if type(a) is not Tracker or a.pi12 is not None or not a.integral or not a.n_lag \
+            or not a.use_ref_velocity or a.error_limit is None or a.compensator is None \
+            or a.compensator.cfg.pwm_sync != "free" or type(a.allocator) is not Allocator \
+            or a.allocator.null is None or len(a.allocator.working) != a.allocator.n:
+        return False
+    for b in trackers[1:]:
+        if type(b) is not Tracker or b.plant is not a.plant or b.cfg != a.cfg \
+                or b.period_s != a.period_s or b.lead_s != a.lead_s \
+                or b.error_limit != a.error_limit or b.lag_a != a.lag_a \
+                or b.compensator is None or b.compensator.cfg != a.compensator.cfg \
+                or type(b.allocator) is not Allocator \
+                or not all(np.array_equal(getattr(a, k), getattr(b, k))
+                           for k in ("K", "B_pinv", "P_range", "a_lim")) \
+                or not np.array_equal(a.allocator.B, b.allocator.B) \
+                or not np.array_equal(a.compensator.frac_grid, b.compensator.frac_grid) \
+                or not np.array_equal(a.compensator.duty_grid, b.compensator.duty_grid):
+            return False
+    return True
+
+
+def update_many(trackers: list, t: float, states: np.ndarray, setpoints: np.ndarray
+                ) -> np.ndarray:
+    """``[tr.update(t, x, Reference.constant(sp)) for tr, x, sp in zip(...)]`` (held
+    set points, no frame acceleration) as one stacked computation when
+    :func:`_batchable` holds, else one by one: the same operations per row in the same
+    order (tests/test_control_update_many.py: the same bits), each tracker's state
+    (plan, thrust prediction, integrator, compensator) updated as its ``update`` does.
+    Returns the thrust commands (K, m)."""
+    X = np.asarray(states, dtype=np.float64).reshape(len(trackers), 6)
+    SP = np.asarray(setpoints, dtype=np.float64).reshape(len(trackers), 3)
+    if len(trackers) == 0:
+        return np.zeros((0, 0))
+    if len(trackers) == 1 or not _batchable(trackers):
+        return np.array([tr.update(t, x, Reference.constant(sp))
+                         for tr, x, sp in zip(trackers, X, SP, strict=True)])
+    a = trackers[0]
+    K = len(trackers)
+    # the reference: (re)plan where the held target moved (per tracker, as _reference)
+    for tr, x, sp in zip(trackers, X, SP, strict=True):
+        target = Reference.constant(sp).at(t)[0][0:3]
+        if tr._target is None or np.any(np.abs(target - tr._target) > 1e-12):
+            tr._plan_to(t, x, target)
+            tr._target = target.copy()
+    t0 = np.array([tr._plan[0] for tr in trackers])
+    T_xy = np.array([tr._plan[1] for tr in trackers])
+    T_psi = np.array([tr._plan[2] for tr in trackers])
+    c_xy = np.array([tr._plan[3] for tr in trackers])
+    c_psi = np.array([tr._plan[4] for tr in trackers])
+    tgt = np.array([tr._plan[5] for tr in trackers])
+
+    def shaped(tq):
+        s = tq - t0
+        sx = np.where(0.0 > s, 0.0, s)                      # max(s, 0.0)
+        pe, ve, ae = _eval_poly_rows(c_xy, sx)
+        qe, we, be = _eval_poly_rows(c_psi, sx)
+        far, farp = (s >= T_xy)[:, None], (s >= T_psi)[:, None]
+        pxy, vxy, axy = np.where(far, tgt[:, :2], pe), np.where(far, 0.0, ve), \
+            np.where(far, 0.0, ae)
+        pp, vp, ap = np.where(farp, tgt[:, 2:], qe), np.where(farp, 0.0, we), \
+            np.where(farp, 0.0, be)
+        return np.concatenate((pxy, pp), 1), np.concatenate((vxy, vp), 1), \
+            np.concatenate((axy, ap), 1)
+
+    p, vw, a_now = shaped(t)
+    _, _, a_lead = shaped(t + a.lead_s)
+    vb = _mv(np.swapaxes(_rot2_rows(p[:, 2]), 1, 2), vw[:, 0:2])
+    x_ref = np.concatenate((p, vb, vw[:, 2:3]), 1)
+    a_f = np.zeros(3)
+    a_now, a_lead = a_now + a_f, a_lead + a_f
+    m_kg, izz = a.plant.params.mass_kg, a.plant.params.izz
+    Rxt = np.swapaxes(_rot2_rows(X[:, 2]), 1, 2)
+
+    def ff(a_w):
+        w = np.concatenate((m_kg * _mv(Rxt, a_w[:, 0:2]), izz * a_w[:, 2:3]), 1)
+        return _mv(a.B_pinv, w)
+
+    T_ref_now, u_ff = ff(a_now), ff(a_lead)
+    # body_error
+    e = np.empty((K, 6))
+    e[:, 0:2] = _mv(Rxt, X[:, 0:2] - x_ref[:, 0:2])
+    e[:, 2] = wrap_angle(X[:, 2] - x_ref[:, 2])
+    v_ref_w = _mv(_rot2_rows(x_ref[:, 2]), x_ref[:, 3:5])
+    e[:, 3:5] = X[:, 3:5] - _mv(Rxt, v_ref_w)
+    e[:, 5] = X[:, 5] - x_ref[:, 5]
+    lim_p, lim_psi = a.error_limit
+    n_p = np.hypot(e[:, 0], e[:, 1])
+    bp = n_p > lim_p
+    e[bp, 0:2] *= (lim_p / n_p[bp])[:, None]
+    bpsi = np.abs(e[:, 2]) > lim_psi
+    e[bpsi, 2] = np.sign(e[bpsi, 2]) * lim_psi
+    big = bp | bpsi
+    T_hat = np.array([tr.T_hat for tr in trackers])
+    u = u_ff - _mv(a.Kx, e)
+    u = u - _mv(a.KT, _mv(a.P_range, T_hat) - T_ref_now)
+    z = np.array([tr.z for tr in trackers])
+    z_prev = z.copy()
+    e_w = np.concatenate((X[:, 0:2] - x_ref[:, 0:2], wrap_angle(X[:, 2] - x_ref[:, 2])[:, None]),
+                         1)
+    has = np.array([tr.prev_e_int is not None for tr in trackers])
+    prev = np.array([tr.prev_e_int if tr.prev_e_int is not None else np.zeros(3)
+                     for tr in trackers])
+    step_z = (has & ~big)[:, None]
+    z = np.where(step_z, z + 0.5 * a.period_s * (e_w + prev), z)
+    zb = np.concatenate((_mv(Rxt, z[:, 0:2]), z[:, 2:3]), 1)
+    u = u - _mv(a.Ki, zb)
+    # allocation (Allocator.allocate, the closed form with the null vector)
+    al = a.allocator
+    wr = _mv(a.plant.B, u)
+    nv, tmax = al.null, al.thrust_max
+    pa = _mv(al.Bw_pinv, wr)
+    q = pa / nv
+    c_lo = np.max(-q, axis=1)
+    c_hi = np.min((tmax - pa) / nv, axis=1)
+    alpha = np.ones(K)
+    sat = c_lo > c_hi
+    if sat.any():
+        d = q[:, None, :] - q[:, :, None]
+        with np.errstate(divide="ignore"):
+            lim = np.where(d > 0, tmax / (nv[None, None, :] * d), np.inf)
+        lmin = lim.reshape(K, -1).min(axis=1)
+        alpha = np.where(sat, np.where(lmin < 1.0, lmin, 1.0), 1.0)
+        pa = np.where(sat[:, None], alpha[:, None] * pa, pa)
+        c_lo = np.where(sat, alpha * c_lo, c_lo)
+    thrust = np.clip(pa + c_lo[:, None] * nv, 0.0, tmax)
+    saturated = alpha < 1.0 - 1e-12
+    if a.cfg.antiwindup == "conditional":
+        z = np.where(saturated[:, None], z_prev, z)
+    # the PWM compensator (PwmCompensator.update, free-running)
+    comp = a.compensator
+    kk = t / comp.period
+    if abs(kk - round(kk)) > 1e-6:
+        cmd = np.array([tr.compensator.cmd for tr in trackers])
+        delivered = np.array([tr.compensator.delivered for tr in trackers])
+        carry = None
+    else:
+        want = np.clip(thrust / comp.thrust_max, 0.0, 1.0)
+        total = want + np.array([tr.compensator.carry for tr in trackers])
+        out = np.where(total >= comp.f_min, np.minimum(total, comp.f_max),
+                       np.where(total >= 0.5 * comp.f_min, comp.f_min, 0.0))
+        carry = np.clip(total - out, -comp.f_min, comp.f_min)
+        duty = np.where(out > 0, comp.duty_for(np.maximum(out, comp.f_min)), 0.0)
+        cmd = duty * comp.thrust_max
+        delivered = out * comp.thrust_max
+    T_hat = a.lag_a * T_hat + (1.0 - a.lag_a) * delivered
+    for i, tr in enumerate(trackers):
+        tr.z = z[i].copy()
+        tr.prev_e_int = e_w[i].copy()
+        tr.last_scale = float(alpha[i])
+        if saturated[i]:
+            tr.saturated_steps += 1
+        if carry is not None:
+            tr.compensator.carry = carry[i].copy()
+            tr.compensator.cmd = cmd[i].copy()
+            tr.compensator.delivered = delivered[i].copy()
+        tr.T_hat = T_hat[i].copy()
+    return cmd.copy()

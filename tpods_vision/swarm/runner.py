@@ -42,7 +42,7 @@ from tpods_vision.closedloop.relative import (
 )
 from tpods_vision.closedloop.runner import KnownThrust
 from tpods_vision.closedloop.target import TargetTrajectory
-from tpods_vision.control.reference import Reference
+from tpods_vision.control.tracker import update_many
 from tpods_vision.estimation.batch import BatchRelativeEKF, PoseBlock
 from tpods_vision.estimation.filter import RelativeEKF
 from tpods_vision.model.actuators import ThrusterBank
@@ -487,8 +487,7 @@ class SwarmRunner:
             self._link_send()
         self.times["link"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        for i in range(self.n):
-            self._control_module(i)
+        self._control_modules()
         if self.active:          # every active module's command, latched at t together
             self.bank.command(self.commands[self.active], self.t)
         self.times["control"] += time.perf_counter() - t0
@@ -543,10 +542,11 @@ class SwarmRunner:
             return pose_rad(g.pose)
         return pose_rad(g.staging) if g.staging is not None else self.hold[i].copy()
 
-    def _control_module(self, i: int) -> None:
-        m_thr = self.commands.shape[1]
-        cmd = np.zeros(m_thr)
+    def _control_prepare(self, i: int) -> tuple:
+        """Module i's controller input at t: (i, goal frame j, whether it has an
+        estimate, its state in the goal frame, its set point after the keep-out)."""
         sp = np.full(3, np.nan)
+        x_ctrl = None
         has = False
         j = self.goal_frame.get(i)
         if i in self.controllers:
@@ -572,19 +572,33 @@ class SwarmRunner:
                 if j >= 0 and not (g.dock and self.t >= g.start_s):
                     obstacles = np.vstack([obstacles, np.zeros((1, 2))])
                 sp = keepout_setpoint(sp, x_ctrl[:2], obstacles, self.sc.contact.keepout_m)
-                cmd = np.asarray(self.controllers[i].update(self.t, x_ctrl,
-                                                            Reference.constant(sp)),
-                                 dtype=float)
-        if i in self.banks:
-            self.commands[i] = cmd           # latched by control() for all modules at once
-        err, yerr = np.nan, np.nan
-        if j is not None:
-            q = control_state(relative_state(self.states[i], self._frame_state(j)))
-            gp = pose_rad(self.sc.modules[i].goal.pose)
-            err = float(np.hypot(q[0] - gp[0], q[1] - gp[1]))
-            yerr = float(wrap_angle(q[2] - gp[2]))
-        self.module_rows.append(ModuleRow(self.t, i, self.states[i].copy(), cmd.copy(), err,
-                                          yerr, sp.copy(), has))
+        return i, j, has, x_ctrl, sp
+
+    def _control_modules(self) -> None:
+        """Every module's command at t: inputs per module, the controllers' updates in
+        one :func:`~tpods_vision.control.tracker.update_many` call (the same bits as
+        one ``update`` each), then each module's command and log row."""
+        preps = [self._control_prepare(i) for i in range(self.n)]
+        upd = [p for p in preps if p[2]]
+        cmd_of: dict[int, np.ndarray] = {}
+        if upd:
+            cmds = update_many([self.controllers[p[0]] for p in upd], self.t,
+                               np.array([p[3] for p in upd]), np.array([p[4] for p in upd]))
+            cmd_of = {p[0]: np.asarray(c, dtype=float) for p, c in zip(upd, cmds,
+                                                                     strict=True)}
+        m_thr = self.commands.shape[1]
+        for i, j, has, _x, sp in preps:
+            cmd = cmd_of.get(i, np.zeros(m_thr))
+            if i in self.banks:
+                self.commands[i] = cmd       # latched by control() for all modules at once
+            err, yerr = np.nan, np.nan
+            if j is not None:
+                q = control_state(relative_state(self.states[i], self._frame_state(j)))
+                gp = pose_rad(self.sc.modules[i].goal.pose)
+                err = float(np.hypot(q[0] - gp[0], q[1] - gp[1]))
+                yerr = float(wrap_angle(q[2] - gp[2]))
+            self.module_rows.append(ModuleRow(self.t, i, self.states[i].copy(), cmd.copy(),
+                                              err, yerr, sp.copy(), has))
 
     def advance(self) -> None:
         dt = self.dt
