@@ -63,10 +63,14 @@ four corners (8 x 8, distorted pixels, order u0, v0, u1, v1, ...), plus a floor
 (``floor_px^2 I``) for what the residuals cannot see (model and renderer biases of
 0.006-0.015 px measured on rendered tags, see ``fit_tag_model``).
 
-Measured (tests/test_detection_blur.py and the report): range bias per metre on
-independent blurred images -0.3..+0.2 mm/m at sigma 0, 0.7, 1.5 px (the edge fit:
-+1..+3.4, ``fit_tag_model``: 0, +2.8, +7.9); the estimated sigma within 0.01 px of the
-true one.
+Measured (``bench/detection_blur.py``, 400 rendered scenes per sigma, load ~26):
+range bias per metre on rendered tags (distorted QVGA, the table and module faces
+around the tags) -0.13 +- 0.03 mm/m at sigma 0.7 px (362 tags), -0.18 +- 0.02 at 1.5
+(257), -0.21 +- 0.02 sharp; corner RMS 0.024 / 0.046 / 0.027 px. The default
+``fit_tag_model`` on the same tags: +2.14 +- 0.10 and +5.46 +- 0.17 mm/m (its fixed
+blur planes and white surround), the edge fit +0.27 +- 0.07 and +1.39 +- 0.10. On
+independent blurred images (tests/test_detection_blur.py) within 0.3 mm/m at sigma 0,
+0.7, 1.5 px; the estimated sigma within 0.03 px of the true one.
 """
 
 from __future__ import annotations
