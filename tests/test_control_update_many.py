@@ -9,7 +9,7 @@ import numpy as np
 from tpods_vision.control.config import ControllerConfig
 from tpods_vision.control.controllers import make_controller
 from tpods_vision.control.reference import Reference
-from tpods_vision.control.tracker import _batchable, make_tracker, update_many
+from tpods_vision.control.tracker import can_update_many, make_tracker, update_many
 from tpods_vision.model.actuators import ActuatorConfig
 from tpods_vision.model.dynamics import Plant
 
@@ -25,7 +25,7 @@ def test_update_many_same_bits_as_one_by_one():
     n = 9
     one = [make_tracker(plant, 0.1, cfg, act) for _ in range(n)]
     many = [make_tracker(plant, 0.1, cfg, act) for _ in range(n)]
-    assert _batchable(many)
+    assert can_update_many(many)
     rng = np.random.default_rng(4)
     sp = rng.uniform(-0.3, 0.3, (n, 3))
     sat = held = 0
@@ -54,7 +54,7 @@ def test_update_many_falls_back_for_other_controllers():
     plant, act = Plant(), ActuatorConfig()
     ctrls = [make_controller("sdr", plant, 0.1, ControllerConfig(), act) for _ in range(3)]
     ref = [make_controller("sdr", plant, 0.1, ControllerConfig(), act) for _ in range(3)]
-    assert not _batchable(ctrls)
+    assert not can_update_many(ctrls)
     X = np.random.default_rng(1).normal(0.0, 0.1, (3, 6))
     sp = np.zeros((3, 3))
     a = np.array([c.update(0.0, x, Reference.constant(s)) for c, x, s in zip(ref, X, sp,

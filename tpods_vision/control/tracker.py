@@ -197,7 +197,7 @@ def _mv(M: np.ndarray, v: np.ndarray) -> np.ndarray:
     return (M @ v[:, :, None])[:, :, 0]
 
 
-def _batchable(trackers: list) -> bool:
+def can_update_many(trackers: list) -> bool:
     """Whether :func:`update_many` covers these controllers: trackers of one design
     (gains, plant, allocator, PWM compensator), PI with the thrust-lag states, the error
     limit, the closed-form allocation and the free-running PWM compensator."""
@@ -222,19 +222,22 @@ def _batchable(trackers: list) -> bool:
     return True
 
 
-def update_many(trackers: list, t: float, states: np.ndarray, setpoints: np.ndarray
-                ) -> np.ndarray:
+def update_many(trackers: list, t: float, states: np.ndarray, setpoints: np.ndarray,
+                batchable: bool | None = None) -> np.ndarray:
     """``[tr.update(t, x, Reference.constant(sp)) for tr, x, sp in zip(...)]`` (held
     set points, no frame acceleration) as one stacked computation when
-    :func:`_batchable` holds, else one by one: the same operations per row in the same
+    :func:`can_update_many` holds, else one by one: the same operations per row in the same
     order (tests/test_control_update_many.py: the same bits), each tracker's state
     (plan, thrust prediction, integrator, compensator) updated as its ``update`` does.
-    Returns the thrust commands (K, m)."""
+    ``batchable``: :func:`can_update_many` of these trackers (or of a set holding them) when
+    the caller knows it; None: checked here. Returns the thrust commands (K, m)."""
     X = np.asarray(states, dtype=np.float64).reshape(len(trackers), 6)
     SP = np.asarray(setpoints, dtype=np.float64).reshape(len(trackers), 3)
     if len(trackers) == 0:
         return np.zeros((0, 0))
-    if len(trackers) == 1 or not _batchable(trackers):
+    if batchable is None:
+        batchable = can_update_many(trackers)
+    if len(trackers) == 1 or not batchable:
         return np.array([tr.update(t, x, Reference.constant(sp))
                          for tr, x, sp in zip(trackers, X, SP, strict=True)])
     a = trackers[0]

@@ -42,7 +42,7 @@ from tpods_vision.closedloop.relative import (
 )
 from tpods_vision.closedloop.runner import KnownThrust
 from tpods_vision.closedloop.target import TargetTrajectory
-from tpods_vision.control.tracker import update_many
+from tpods_vision.control.tracker import can_update_many, update_many
 from tpods_vision.estimation.batch import BatchRelativeEKF, PoseBlock
 from tpods_vision.estimation.filter import RelativeEKF
 from tpods_vision.model.actuators import ThrusterBank
@@ -225,6 +225,7 @@ class SwarmRunner:
                     self.controllers[i] = self.controller_factory(
                         sc.control.controller, plant, sc.control.period_s)
         self.active = [i for i, m in enumerate(sc.modules) if m.role != "passive"]
+        self._batchable: bool | None = None       # control.tracker.can_update_many, at first use
         # one thruster bank for all active modules (batch=(n_active,)); row views
         self.bank = ThrusterBank(self.actuators, m_thr, tmax, batch=(len(self.active),))
         self.banks = {i: BankRow(self.bank, r) for r, i in enumerate(self.active)}
@@ -582,8 +583,11 @@ class SwarmRunner:
         upd = [p for p in preps if p[2]]
         cmd_of: dict[int, np.ndarray] = {}
         if upd:
+            if self._batchable is None:      # every controller of the run, once
+                self._batchable = can_update_many(list(self.controllers.values()))
             cmds = update_many([self.controllers[p[0]] for p in upd], self.t,
-                               np.array([p[3] for p in upd]), np.array([p[4] for p in upd]))
+                               np.array([p[3] for p in upd]), np.array([p[4] for p in upd]),
+                               batchable=self._batchable)
             cmd_of = {p[0]: np.asarray(c, dtype=float) for p, c in zip(upd, cmds,
                                                                      strict=True)}
         m_thr = self.commands.shape[1]
