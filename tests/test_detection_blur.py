@@ -244,26 +244,47 @@ def test_model_fit_failure_dropped_on_request(start: str) -> None:
     assert failures >= 1
 
 
-def test_psf_fit_independent_of_subpixel_phase() -> None:
-    """Exact area-integral images (tpods_vision.testing.exact_tags) of one tag at 0.8 m,
-    sigma 0.7 px, moved over a pixel in 8 steps: the fitted sides' offsets do not follow
-    the sub-sample phase (with point-sampled model textures they swung +-0.02-0.03 px,
-    corner RMS 0.036 px) and the range is unbiased."""
+def _exact_views(range_m: float, sigma: float, background: float, n: int):
+    """(T_c_g, true corners, 8-bit image) of one tag on exact area-integral images
+    (tpods_vision.testing.exact_tags; distorted QVGA, 1 DN noise) moved over a pixel in
+    ``n`` steps: the rig's grey face above and beside the tag, 3 mm of it below, then
+    ``background``."""
     from tpods_vision.testing.exact_tags import exact_tag_image
 
     intr = openmv_h7("QVGA", distorted=True)
     quad = np.array([[-1, 1, 0], [1, 1, 0], [1, -1, 0], [-1, -1, 0]]) * EDGE / 2
-    offs, rms, bias = [], [], []
-    for k in range(8):
-        T = tag_pose(0.8, 0.0, 0.02 + k / 8 * 0.9 / intr.fx, 0.05 + k / 8 * 1.3 / intr.fy)
+    for k in range(n):
+        T = tag_pose(range_m, 0.0, 0.02 + k / n * 0.9 / intr.fx, 0.05 + k / n * 1.3 / intr.fy)
         tc = intr.project(quad @ T[:3, :3].T + T[:3, 3])
         x0, y0 = np.floor(tc.min(axis=0)).astype(int) - 14
         x1, y1 = np.ceil(tc.max(axis=0)).astype(int) + 14
-        img = exact_tag_image(intr, TAG, EDGE, T, 0.7, black=0.0, white=115.0, face=40.0,
-                              background=60.0, face_m=(-0.05, 0.05, -0.038, 0.062),
+        img = exact_tag_image(intr, TAG, EDGE, T, sigma, black=0.0, white=115.0, face=40.0,
+                              background=background, face_m=(-0.05, 0.05, -0.038, 0.062),
                               roi=(x0, y0, x1, y1))
         noise = np.random.default_rng(k).standard_normal(img.shape)
-        g = np.clip(np.round(img + noise), 0, 255).astype(np.uint8)
+        yield T, tc, np.clip(np.round(img + noise), 0, 255).astype(np.uint8)
+
+
+def _side_offsets(c: np.ndarray, tc: np.ndarray) -> list[float]:
+    """Outward offset of each side of ``c`` from the true square ``tc`` (top, right,
+    bottom, left) [px]: the mean of its two corners' errors along the outward normal."""
+    out = []
+    for i in range(4):
+        a, b = tc[i], tc[(i + 1) % 4]
+        n = np.array([b[1] - a[1], a[0] - b[0]]) / np.linalg.norm(b - a)
+        n = n if n @ (0.5 * (a + b) - tc.mean(axis=0)) > 0 else -n
+        out.append(float(0.5 * ((c[i] - a) + (c[(i + 1) % 4] - b)) @ n))
+    return out
+
+
+def test_psf_fit_independent_of_subpixel_phase() -> None:
+    """Exact area-integral images of one tag at 0.8 m, sigma 0.7 px, moved over a pixel
+    in 8 steps: the fitted sides' offsets do not follow the sub-sample phase (with
+    point-sampled model textures they swung +-0.02-0.03 px, corner RMS 0.036 px) and
+    the range is unbiased."""
+    intr = openmv_h7("QVGA", distorted=True)
+    offs, rms, bias = [], [], []
+    for T, tc, g in _exact_views(0.8, 0.7, 60.0, 8):
         start = tc + np.array([[0.2, -0.1], [-0.1, 0.15], [0.1, 0.2], [-0.2, -0.1]])
         f = fit_tag_psf(g, start, TAG, intr)
         assert f.ok, f.status
@@ -281,41 +302,18 @@ def test_psf_fit_independent_of_subpixel_phase() -> None:
     assert abs(np.mean(bias)) < 0.3, bias
 
 
-def _side_offsets(c: np.ndarray, tc: np.ndarray) -> list[float]:
-    """Outward offset of each side of ``c`` from the true square ``tc`` (top, right,
-    bottom, left) [px]: the mean of its two corners' errors along the outward normal."""
-    out = []
-    for i in range(4):
-        a, b = tc[i], tc[(i + 1) % 4]
-        n = np.array([b[1] - a[1], a[0] - b[0]]) / np.linalg.norm(b - a)
-        n = n if n @ (0.5 * (a + b) - tc.mean(axis=0)) > 0 else -n
-        out.append(float(0.5 * ((c[i] - a) + (c[(i + 1) % 4] - b)) @ n))
-    return out
-
-
 @pytest.mark.parametrize("sides", [False, True])
 def test_psf_fit_surround_per_side(sides: bool, monkeypatch) -> None:
     """The rig's surround on exact images (sigma 1.5 px, 0.45 m): the grey face above and
     beside the tag, only 3 mm of it below, then a bright table. With one surround level
     per side no side moves more than 0.006 px; with one level for all the lower side
     moves outward (what per-side levels remove)."""
-    from tpods_vision.testing.exact_tags import exact_tag_image
     from tpods_vision.vision.detection import psf
 
     monkeypatch.setattr(psf, "PSF_SURROUND_SIDES", sides)
     intr = openmv_h7("QVGA", distorted=True)
-    quad = np.array([[-1, 1, 0], [1, 1, 0], [1, -1, 0], [-1, -1, 0]]) * EDGE / 2
     offs = []
-    for k in range(4):
-        T = tag_pose(0.45, 0.0, 0.02 + k / 4 * 0.9 / intr.fx, 0.05 + k / 4 * 1.3 / intr.fy)
-        tc = intr.project(quad @ T[:3, :3].T + T[:3, 3])
-        x0, y0 = np.floor(tc.min(axis=0)).astype(int) - 14
-        x1, y1 = np.ceil(tc.max(axis=0)).astype(int) + 14
-        img = exact_tag_image(intr, TAG, EDGE, T, 1.5, black=0.0, white=115.0, face=40.0,
-                              background=120.0, face_m=(-0.05, 0.05, -0.038, 0.062),
-                              roi=(x0, y0, x1, y1))
-        noise = np.random.default_rng(k).standard_normal(img.shape)
-        g = np.clip(np.round(img + noise), 0, 255).astype(np.uint8)
+    for _, tc, g in _exact_views(0.45, 1.5, 120.0, 4):
         f = fit_tag_psf(g, tc + 0.1, TAG, intr)
         assert f.ok, f.status
         offs.append(_side_offsets(f.corners_px, tc))
