@@ -67,7 +67,8 @@ def timed_run(sc, pipeline: bool = True, fast_render: bool = True, compiled: boo
     ``observer_only``: only the chaser's 4 cameras drawn after the first epoch
     (``VisionSensor.observer_cameras_only``; same bits, but not the 8-camera load).
     ``overlap`` False: the loop as before issue 20's overlap pass: the renderer's one-off
-    resources built in the first frame (``Renderer.prepare_resources``), the images
+    resources built and the fit's kernels loaded in the first frame
+    (``Renderer.prepare_resources``, ``assemble.WARM_UP_DETECTION``), the images
     formed before the capture returns (``VisionSensor.defer_formation``), the draw
     calls holding the GIL (``Renderer.draw_without_gil``), Python's 5 ms switch
     interval (``ClosedLoopRunner.switch_interval_s``) and every camera's ground truth
@@ -88,7 +89,11 @@ def timed_run(sc, pipeline: bool = True, fast_render: bool = True, compiled: boo
     Renderer.reuse_still = Renderer.prefetch_noise = bool(fast_render)
     imaging.COMPILED = Plant.unrolled_step = ThrusterBank.lean_step = bool(compiled)
     VisionSensor.observer_cameras_only = bool(observer_only)
+    from tpods_vision.closedloop import assemble
+
+    warm = assemble.WARM_UP_DETECTION
     if not overlap:
+        assemble.WARM_UP_DETECTION = False
         Renderer.prepare_resources = VisionSensor.defer_formation = False
         Renderer.draw_without_gil = VisionSensor.observer_truth_only = False
         ClosedLoopRunner.switch_interval_s = None
@@ -103,6 +108,7 @@ def timed_run(sc, pipeline: bool = True, fast_render: bool = True, compiled: boo
          Renderer.prepare_resources, VisionSensor.defer_formation,
          Renderer.draw_without_gil, ClosedLoopRunner.switch_interval_s,
          VisionSensor.observer_truth_only) = saved
+        assemble.WARM_UP_DETECTION = warm
     return o, cpu / max(wall, 1e-9), cpu
 
 

@@ -1,9 +1,10 @@
 """Issue 20's overlap pass: the renderer's one-off resources built at set-up
-(``Renderer.prepare``), images formed after the capture returns
-(``Renderer.render_deferred``, ``VisionSensor.defer_formation``), draw calls without
-the GIL (``Renderer.draw_without_gil``) and the loop's thread switch interval. Each
-is scheduling only: the same bits as without it, against the plain ``render`` and
-the loop with all of them off."""
+(``Renderer.prepare``) and the fit's kernels loaded then
+(``assemble.WARM_UP_DETECTION``), images formed after the capture returns
+(``Renderer.render_deferred``, ``VisionSensor.defer_formation``), draw calls and the
+read-back without the GIL (``Renderer.draw_without_gil``), the observer's truth only
+and the loop's thread switch interval. Each is scheduling only: the same bits as
+without it, against the plain ``render`` and the loop with all of them off."""
 
 from __future__ import annotations
 
@@ -136,14 +137,17 @@ def _loop(overlap: bool):
     sc = resolve_scenario("static-0.5m")
     sc = dataclasses.replace(sc, duration_s=0.6,
                              sensing=dataclasses.replace(sc.sensing, mode="vision"))
+    from tpods_vision.closedloop import assemble
+
     saved = (Renderer.prepare_resources, VisionSensor.defer_formation,
              Renderer.draw_without_gil, ClosedLoopRunner.switch_interval_s,
-             VisionSensor.observer_truth_only)
+             VisionSensor.observer_truth_only, assemble.WARM_UP_DETECTION)
     try:
         if not overlap:
             Renderer.prepare_resources = VisionSensor.defer_formation = False
             Renderer.draw_without_gil = VisionSensor.observer_truth_only = False
             ClosedLoopRunner.switch_interval_s = None
+            assemble.WARM_UP_DETECTION = False
         switch = sys.getswitchinterval()
         runner = build_runner(sc, progress=False)
         out = runner.run()
@@ -152,7 +156,7 @@ def _loop(overlap: bool):
     finally:
         (Renderer.prepare_resources, VisionSensor.defer_formation,
          Renderer.draw_without_gil, ClosedLoopRunner.switch_interval_s,
-         VisionSensor.observer_truth_only) = saved
+         VisionSensor.observer_truth_only, assemble.WARM_UP_DETECTION) = saved
     return out
 
 

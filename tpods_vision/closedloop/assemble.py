@@ -17,6 +17,9 @@ from tpods_vision.closedloop.scenario import Scenario, load_scenario, shipped_sc
 from tpods_vision.closedloop.state import Hooks, TruthFn
 
 DEFAULT_SCENARIO = "static-0.5m"
+#: load the whole-tag fit's compiled kernels while a vision run is set up (the same
+#: bits; False: in its first epoch, as before)
+WARM_UP_DETECTION = True
 
 
 def resolve_scenario(arg: str | None) -> Scenario:
@@ -59,6 +62,13 @@ def build_vision(sc: Scenario, module_cfg_path: str | None) -> VisionFactory:
         source = RenderedFrameSource.from_poses(Renderer(rcfg, mcfg), scene, truth_at)
         # the module config's rig (tag sizes, layout), as the renderer draws it
         est = PoseEstimator(pcfg, build_tag_map(len(mods), mcfg.rig, mcfg.module.edge_m))
+        # the whole-tag fit's compiled kernels loaded now, not in the first epoch
+        # (its detector on a synthetic tag: no state kept, only the cost moves; the
+        # swarm sensor's warm-up, tpods_vision.swarm.sensors._warm_up)
+        if WARM_UP_DETECTION:
+            from tpods_vision.swarm.sensors import _warm_up
+
+            _warm_up(est)
         return VisionSensor(source, est, sc.chaser)
 
     return factory
