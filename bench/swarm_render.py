@@ -312,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"machine: {info}")
     heads = ["config", "workers", "procs"] + [f"{s} s/s" for s in STAGES[:3]] + \
         ["stages s/s", "wall s/s", "cpu s/s", "busiest worker cpu s/s", "RTF", "vs plain",
-         "same bits", "goal err med/p95 mm", "other err med/p95 mm", "load"]
+         "same bits", "digest", "goal err med/p95 mm", "other err med/p95 mm", "load"]
 
     def err(e):
         return "-" if not e["n"] else f"{e['median_mm']:.3g} / {e['p95_mm']:.3g} ({e['n']})"
@@ -322,7 +322,8 @@ def main(argv: list[str] | None = None) -> int:
                 + [r["stages_s_per_sim_s"][s] for s in STAGES[:3]]
                 + [r["total_s_per_sim_s"], r["wall_s_per_sim_s"], r["cpu_s_per_sim_s"],
                    r["pool_busiest_cpu_s_per_sim_s"] if r["processes"] else "-", r["rtf"],
-                   r["speedup_vs_plain"], r["same_bits_as_plain"], err(r["err_goal"]),
+                   r["speedup_vs_plain"], r["same_bits_as_plain"], " ".join(r["digests"]),
+                   err(r["err_goal"]),
                    err(r["err_other"]), r["load_1min"]]
                 for r in rows]
         what = args.scenario or f"convoy of {n}"
