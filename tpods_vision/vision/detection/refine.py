@@ -5,6 +5,7 @@ ArUco order, pixel centres at integers (OpenCV).
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import cv2
@@ -38,6 +39,13 @@ def _distort(uv: np.ndarray, intr: CameraIntrinsics | None) -> np.ndarray:
     return intr.project(x)
 
 
+#: guards the module's caches (_UGRID and its lazy filling, _MODEL_PLANES, _MODEL_TEX)
+#: for fits running in several threads: a lookup, an eviction and a build or fill are
+#: one step, and callers keep their own reference to what they got (an entry evicted
+#: afterwards stays valid for them). Held only for the dictionary work, the check of a
+#: block and the filling of what is missing (after the first fits: microseconds).
+_CACHE_LOCK = threading.RLock()
+
 #: lazily filled maps of undistorted sub-sample coordinates, (intrinsics, N) -> array
 #: (height, width, N * N, 2) float64 (NaN = not computed yet); bounded in entries and size
 _UGRID: dict[tuple, np.ndarray] = {}
@@ -51,13 +59,14 @@ _OFFSETS: dict[int, np.ndarray] = {}
 def _subsample_offsets(n: int) -> np.ndarray:
     """(N * N, 2) offsets of an N x N sub-sample grid in a pixel (x fastest; remembered
     per N, read-only)."""
-    if n not in _OFFSETS:
+    off = _OFFSETS.get(n)
+    if off is None:
         o = (np.arange(n) + 0.5) / n - 0.5
         ox, oy = np.meshgrid(o, o)
         off = np.column_stack([ox.ravel(), oy.ravel()])
         off.flags.writeable = False
-        _OFFSETS[n] = off
-    return _OFFSETS[n]
+        off = _OFFSETS.setdefault(n, off)
+    return off
 
 
 def _undistorted_block(intr: CameraIntrinsics | None, n: int, x0: int, y0: int, x1: int,
@@ -77,18 +86,20 @@ def _undistorted_block(intr: CameraIntrinsics | None, n: int, x0: int, y0: int, 
         pts = np.stack([xs, ys], axis=-1).astype(np.float64)[:, :, None, :] + off
         return _normalised(pts.reshape(-1, 2), intr).reshape(pts.shape)
     key = (intr, n)
-    grid = _UGRID.get(key)
-    if grid is None:
-        if len(_UGRID) >= _UGRID_MAX_ENTRIES:
-            _UGRID.pop(next(iter(_UGRID)))
-        grid = _UGRID[key] = np.full((intr.height, intr.width, n * n, 2), np.nan)
-    blk = grid[y0:y1 + 1, x0:x1 + 1]
-    miss = np.isnan(blk[:, :, 0, 0])
-    if miss.any():
-        ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
-        pts = np.stack([xs[miss], ys[miss]], axis=-1).astype(np.float64)[:, None, :] + off
-        blk[miss] = _normalised(pts.reshape(-1, 2), intr).reshape(pts.shape)
-    return blk
+    with _CACHE_LOCK:       # a block is returned whole: never one another thread fills
+        grid = _UGRID.get(key)
+        if grid is None:
+            if len(_UGRID) >= _UGRID_MAX_ENTRIES:
+                _UGRID.pop(next(iter(_UGRID)))
+            grid = _UGRID[key] = np.full((intr.height, intr.width, n * n, 2), np.nan)
+        blk = grid[y0:y1 + 1, x0:x1 + 1]
+        miss = np.isnan(blk[:, :, 0, 0])
+        if miss.any():
+            ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
+            pts = np.stack([xs[miss], ys[miss]], axis=-1).astype(np.float64)[:, None, :] \
+                + off
+            blk[miss] = _normalised(pts.reshape(-1, 2), intr).reshape(pts.shape)
+    return blk      # filled entries are never written again (an evicted map stays valid)
 
 
 def refine_corners(gray: np.ndarray, corners_px: np.ndarray,
@@ -357,31 +368,41 @@ def reserve_model_cache(tag_ids: int, grid_points: int | None = None) -> None:
 def _model_planes(tag_id: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Per blur of MODEL_BLURS_CELLS: the tag's texture (0 black, 1 white; quiet zone
     and a padding cell white) and its x / y derivatives per texel, float32."""
-    if tag_id not in _MODEL_PLANES:
-        if len(_MODEL_PLANES) >= _MODEL_PLANES_MAX:
-            _MODEL_PLANES.pop(next(iter(_MODEL_PLANES)))
-        R = MODEL_PX_PER_CELL
-        t = tag_image(tag_id, px_per_cell=R).astype(np.float32) / 255.0
-        q = MODEL_QUIET_CELLS - 1 + _MODEL_PAD_CELLS
-        t = np.pad(t, q * R, constant_values=1.0)
-        planes = []
-        for b in MODEL_BLURS_CELLS:
-            p = cv2.GaussianBlur(t, (0, 0), b * R)
-            gy, gx = np.gradient(p)
-            planes.append((p, gx.astype(np.float32), gy.astype(np.float32)))
-        _MODEL_PLANES[tag_id] = planes
-    return _MODEL_PLANES[tag_id]
+    with _CACHE_LOCK:
+        planes = _MODEL_PLANES.get(tag_id)
+        if planes is None:
+            if len(_MODEL_PLANES) >= _MODEL_PLANES_MAX:
+                _MODEL_PLANES.pop(next(iter(_MODEL_PLANES)))
+            planes = _MODEL_PLANES[tag_id] = _build_planes(tag_id)
+        return planes
+
+
+def _build_planes(tag_id: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The planes of :func:`_model_planes`, computed."""
+    R = MODEL_PX_PER_CELL
+    t = tag_image(tag_id, px_per_cell=R).astype(np.float32) / 255.0
+    q = MODEL_QUIET_CELLS - 1 + _MODEL_PAD_CELLS
+    t = np.pad(t, q * R, constant_values=1.0)
+    planes = []
+    for b in MODEL_BLURS_CELLS:
+        p = cv2.GaussianBlur(t, (0, 0), b * R)
+        gy, gx = np.gradient(p)
+        planes.append((p, gx.astype(np.float32), gy.astype(np.float32)))
+    return planes
 
 
 def _model_texture(tag_id: int) -> np.ndarray:
     """The planes of :func:`_model_planes` interleaved per texel (H, W, 3 K) float32:
     value, d/dx, d/dy of each blur level (the compiled kernel's layout)."""
-    if tag_id not in _MODEL_TEX:
-        if len(_MODEL_TEX) >= _MODEL_PLANES_MAX:
-            _MODEL_TEX.pop(next(iter(_MODEL_TEX)))
-        _MODEL_TEX[tag_id] = np.ascontiguousarray(
-            np.stack([a for p in _model_planes(tag_id) for a in p], axis=-1), np.float32)
-    return _MODEL_TEX[tag_id]
+    with _CACHE_LOCK:
+        tex = _MODEL_TEX.get(tag_id)
+        if tex is None:
+            planes = _model_planes(tag_id)
+            if len(_MODEL_TEX) >= _MODEL_PLANES_MAX:
+                _MODEL_TEX.pop(next(iter(_MODEL_TEX)))
+            tex = _MODEL_TEX[tag_id] = np.ascontiguousarray(
+                np.stack([a for p in planes for a in p], axis=-1), np.float32)
+        return tex
 
 
 def fit_tag_model(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
