@@ -25,7 +25,8 @@ that both give the same booleans.
 Goals (issue 14): rendered RTF >= 0.3 and projection RTF >= 20 at N = 16; cost no worse
 than linear in cameras. The machine is shared: figures are wall times under the load
 printed with the machine line; "CPU s/s" and "RTF by CPU" are the process CPU time of
-the run (``time.process_time``, every thread), less sensitive to the load (the goal is
+the run (``time.process_time``, every thread, plus the rendered sensor's worker
+processes), less sensitive to the load (the goal is
 judged on the wall RTF of a quiet machine).
 
 Usage::
@@ -76,9 +77,16 @@ def run_path(n: int, path: str, duration: float, seed: int = 0, fast: bool = Tru
     runner = build_runner(sc, sensor_factory=factory)
     if not fast:
         runner.batch, runner.compiled = None, False
-    t0, c0 = time.perf_counter(), time.process_time()
+    # the rendered sensor's pose-stage worker processes (from 8 observers) are not in
+    # this process's process_time: their CPU over the run is added
+    worker_cpu = getattr(runner.sensor, "worker_cpu_s", lambda: 0.0)
+    t0, c0, w0 = time.perf_counter(), time.process_time(), worker_cpu()
     out = runner.run()
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0 + worker_cpu() - w0
+    close = getattr(runner.sensor, "close", None)
+    if close is not None:
+        close()             # stop the workers now, not when the runner is collected
     per = {k: float(out.summary["s_per_sim_s"].get(k, 0.0)) for k in STAGES}
     total = sum(per.values())
     rmse = [v.get("est_rmse_pos_mm") for v in out.summary["tracks"].values()]
