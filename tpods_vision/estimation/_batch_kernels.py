@@ -172,3 +172,125 @@ def propagate_rows(x, P, rows, u, ut, h, nsub, Qc, done):
                         s += FP[i, q] * F[j, q]
                     P[r, i, j] = s + 0.5 * (acc[i, j] + acc[j, i])
             done[k] += 1
+
+
+@njit(cache=True, nogil=True)
+def _inv3(A, out):
+    """3 x 3 inverse by the adjugate; False if singular."""
+    c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
+    c01 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
+    c02 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
+    det = A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02
+    if det == 0.0 or not math.isfinite(det):
+        return False
+    out[0, 0] = c00 / det
+    out[1, 0] = c01 / det
+    out[2, 0] = c02 / det
+    out[0, 1] = (A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2]) / det
+    out[1, 1] = (A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0]) / det
+    out[2, 1] = (A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1]) / det
+    out[0, 2] = (A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]) / det
+    out[1, 2] = (A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]) / det
+    out[2, 2] = (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]) / det
+    return True
+
+
+@njit(cache=True, nogil=True)
+def pose_update_rows(x, P, y_st, S_st, rows, Z, R, have, gate, d2_out, best_out, acc_out):
+    """``BatchRelativeEKF._update_pose_arrays``'s numbers per row: for each candidate
+    the wrapped innovation y = z - x[:3] and d2 = y^T (P[:3, :3] + R)^-1 y; the nearest
+    (first of equal distances); gated when d2 > ``gate``; else the update
+    K = P H^T S^-1, x += K y (psi wrapped), Joseph P = (I - K H) P (I - K H)^T + K R K^T
+    symmetrised, y and S stored. Writes d2_out, best_out, acc_out (K,); False where a
+    3 x 3 system is singular (the caller's numpy path; nothing written for that row)."""
+    n = 7
+    S = np.empty((3, 3))
+    Si = np.empty((3, 3))
+    Kg = np.empty((n, 3))
+    IKH = np.empty((n, n))
+    T1 = np.empty((n, n))
+    KR = np.empty((n, 3))
+    yv = np.empty(3)
+    Pn = np.empty((n, n))
+    for k in range(rows.shape[0]):
+        r = rows[k]
+        best = -1
+        d2b = np.inf
+        ok = True
+        for c in range(Z.shape[1]):
+            if not have[k, c]:
+                continue
+            for i in range(3):
+                for j in range(3):
+                    S[i, j] = P[r, i, j] + R[k, c, i, j]
+                yv[i] = Z[k, c, i] - x[r, i]
+            yv[2] = (yv[2] + math.pi) % (2.0 * math.pi) - math.pi
+            if not _inv3(S, Si):
+                ok = False
+                break
+            d2 = 0.0
+            for i in range(3):
+                s = 0.0
+                for j in range(3):
+                    s += Si[i, j] * yv[j]
+                d2 += yv[i] * s
+            if best < 0 or d2 < d2b:
+                best, d2b = c, d2
+        if not ok:
+            acc_out[k] = False
+            best_out[k] = -1
+            continue
+        d2_out[k] = d2b
+        best_out[k] = best
+        if not d2b <= gate:
+            acc_out[k] = False
+            continue
+        acc_out[k] = True
+        for i in range(3):
+            for j in range(3):
+                S[i, j] = P[r, i, j] + R[k, best, i, j]
+            yv[i] = Z[k, best, i] - x[r, i]
+        yv[2] = (yv[2] + math.pi) % (2.0 * math.pi) - math.pi
+        _inv3(S, Si)
+        for i in range(n):
+            for j in range(3):
+                s = 0.0
+                for q in range(3):
+                    s += P[r, i, q] * Si[q, j]
+                Kg[i, j] = s
+        for i in range(n):
+            s = 0.0
+            for j in range(3):
+                s += Kg[i, j] * yv[j]
+            x[r, i] = x[r, i] + s
+        x[r, 2] = (x[r, 2] + math.pi) % (2.0 * math.pi) - math.pi
+        for i in range(n):
+            for j in range(n):
+                IKH[i, j] = (1.0 if i == j else 0.0) - (Kg[i, j] if j < 3 else 0.0)
+        for i in range(n):
+            for j in range(n):
+                s = 0.0
+                for q in range(n):
+                    s += IKH[i, q] * P[r, q, j]
+                T1[i, j] = s
+            for j in range(3):
+                s = 0.0
+                for q in range(3):
+                    s += Kg[i, q] * R[k, best, q, j]
+                KR[i, j] = s
+        for i in range(n):
+            for j in range(n):
+                s = 0.0
+                for q in range(n):
+                    s += T1[i, q] * IKH[j, q]
+                s2 = 0.0
+                for q in range(3):
+                    s2 += KR[i, q] * Kg[j, q]
+                Pn[i, j] = s + s2
+        for i in range(n):
+            for j in range(n):
+                P[r, i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
+        for i in range(3):
+            y_st[r, i] = yv[i]
+            for j in range(3):
+                S_st[r, i, j] = S[i, j]

@@ -247,8 +247,9 @@ class BatchRelativeEKF:
     def __init__(self, cfg: EstimatorConfig | None = None, plant: Plant | None = None,
                  capacity: int = 8, compiled: bool = False):
         self.cfg = cfg or EstimatorConfig()
-        #: prediction sub-steps compiled (``_batch_kernels.propagate_rows``: the same
-        #: steps, products as plain loops, equal to the numpy path to rounding)
+        #: prediction sub-steps and pose updates compiled (``_batch_kernels.
+        #: propagate_rows`` / ``pose_update_rows``: the same steps, products as plain
+        #: loops, equal to the numpy path to rounding)
         self.compiled = bool(compiled)
         if self.compiled:
             from tpods_vision.estimation._batch_kernels import propagate_rows
@@ -508,6 +509,11 @@ class BatchRelativeEKF:
         the counters, rejections and gated runs. Returns accepted (K,), the chosen
         candidate's distance d2 (K,) and its index (K,)."""
         K, nc = have.shape
+        if self.compiled:
+            res = self._update_pose_compiled(rows, Z, R, have)
+            if res is not None:
+                acc, d2b, best = res
+                return self._update_records(rows, acc, d2b, best, t_meas, kinds)
         x = self.x[rows]
         P = self.P[rows]
         hx = x[:, :3]
@@ -523,18 +529,9 @@ class BatchRelativeEKF:
             best = np.where(d2[np.arange(K), c] < d2[np.arange(K), best], c, best)
         d2b = d2[np.arange(K), best]
         gated = d2b > self._gate3
-        for a in np.flatnonzero(gated):
-            r = int(rows[a])
-            self.counters[r]["gated"] += 1
-            self.rejections[r].append(Rejection(t_meas[a], kinds[a], float(d2b[a]),
-                                                Reason.GATED))
-            if kinds[a] != "single":
-                self.gated_run[r] += 1
-                if self.gated_run[r] >= self.cfg.max_gated_run:
-                    self._lose(r)
         ok = np.flatnonzero(~gated)
         if ok.size == 0:
-            return ~gated, d2b, best
+            return self._update_records(rows, ~gated, d2b, best, t_meas, kinds)
         ro = rows[ok]
         z = Z[ok, best[ok]]
         Rk = R[ok, best[ok]]
@@ -555,15 +552,47 @@ class BatchRelativeEKF:
         self.P[ro] = 0.5 * (P + np.swapaxes(P, 1, 2))
         self.y[ro] = yk
         self.S[ro] = Sk
-        for a, r in zip(ok, ro, strict=True):
-            r = int(r)
+        return self._update_records(rows, ~gated, d2b, best, t_meas, kinds)
+
+    def _update_records(self, rows, acc, d2b, best, t_meas, kinds):
+        """Counters, rejections, gated runs and acceptance times of a pose update
+        (accepted ``acc``, distances ``d2b``, chosen candidates ``best``), in row order
+        as the update computed them; returns (acc, d2b, best)."""
+        for a in np.flatnonzero(~acc):
+            r = int(rows[a])
+            self.counters[r]["gated"] += 1
+            self.rejections[r].append(Rejection(t_meas[a], kinds[a], float(d2b[a]),
+                                                Reason.GATED))
+            if kinds[a] != "single":
+                self.gated_run[r] += 1
+                if self.gated_run[r] >= self.cfg.max_gated_run:
+                    self._lose(r)
+        for a in np.flatnonzero(acc):
+            r = int(rows[a])
             if kinds[a] != "single":
                 self.gated_run[r] = 0
             self.counters[r]["accepted"] += 1
             if best[a] > 0:
                 self.stats[r]["second_candidate"] += 1
             self.last_accept_t[r] = self.t[r]
-        return ~gated, d2b, best
+        return acc, d2b, best
+
+    def _update_pose_compiled(self, rows, Z, R, have):
+        """The numbers of the pose update compiled (``_batch_kernels.pose_update_rows``,
+        equal to numpy to rounding); None (the numpy path) when a row's 3 x 3 system is
+        singular (then nothing has changed)."""
+        from tpods_vision.estimation._batch_kernels import pose_update_rows
+
+        K = len(rows)
+        d2b, best, acc = np.empty(K), np.empty(K, dtype=np.int64), np.empty(K, dtype=np.bool_)
+        x0, P0, y0, S0 = (a[rows].copy() for a in (self.x, self.P, self.y, self.S))
+        pose_update_rows(self.x, self.P, self.y, self.S, np.ascontiguousarray(rows),
+                         np.ascontiguousarray(Z), np.ascontiguousarray(R),
+                         np.ascontiguousarray(have), float(self._gate3), d2b, best, acc)
+        if np.any(best < 0):                 # singular: undo, numpy decides
+            self.x[rows], self.P[rows], self.y[rows], self.S[rows] = x0, P0, y0, S0
+            return None
+        return acc, d2b, best
 
     def update_block(self, rows: Sequence[int], block: PoseBlock) -> np.ndarray:
         """``update`` of each (row, measurement) of a :class:`PoseBlock` (rows unique:
