@@ -1,4 +1,5 @@
-"""BatchRelativeEKF(compiled=True) (estimation._batch_kernels.propagate_rows) against
+"""BatchRelativeEKF(compiled=True) (estimation._batch_kernels.propagate_rows and
+pose_update_rows) against
 the numpy batch: the same events, equal to rounding; the expm sub-steps finished by
 the numpy path."""
 
