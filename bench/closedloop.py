@@ -20,7 +20,7 @@ Per-stage times of a pipelined run overlap (detection runs while the next epoch
 renders), so they add up to more than the wall time per step.
 
 Usage: ``.venv/bin/python bench/closedloop.py [--duration 10] [--scenario static-0.5m]
-[--compare [--repeat 2]] [--json]``. ``--json`` keeps ``runs.<mode>.rtf`` and
+[--compare [--repeat 2] [--overlap-parts]] [--json]``. ``--json`` keeps ``runs.<mode>.rtf`` and
 ``runs.<mode>.ms_per_step``; it adds ``runs.<mode>.cpu_utilisation``,
 ``runs.<mode>.cpu_ms_per_step``, ``gl_renderer`` and, with ``--compare``,
 ``runs.<kind>.cpu_ms_per_step_best`` (the least over the repeats),
@@ -31,7 +31,9 @@ Usage: ``.venv/bin/python bench/closedloop.py [--duration 10] [--scenario static
 they were compiled / unrolled / leaned), ``runs.vision-observer-cams`` (only the
 chaser's 4 cameras drawn: the same bits, not the 8-camera load), ``overlap_speedup``,
 ``pipeline_speedup``,
-``speedup_vs_baseline``, ``compiled_speedup`` and ``observer_cams_speedup`` (each:
+``speedup_vs_baseline``, ``compiled_speedup``, ``observer_cams_speedup`` and, with
+``--overlap-parts``, ``runs.vision-no-<part>`` and ``overlap_part_speedups.<part>``
+(each part of the overlap pass off alone: ``OVERLAP_PARTS``) (each:
 per-pair RTF ratios, their median and whether the logs are the same bits).
 """
 
@@ -56,8 +58,24 @@ def cpu_seconds() -> float:
     return t.user + t.system + t.children_user + t.children_system
 
 
+#: the parts of issue 20's overlap pass, each a set of (module path, class or None,
+#: attribute, value when off) switched off by ``timed_run(..., overlap_off={part})``
+OVERLAP_PARTS = {
+    "prepare": (("tpods_vision.closedloop.assemble", None, "WARM_UP_DETECTION", False),
+                ("tpods_vision.rendering.renderer", "Renderer", "prepare_resources",
+                 False)),
+    "defer": (("tpods_vision.closedloop.vision", "VisionSensor", "defer_formation", False),),
+    "nogil": (("tpods_vision.rendering.renderer", "Renderer", "draw_without_gil", False),),
+    "truth": (("tpods_vision.closedloop.vision", "VisionSensor", "observer_truth_only",
+               False),),
+    "switch": (("tpods_vision.closedloop.runner", "ClosedLoopRunner", "switch_interval_s",
+                None),),
+}
+
+
 def timed_run(sc, pipeline: bool = True, fast_render: bool = True, compiled: bool = True,
-              observer_only: bool = False, overlap: bool = True):
+              observer_only: bool = False, overlap: bool = True,
+              overlap_off: frozenset[str] = frozenset()):
     """One run: (outcome, cpu_utilisation over the runner's wall time, CPU seconds).
     ``fast_render`` False: the renderer's still-camera reuse and noise drawn ahead off
     (``Renderer.reuse_still``, ``Renderer.prefetch_noise``; the same bits).
@@ -72,31 +90,30 @@ def timed_run(sc, pipeline: bool = True, fast_render: bool = True, compiled: boo
     formed before the capture returns (``VisionSensor.defer_formation``), the draw
     calls holding the GIL (``Renderer.draw_without_gil``), Python's 5 ms switch
     interval (``ClosedLoopRunner.switch_interval_s``) and every camera's ground truth
-    computed (``VisionSensor.observer_truth_only``); the same bits."""
+    computed (``VisionSensor.observer_truth_only``); the same bits. ``overlap_off``:
+    only these parts of it off (names of ``OVERLAP_PARTS``)."""
+    import importlib
+
     from tpods_vision.rendering import imaging
     from tpods_vision.rendering.renderer import Renderer
 
-    from tpods_vision.closedloop.runner import ClosedLoopRunner
     from tpods_vision.closedloop.vision import VisionSensor
     from tpods_vision.model.actuators import ThrusterBank
     from tpods_vision.model.dynamics import Plant
 
     saved = (Renderer.reuse_still, Renderer.prefetch_noise, imaging.COMPILED,
-             Plant.unrolled_step, ThrusterBank.lean_step, VisionSensor.observer_cameras_only,
-             Renderer.prepare_resources, VisionSensor.defer_formation,
-             Renderer.draw_without_gil, ClosedLoopRunner.switch_interval_s,
-             VisionSensor.observer_truth_only)
+             Plant.unrolled_step, ThrusterBank.lean_step, VisionSensor.observer_cameras_only)
     Renderer.reuse_still = Renderer.prefetch_noise = bool(fast_render)
     imaging.COMPILED = Plant.unrolled_step = ThrusterBank.lean_step = bool(compiled)
     VisionSensor.observer_cameras_only = bool(observer_only)
-    from tpods_vision.closedloop import assemble
-
-    warm = assemble.WARM_UP_DETECTION
-    if not overlap:
-        assemble.WARM_UP_DETECTION = False
-        Renderer.prepare_resources = VisionSensor.defer_formation = False
-        Renderer.draw_without_gil = VisionSensor.observer_truth_only = False
-        ClosedLoopRunner.switch_interval_s = None
+    off = set(OVERLAP_PARTS) if not overlap else set(overlap_off)
+    switched = []                       # (owner, attribute, saved value)
+    for part in sorted(off):
+        for mod, cls, attr, value in OVERLAP_PARTS[part]:
+            owner = importlib.import_module(mod)
+            owner = getattr(owner, cls) if cls else owner
+            switched.append((owner, attr, getattr(owner, attr)))
+            setattr(owner, attr, value)
     try:
         c0, w0 = cpu_seconds(), time.perf_counter()
         o = execute(sc, None, progress=False, pipeline=pipeline)
@@ -104,11 +121,9 @@ def timed_run(sc, pipeline: bool = True, fast_render: bool = True, compiled: boo
         cpu = cpu_seconds() - c0
     finally:
         (Renderer.reuse_still, Renderer.prefetch_noise, imaging.COMPILED,
-         Plant.unrolled_step, ThrusterBank.lean_step, VisionSensor.observer_cameras_only,
-         Renderer.prepare_resources, VisionSensor.defer_formation,
-         Renderer.draw_without_gil, ClosedLoopRunner.switch_interval_s,
-         VisionSensor.observer_truth_only) = saved
-        assemble.WARM_UP_DETECTION = warm
+         Plant.unrolled_step, ThrusterBank.lean_step, VisionSensor.observer_cameras_only) = saved
+        for owner, attr, value in reversed(switched):
+            setattr(owner, attr, value)
     return o, cpu / max(wall, 1e-9), cpu
 
 
@@ -139,6 +154,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="also the sequential vision loop, alternating, and the speed-up")
     ap.add_argument("--repeat", type=int, default=2,
                     help="with --compare: pairs of (sequential, pipelined) runs")
+    ap.add_argument("--overlap-parts", action="store_true",
+                    help="with --compare: also the loop with each part of the overlap "
+                         "pass off alone (vision-no-<part>) and each part's speed-up")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if not (np.isfinite(args.duration) and args.duration > 0):
@@ -173,19 +191,24 @@ def main(argv: list[str] | None = None) -> int:
                      ms["detect"], ms["pnp"], ms["ekf"], ms["control"], ms["dynamics"]])
 
     if args.compare:
-        # (pipeline, fast_render, compiled, observer_only, overlap)
-        kinds = {"vision": (True, True, True, False, True),
-                 "vision-previous": (True, True, True, False, False),
-                 "vision-sequential": (False, True, True, False, True),
-                 "vision-baseline": (False, False, True, False, False),
-                 "vision-uncompiled": (True, True, False, False, True),
-                 "vision-observer-cams": (True, True, True, True, True)}
+        # (pipeline, fast_render, compiled, observer_only, overlap, overlap parts off)
+        none: frozenset[str] = frozenset()
+        kinds = {"vision": (True, True, True, False, True, none),
+                 "vision-previous": (True, True, True, False, False, none),
+                 "vision-sequential": (False, True, True, False, True, none),
+                 "vision-baseline": (False, False, True, False, False, none),
+                 "vision-uncompiled": (True, True, False, False, True, none),
+                 "vision-observer-cams": (True, True, True, True, True, none)}
+        if args.overlap_parts:
+            for part in OVERLAP_PARTS:
+                kinds[f"vision-no-{part}"] = (True, True, True, False, True,
+                                              frozenset({part}))
         runs: dict[str, list] = {k: [] for k in kinds}
         for _ in range(args.repeat):         # alternating: the load hits all alike
-            for k, (pipe, fast, comp, obs, ovl) in kinds.items():
+            for k, (pipe, fast, comp, obs, ovl, off) in kinds.items():
                 runs[k].append(timed_run(scenario("vision"), pipeline=pipe,
                                          fast_render=fast, compiled=comp,
-                                         observer_only=obs, overlap=ovl))
+                                         observer_only=obs, overlap=ovl, overlap_off=off))
         for k, rs in runs.items():
             record(k, *max(rs, key=lambda r: r[0].summary["rtf"]))
             n_steps = max(1, round(rs[0][0].summary["sim_time_s"] / 0.1))
@@ -201,6 +224,9 @@ def main(argv: list[str] | None = None) -> int:
                                      for x, y in zip(runs[a], runs[b], strict=True))}
 
         out["overlap_speedup"] = ratios("vision", "vision-previous")
+        if args.overlap_parts:
+            out["overlap_part_speedups"] = {part: ratios("vision", f"vision-no-{part}")
+                                            for part in OVERLAP_PARTS}
         out["pipeline_speedup"] = ratios("vision", "vision-sequential")
         out["speedup_vs_baseline"] = ratios("vision", "vision-baseline")
         out["compiled_speedup"] = ratios("vision", "vision-uncompiled")
@@ -236,6 +262,10 @@ def main(argv: list[str] | None = None) -> int:
                           ("observer_cams_speedup", "chaser's 4 cameras only / all 8")):
             sp = out[key]
             print(f"{what} vision RTF per pair: "
+                  + ", ".join(f"{r:.2f}" for r in sp["per_pair"])
+                  + f" (median {sp['median']:.2f}); same bits: {sp['same_bits']}")
+        for part, sp in out.get("overlap_part_speedups", {}).items():
+            print(f"all on / {part} off vision RTF per pair: "
                   + ", ".join(f"{r:.2f}" for r in sp["per_pair"])
                   + f" (median {sp['median']:.2f}); same bits: {sp['same_bits']}")
     return 0

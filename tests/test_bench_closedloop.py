@@ -57,6 +57,23 @@ def test_closedloop_json_layout(capsys):
         assert sp["same_bits"] is True and len(sp["per_pair"]) == 1, key
 
 
+def test_closedloop_overlap_parts(capsys):
+    """--overlap-parts: each part of the overlap pass off alone, the same bits, and
+    timed_run restores every switch it turned."""
+    bench = _bench("closedloop")
+    from tpods_vision.closedloop import assemble
+    from tpods_vision.closedloop.runner import ClosedLoopRunner
+
+    before = (assemble.WARM_UP_DETECTION, ClosedLoopRunner.switch_interval_s)
+    assert bench.main(["--duration", "0.3", "--compare", "--repeat", "1",
+                       "--overlap-parts", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out["overlap_part_speedups"]) == set(bench.OVERLAP_PARTS)
+    for part, sp in out["overlap_part_speedups"].items():
+        assert sp["same_bits"] is True and f"vision-no-{part}" in out["runs"], part
+    assert (assemble.WARM_UP_DETECTION, ClosedLoopRunner.switch_interval_s) == before
+
+
 def test_memory_json(capsys):
     assert _bench("memory").main(["--duration", "0.6", "--every", "0.2", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
