@@ -28,6 +28,7 @@ Ground truth reaches the sensor only through ``truth_at`` (the factory's argumen
 
 from __future__ import annotations
 
+import bisect
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -257,6 +258,8 @@ class SwarmRunner:
         self.received: dict[tuple[int, int, int], tuple[float, np.ndarray, np.ndarray]] = {}
         self.link_counts = {"sent": 0, "lost": 0, "delivered": 0}
         self.tracks: dict[tuple[int, int], Track] = {}
+        #: observer -> [(target, track)] by target (the control step's neighbours)
+        self._by_observer: dict[int, list[tuple[int, Track]]] = {}
         # composed goal estimates (modules with a via): i -> [(t, z_true3, z_est3, P33)]
         self.composed: dict[int, list[tuple]] = {i: [] for i in self.controllers
                                                  if sc.modules[i].goal.via}
@@ -338,6 +341,8 @@ class SwarmRunner:
         if tr is None:
             ekf = self.batch.new_track() if self.batch is not None else self.ekf_factory()
             tr = self.tracks[(o, tg)] = Track(o, tg, ekf)
+            mine = self._by_observer.setdefault(o, [])
+            mine.insert(bisect.bisect([k for k, _ in mine], tg), (tg, tr))
         return tr
 
     def sense(self) -> None:
@@ -563,12 +568,16 @@ class SwarmRunner:
                 sp = self._setpoint(i)
                 zks = []
                 g = self.sc.modules[i].goal
-                for k in range(self.n):
+                # neighbours by index (truth: every module; else the initialised tracks)
+                near = [(k, None) for k in range(self.n)] if self.sensor is None \
+                    else self._by_observer.get(i, ())
+                for k, tr in near:
                     if k in (i, j) or self._planned(i, k, self.t):
                         continue            # a docking partner is no obstacle
-                    zk = self._own_pose(i, k)
-                    if zk is not None:
-                        zks.append(zk)
+                    if tr is None:
+                        zks.append(self._own_pose(i, k))
+                    elif tr.ekf.initialised:              # as _own_pose
+                        zks.append(np.asarray(tr.ekf.relative_pose(), dtype=float))
                 obstacles = goal_frame_positions(z, zks)       # as goal_frame_position
                 if j >= 0 and not (g.dock and self.t >= g.start_s):
                     obstacles = np.vstack([obstacles, np.zeros((1, 2))])

@@ -881,6 +881,7 @@ class ProjectionSwarmSensor:
         self.allowed = {int(k): set(v) for k, v in allowed.items()}
         self.sigma_px, self.seed = float(sigma_px), seed
         self.cams = [i for i, c in enumerate(projector.cameras) if c.module in self.estimators]
+        self._cams_arr = np.asarray(self.cams, dtype=np.intp)
         #: allowed[observer, target] (observers with a pose stage)
         self._allowed_mask = np.zeros((projector.n, projector.n), dtype=bool)
         for o, tg in self.allowed.items():
@@ -909,9 +910,10 @@ class ProjectionSwarmSensor:
         det = det[np.argsort(pt.camera[det], kind="stable")]      # rows grouped by camera
         cam_of = pt.camera[det]
         Z = np.empty((len(det), 4, 2))
-        for c in self.cams:
-            lo, hi = np.searchsorted(cam_of, c, "left"), np.searchsorted(cam_of, c, "right")
-            dets[pr.cameras[c].name] = int(hi - lo)
+        los = np.searchsorted(cam_of, self._cams_arr, "left")
+        his = np.searchsorted(cam_of, self._cams_arr, "right")
+        for c, lo, hi in zip(self.cams, los.tolist(), his.tolist(), strict=True):
+            dets[pr.cameras[c].name] = hi - lo
             if hi > lo:                # no draws from a camera without detections
                 Z[lo:hi] = noisy_corners(pt.corners_px[det[lo:hi]], self.sigma_px,
                                          pr.noise_rng(self.seed, c, key))
