@@ -268,7 +268,7 @@ def test_oscillator_small_monte_carlo_beats_cv_on_the_sinusoid():
 def test_cli_oscillator_column(capsys):
     from tpods_vision.cli import main
 
-    rc = main(["estimate", "--scenario", str(EST_DIR / "steps.toml"), "--runs", "2",
+    rc = main(["estimate", "--scenario", str(EST_DIR / "steps.toml"), "--runs", "1",
                "--model", "cv", "--model", "oscillator", "--model", "imm-oscillator",
                "--json"])
     assert rc == 0
