@@ -23,7 +23,10 @@ second, the real-time factor and a digest of every measurement the sensor produc
   the single-tag PnP of all observers batched (equal to rounding: the shipped default);
   a ``-1`` suffix: in one thread; ``goal-cull-bpnp-proc``: with the pose stages in
   worker processes (RenderedSwarmSensor ``processes``: the same bits as threads);
-  ``default``: build_vision's own choice (processes from 8 observers).
+  ``default``: build_vision's own choice (processes from 8 observers);
+  ``default-edge-numpy``: ``default`` with the edge fit's NumPy form (``plain`` has it
+  too; every other config the compiled edge fit, ``DetectorConfig.edge_compiled``: the
+  same bits).
 
 CPU is this process's and the worker processes' (over the run only). With several
 ``--n`` a last table gives the cost against N: per camera image and per detected tag,
@@ -73,7 +76,11 @@ CONFIGS = {"plain": (1, "none", "all", False, False),
            "goal-cull-bpnp": (None, "no-modules", "goal", True, False),
            "goal-cull-bpnp-1": (1, "no-modules", "goal", True, False),
            "goal-cull-bpnp-proc": (None, "no-modules", "goal", True, True),
-           "default": (None, "no-modules", "goal", True, None)}
+           "default": (None, "no-modules", "goal", True, None),
+           "default-edge-numpy": (None, "no-modules", "goal", True, None)}
+#: configs whose edge fit is the NumPy form (DetectorConfig.edge_compiled False; the
+#: others: the compiled one, the same bits)
+EDGE_NUMPY = ("plain", "default-edge-numpy")
 STAGES = ("render", "detect", "pnp", "ekf", "control", "dynamics", "contact")
 
 
@@ -129,7 +136,7 @@ def run_one(config: str, n: int, duration: float, seed: int = 0,
 
         refine.reserve_model_cache = lambda *a, **k: None     # the default cache sizes
         inner = assemble.build_vision(sc, workers=1, cull="none", fit="all",
-                                      batched_pnp=False)
+                                      batched_pnp=False, edge_compiled=False)
 
         def factory(truth_at, allowed):
             s = inner(truth_at, allowed)
@@ -138,7 +145,8 @@ def run_one(config: str, n: int, duration: float, seed: int = 0,
             return s
     else:
         factory = assemble.build_vision(sc, workers=workers, cull=cull, fit=fit,
-                                        batched_pnp=bpnp, processes=procs)
+                                        batched_pnp=bpnp, processes=procs,
+                                        edge_compiled=config not in EDGE_NUMPY)
     goals = assemble.goal_targets(sc)
     h = hashlib.sha256()
     errs: list[tuple[int, int, float]] = []

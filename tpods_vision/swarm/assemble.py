@@ -48,7 +48,8 @@ def goal_targets(sc: SwarmScenario) -> dict[int, set[int]]:
 
 def build_vision(sc: SwarmScenario, workers: int | None = None,
                  cull: str = "no-modules", fit: str = "goal",
-                 batched_pnp: bool = True, processes: bool | None = None) -> SensorFactory:
+                 batched_pnp: bool = True, processes: bool | None = None,
+                 edge_compiled: bool | None = None) -> SensorFactory:
     """The rendered sensor of a swarm scenario: one renderer over all modules (the
     module config's rig and camera at ``sensing.resolution``), one pose stage per
     observer (the two-module path's settings, closedloop.assemble.build_vision), run in
@@ -70,7 +71,9 @@ def build_vision(sc: SwarmScenario, workers: int | None = None,
     ``processes``: the pose stages' ``workers`` in worker processes instead of threads
     (RenderedSwarmSensor ``processes``: the same bits); None (default): processes from
     :data:`PROCESS_MIN_OBSERVERS` observers on (below, the workers' start-up, about 2 s,
-    costs more than the interpreter lock does)."""
+    costs more than the interpreter lock does). ``edge_compiled``: the detectors' edge
+    fit compiled or not (``DetectorConfig.edge_compiled``, the same bits); None: the
+    module config's."""
     from tpods_vision.module_config import load_module_config, load_section
     from tpods_vision.rendering.batch import BatchFrameSource, BatchRenderer
     from tpods_vision.rendering.renderer import RenderConfig, Renderer
@@ -88,6 +91,9 @@ def build_vision(sc: SwarmScenario, workers: int | None = None,
     pcfg = load_section(PoseConfig, "pose", path)
     pcfg = dataclasses.replace(pcfg, detector=dataclasses.replace(
         pcfg.detector, backend=sc.sensing.detector))
+    if edge_compiled is not None:
+        pcfg = dataclasses.replace(pcfg, detector=dataclasses.replace(
+            pcfg.detector, edge_compiled=bool(edge_compiled)))
     mods = tuple(ModuleState(m.state[0], m.state[1], m.state[2]) for m in sc.modules)
     scene = SceneConfig(seed=sc.seed, modules=mods)
     tag_map = build_tag_map(len(mods), mcfg.rig, mcfg.module.edge_m)

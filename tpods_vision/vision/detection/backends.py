@@ -27,6 +27,11 @@ from tpods_vision.vision.detection.records import (
 )
 from tpods_vision.vision.detection.refine import fit_tag_model, refine_corners
 
+try:
+    from tpods_vision.vision.detection._edge_kernels import refine_corners_compiled
+except ImportError:  # pragma: no cover - numba missing: the NumPy form
+    refine_corners_compiled = None
+
 
 def _dedupe(dets: list[Detection]) -> list[Detection]:
     best: dict[int, Detection] = {}
@@ -142,10 +147,13 @@ class _RoiDetector:
 
     def _edge(self, gray: np.ndarray, d: Detection,
               intrinsics: CameraIntrinsics | None) -> Detection:
-        """``d`` with :func:`refine_corners` corners if ``edge_refine`` is on."""
+        """``d`` with :func:`refine_corners` corners if ``edge_refine`` is on (compiled
+        with ``edge_compiled``: the same bits)."""
         if not self.cfg.edge_refine:
             return d
-        return replace(d, corners_px=refine_corners(gray, d.corners_px, intrinsics))
+        fit = refine_corners_compiled if self.cfg.edge_compiled \
+            and refine_corners_compiled is not None else refine_corners
+        return replace(d, corners_px=fit(gray, d.corners_px, intrinsics))
 
 
 def _max_side_px(d: Detection) -> float:

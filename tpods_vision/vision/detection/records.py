@@ -62,6 +62,11 @@ class DetectorConfig:
     edge_refine : bool
         Re-fit each corner as the intersection of straight lines fitted to sub-pixel
         edge points of the black square's outer edges (:func:`refine_corners`).
+    edge_compiled : bool
+        The edge fit compiled (:func:`._edge_kernels.refine_corners_compiled`: the
+        same corners bit for bit, about 8x less CPU a tag: 0.05 against 0.43 ms on
+        undistorted QVGA tags, tests/test_edge_kernels.py); False: the NumPy form
+        :func:`refine_corners`. Without numba the NumPy form runs either way.
     model_refine : bool
         Then fit the whole tag's known image model to the pixels (:func:`fit_tag_model`;
         compiled, about 10x faster than its NumPy form: 3 against 34 ms CPU a tag at
@@ -124,6 +129,7 @@ class DetectorConfig:
                               metadata=choices("subpix", "contour", "apriltag", "none"))
     min_side_px: float = field(default=6.0, metadata=bounds(0.0, None))
     edge_refine: bool = True
+    edge_compiled: bool = True
     model_refine: bool = True
     model_start: str = field(default="apriltag", metadata=choices("apriltag", "edge"))
     model_failure: str = field(default="keep", metadata=choices("keep", "drop"))
