@@ -111,10 +111,11 @@ def _pos_err_mm(truth_at, edge, res) -> list[tuple[int, int, float]]:
     return out
 
 
-def run_one(config: str, n: int, duration: float, seed: int = 0,
+def run_one(config: str, n: int, duration: float, seed: int | None = None,
             scenario: str | None = None) -> dict:
     """One run with sensor ``config`` (in this process): the convoy of ``n`` modules,
-    or the shipped swarm scenario ``scenario`` cut to ``duration``."""
+    or the shipped swarm scenario ``scenario`` cut to ``duration``; ``seed``: the
+    convoy's (default 0) or the scenario's instead of its own."""
     import dataclasses
 
     from tpods_vision.swarm import assemble
@@ -125,9 +126,11 @@ def run_one(config: str, n: int, duration: float, seed: int = 0,
         from tpods_vision.swarm.scenario import load_swarm
 
         sc = load_swarm(config_path("scenarios", f"{scenario}.toml"))
-        sc = dataclasses.replace(sc, duration_s=duration)
+        sc = dataclasses.replace(sc, duration_s=duration,
+                                 seed=sc.seed if seed is None else int(seed))
     else:
-        sc = convoy_scenario(n, mode="vision", duration_s=duration, seed=seed)
+        sc = convoy_scenario(n, mode="vision", duration_s=duration,
+                             seed=0 if seed is None else int(seed))
     workers, cull, fit, bpnp, procs = CONFIGS[config]
     if config == "plain":
         from tpods_vision.rendering.source import RenderedFrameSource
@@ -276,6 +279,8 @@ def main(argv: list[str] | None = None) -> int:
                     choices=list(CONFIGS))
     ap.add_argument("--scenario", default=None,
                     help="a shipped swarm scenario (e.g. formation-4) instead of the convoy")
+    ap.add_argument("--seed", type=int, default=None,
+                    help="the convoy's seed (default 0) or the scenario's (default its own)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--one", choices=list(CONFIGS), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -289,8 +294,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.repeats < 1:
         print("swarm_render: error: --repeats: expected at least 1", file=sys.stderr)
         return 2
+    if args.seed is not None and args.seed < 0:
+        print("swarm_render: error: --seed: expected a seed >= 0", file=sys.stderr)
+        return 2
     if args.one:
-        print(json.dumps(run_one(args.one, args.n[0], args.duration, scenario=args.scenario)))
+        print(json.dumps(run_one(args.one, args.n[0], args.duration, seed=args.seed,
+                                 scenario=args.scenario)))
         return 0
     info = machine_info()
     rows_by_n: dict[int, list[dict]] = {}
@@ -298,7 +307,8 @@ def main(argv: list[str] | None = None) -> int:
         runs: dict[str, list[dict]] = {c: [] for c in args.configs}
         for _ in range(args.repeats):
             for c in args.configs:      # alternating, each in a fresh process
-                extra = ["--scenario", args.scenario] if args.scenario else []
+                extra = (["--scenario", args.scenario] if args.scenario else []) \
+                    + (["--seed", str(args.seed)] if args.seed is not None else [])
                 p = subprocess.run([sys.executable, __file__, "--one", c, "--n", str(n),
                                     "--duration", repr(args.duration)] + extra,
                                    capture_output=True, text=True, check=False)
@@ -313,6 +323,7 @@ def main(argv: list[str] | None = None) -> int:
     info["load_1min_end"] = os.getloadavg()[0]
     if args.json:
         emit_json({"machine": info, "n": args.n, "scenario": args.scenario,
+                   "seed": args.seed,
                    "duration_s": args.duration,
                    "configs": [r for rows in rows_by_n.values() for r in rows],
                    "scaling": scaling, "cost_model": model})
