@@ -4,7 +4,9 @@ region-of-interest tracking.
 Modules: :mod:`.records` (``DetectorConfig``, ``RoiConfig``, ``Detection``, the
 ``TagDetector`` interface, boxes), :mod:`.backends` (``AprilTagDetector``,
 ``ArucoDetector``, ``make_detector``), :mod:`.refine` (``refine_corners``,
-``fit_tag_model``), :mod:`.roi` (``RoiTracker``, ``make_tracker``, ``corners_box``).
+``fit_tag_model``), :mod:`._edge_kernels` (``refine_corners`` compiled, the same bits:
+``DetectorConfig.edge_compiled``), :mod:`.roi` (``RoiTracker``, ``make_tracker``,
+``corners_box``).
 Everything public is re-exported here. Test images with exact corners:
 ``tpods_vision.testing.planar_tags.render_planar_tags``.
 

@@ -50,6 +50,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from tpods_vision.vision.detection.refine import _distort, _normalised
+
 
 @njit(cache=True, nogil=True)
 def _pairwise_tail(a, start, n):  # pragma: no cover
@@ -318,8 +320,6 @@ def refine_corners_compiled(gray: np.ndarray, corners_px: np.ndarray,
     numbers of four), the line fits and corners (:func:`edge_lines`), the corners
     distorted back and the 1.5 px move check. Non-finite corners: ValueError naming
     the argument (the NumPy form raises from ``int(nan)``)."""
-    from tpods_vision.vision.detection.refine import _distort, _normalised
-
     c = np.asarray(corners_px, dtype=np.float64)
     if c.shape != (4, 2) or not np.all(np.isfinite(c)):
         raise ValueError("refine_corners: corners_px must be a finite (4, 2) array")
