@@ -63,12 +63,9 @@ def build_vision(sc: Scenario, module_cfg_path: str | None) -> VisionFactory:
         # the module config's rig (tag sizes, layout), as the renderer draws it
         est = PoseEstimator(pcfg, build_tag_map(len(mods), mcfg.rig, mcfg.module.edge_m))
         # the whole-tag fit's compiled kernels loaded now, not in the first epoch
-        # (its detector on a synthetic tag: no state kept, only the cost moves; the
-        # swarm sensor's warm-up, tpods_vision.swarm.sensors._warm_up)
+        # (its detector on a synthetic tag: no state kept, only the cost moves)
         if WARM_UP_DETECTION:
-            from tpods_vision.swarm.sensors import _warm_up
-
-            _warm_up(est)
+            est.warm_up()
         return VisionSensor(source, est, sc.chaser)
 
     return factory

@@ -105,33 +105,6 @@ def _pose_stage(est, fs, o: int, predicted: Predicted | None, batched: bool) -> 
             est.last_timing.n_frames, est.last_detections)
 
 
-def _warm_up(est) -> None:
-    """Load a pose stage's compiled parts (the whole-tag fit's kernels, ~0.13 s CPU on
-    their first call in a process) before the first epoch: ``est``'s detector on a
-    synthetic frame (one 56 mm tag of an id it fits, 0.4 m ahead of an undistorted QVGA
-    camera, rendering of tpods_vision.testing.planar_tags). The detector keeps no state
-    and the caches gain that tag's texture: only the cost moves. With the compiled edge
-    fit (``DetectorConfig.edge_compiled``, which the detector runs only for tags the
-    whole-tag fit does not take) its kernels too (~0.13 s CPU on the first call)."""
-    from tpods_vision.testing.planar_tags import render_planar_tags
-    from tpods_vision.vision.camera import openmv_h7
-    from tpods_vision.vision.detection.backends import refine_corners_compiled
-
-    ids = sorted(est.detector.fit_only if est.detector.fit_only else est.tag_map)
-    if not ids:
-        return
-    intr = openmv_h7("QVGA", distorted=False)
-    T_c_g = np.diag([1.0, -1.0, -1.0, 1.0])     # facing the camera
-    T_c_g[2, 3] = 0.4
-    img = render_planar_tags(intr, [(ids[0], 0.056, T_c_g)])
-    dets = est.detector.detect(img, "", intrinsics=intr)
-    cfg = getattr(est.detector, "cfg", None)
-    if cfg is not None and cfg.edge_refine and cfg.edge_compiled \
-            and refine_corners_compiled is not None:
-        for d in dets:
-            refine_corners_compiled(img, d.corners_px, intr)
-
-
 class _ProcessGroup:
     """The pose stages of a group of observers in a worker process of their own.
 
@@ -247,7 +220,7 @@ def _worker_main() -> None:
                 _, ests, batched, (tags, points) = msg
                 refine.reserve_model_cache(tags, grid_points=points)
                 if ests:
-                    _warm_up(ests[min(ests)])
+                    ests[min(ests)].warm_up()
                 reply("ok", None)
                 continue
             _, t, frames, pred, last = msg
@@ -337,7 +310,7 @@ class RenderedSwarmSensor:
                 for g in self.groups[1:]:   # all start, then all are waited for
                     self._procs.append(_ProcessGroup({o: self.estimators[o] for o in g},
                                                      self.batched_pnp))
-                _warm_up(self.estimators[self.groups[0][0]])    # while they start
+                self.estimators[self.groups[0][0]].warm_up()    # while they start
                 for p in self._procs:
                     p.reply()
             except BaseException:

@@ -253,6 +253,33 @@ class PoseEstimator:
         keep = np.flatnonzero(inside & ~(side < self.cfg.detector.min_side_px))
         return {ta.ids[sel[k]]: uv[k] for k in keep}
 
+    def warm_up(self) -> None:
+        """Load this stage's compiled parts (the whole-tag fit's kernels, ~0.13 s CPU on
+        their first call in a process) before the first epoch: the detector on a
+        synthetic frame (one 56 mm tag of an id it fits, 0.4 m ahead of an undistorted
+        QVGA camera, rendering of tpods_vision.testing.planar_tags). The detector keeps
+        no state and the caches gain that tag's texture: only the cost moves. With the
+        compiled edge fit (``DetectorConfig.edge_compiled``, which the detector runs
+        only for tags the whole-tag fit does not take) its kernels too (~0.13 s CPU on
+        the first call). Used by the closed loop's and the swarm's vision sensors."""
+        from tpods_vision.testing.planar_tags import render_planar_tags
+        from tpods_vision.vision.camera import openmv_h7
+        from tpods_vision.vision.detection.backends import refine_corners_compiled
+
+        ids = sorted(self.detector.fit_only if self.detector.fit_only else self.tag_map)
+        if not ids:
+            return
+        intr = openmv_h7("QVGA", distorted=False)
+        T_c_g = np.diag([1.0, -1.0, -1.0, 1.0])     # facing the camera
+        T_c_g[2, 3] = 0.4
+        img = render_planar_tags(intr, [(ids[0], 0.056, T_c_g)])
+        dets = self.detector.detect(img, "", intrinsics=intr)
+        cfg = getattr(self.detector, "cfg", None)
+        if cfg is not None and cfg.edge_refine and cfg.edge_compiled \
+                and refine_corners_compiled is not None:
+            for d in dets:
+                refine_corners_compiled(img, d.corners_px, intr)
+
     def detect(self, frames: Sequence[CameraFrame], observer: int,
                predicted: Mapping[int, np.ndarray] | None = None
                ) -> dict[str, list[Detection]]:
