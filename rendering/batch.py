@@ -241,6 +241,11 @@ class BatchFrameSource:
         self.batch, self.poses_fn, self.truth = batch, poses_fn, bool(truth)
         self.last: BatchFrames | None = None
 
+    def release(self) -> None:
+        """Free the renderer's GL objects and threads (``Renderer.release``; idempotent):
+        at the end of a run, so that a process running many keeps none of them."""
+        self.batch.renderer.release()
+
     def frames_at(self, t: float, cameras: Sequence[str] | None = None) -> FrameSet:
         """The frame set of the cameras (all: None) at ``t`` [s]."""
         k = len(self.batch.scene.modules)

@@ -163,6 +163,9 @@ def pose_rad(p) -> np.ndarray:
 class SwarmRunner:
     """Run one :class:`~tpods_vision.swarm.scenario.SwarmScenario`.
 
+    At the end of :meth:`run` the sensor is released (``release_sensor``, a class
+    switch: its worker processes stopped, its renderer's GL objects freed).
+
     Parameters
     ----------
     scenario : SwarmScenario
@@ -181,6 +184,9 @@ class SwarmRunner:
     edge_m : float
         The cube's edge (footprints for contact).
     """
+
+    #: release the sensor when :meth:`run` ends (``RenderedSwarmSensor.release``)
+    release_sensor: bool = True
 
     def __init__(self, scenario: SwarmScenario, plant: Plant, actuators, controller_factory,
                  ekf_factory, sensor_factory: SensorFactory | None, dt_s: float = 1e-3,
@@ -702,6 +708,10 @@ class SwarmRunner:
         finally:
             if bar is not None:
                 bar.close()
+            # the rendered sensor's workers stopped and its renderer's GL objects freed
+            release = getattr(self.sensor, "release", None) if self.release_sensor else None
+            if release is not None:
+                release()
         wall = time.perf_counter() - wall0
         summary = summarize(self, wall, complete)
         return SwarmOutcome(self.sc, self.module_rows, self.tracks, self.monitor.events,

@@ -105,6 +105,17 @@ def _pose_stage(est, fs, o: int, predicted: Predicted | None, batched: bool) -> 
             est.last_timing.n_frames, est.last_detections)
 
 
+def _proc_cpu_s(p) -> float:
+    """A worker process's CPU time so far [s] (user + system, /proc/<pid>/stat; 0 when
+    it cannot be read)."""
+    try:
+        with open(f"/proc/{p.proc.pid}/stat") as f:
+            st = f.read().rsplit(")", 1)[1].split()
+        return (int(st[11]) + int(st[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
 class _ProcessGroup:
     """The pose stages of a group of observers in a worker process of their own.
 
@@ -434,16 +445,9 @@ class RenderedSwarmSensor:
     def worker_cpu_s(self) -> float:
         """CPU time [s] the worker processes used so far (user + system, from
         /proc/<pid>/stat; 0 without processes or without /proc). This process's
-        ``time.process_time()`` does not include it."""
-        total = 0.0
-        for p in self._procs:
-            try:
-                with open(f"/proc/{p.proc.pid}/stat") as f:
-                    st = f.read().rsplit(")", 1)[1].split()
-                total += (int(st[11]) + int(st[12])) / os.sysconf("SC_CLK_TCK")
-            except (OSError, IndexError, ValueError):
-                pass
-        return total
+        ``time.process_time()`` does not include it. Workers already stopped
+        (:meth:`close`) count with the CPU they had used when they were stopped."""
+        return getattr(self, "_stopped_cpu_s", 0.0) + sum(map(_proc_cpu_s, self._procs))
 
     def close(self) -> None:
         """Stop the worker threads or processes (idempotent)."""
@@ -451,8 +455,19 @@ class RenderedSwarmSensor:
             self._pool.shutdown(wait=True)
             self._pool = None
         procs, self._procs = self._procs, []
+        self._stopped_cpu_s = getattr(self, "_stopped_cpu_s", 0.0) \
+            + sum(map(_proc_cpu_s, procs))      # idle now: their CPU is all but final
         for p in procs:
             p.close()
+
+    def release(self) -> None:
+        """:meth:`close`, then the frame source's resources freed (the renderer's GL
+        objects: ~45 MB a run otherwise kept by a process that runs many); the swarm
+        runner calls it when its run ends."""
+        self.close()
+        release = getattr(self.source, "release", None)
+        if release is not None:
+            release()
 
     def __del__(self):
         try:
