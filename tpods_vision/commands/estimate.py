@@ -27,7 +27,7 @@ import numpy as np
 
 from tpods_vision.config import InputError
 from tpods_vision.estimation.ekf import EstimatorConfig
-from tpods_vision.estimation.montecarlo import MCResult, load_scenario, run_montecarlo
+from tpods_vision.estimation.montecarlo import IMM3_MODES, MCResult, load_scenario, run_montecarlo
 from tpods_vision.module_config import load_module_config, load_section
 from tpods_vision.report import emit_json, table
 from tpods_vision.resources import config_dir
@@ -35,8 +35,9 @@ from tpods_vision.resources import config_dir
 SCENARIO_DIR = config_dir("estimate")
 DEFAULT_SCENARIOS = ("static-0.5m.toml", "static-1m.toml", "sinusoid.toml")
 #: ``--model`` names: the ``target_model`` values, and "imm-oscillator" (``target_model =
-#: "imm"`` with ``imm_manoeuvre_model = "oscillator"``)
-MODELS = ("cv", "singer", "imm", "oscillator", "imm-oscillator")
+#: "imm"`` with ``imm_manoeuvre_model = "oscillator"``), "imm3" (``imm_modes`` =
+#: ("quiet", "oscillator", "singer"))
+MODELS = ("cv", "singer", "imm", "oscillator", "imm-oscillator", "imm3")
 JSON_KEYS = ("nees_mean", "nees_bounds", "nis_mean", "nis_bounds", "rmse_pos_mm",
              "rmse_yaw_deg", "raw_rmse_pos_mm", "gated", "runs")
 
@@ -73,7 +74,9 @@ def run(args: argparse.Namespace) -> int:
             sc = replace(sc, estimator=replace(sc.estimator, gyro_enabled=False))
         for model in (args.model or [sc.estimator.target_model]):
             kw = ({"target_model": "imm", "imm_manoeuvre_model": "oscillator"}
-                  if model == "imm-oscillator" else {"target_model": model})
+                  if model == "imm-oscillator" else
+                  {"target_model": "imm", "imm_modes": IMM3_MODES} if model == "imm3"
+                  else {"target_model": model})
             sc_m = replace(sc, estimator=replace(sc.estimator, **kw))
             results.append(run_montecarlo(sc_m, args.runs, plant, progress=True))
     if args.plot:

@@ -8,6 +8,8 @@ from tpods_vision.config import bounds, choices
 
 IDX_PX, IDX_PY, IDX_PSI, IDX_VX, IDX_VY, IDX_RO, IDX_RT, IDX_BG = range(8)
 STATE_NAMES = ("px", "py", "psi", "vx", "vy", "r_o", "r_t", "b_g")
+#: the mode names ``EstimatorConfig.imm_modes`` takes (:mod:`.imm`)
+IMM_MODE_NAMES = ("quiet", "oscillator", "singer")
 
 
 @dataclass(frozen=True)
@@ -107,6 +109,33 @@ class EstimatorConfig:
         ``j`` decaying at 1 / ``imm_quiet_tau_s``, a white jerk of density 2
         ``imm_quiet_accel_std_mps2``^2 / ``imm_quiet_tau_s`` and no white snap: the
         Singer quiet mode's a, with theta carried unchanged).
+    imm_modes : tuple of str
+        The IMM's modes in order, each "quiet", "oscillator" or "singer" (at least two;
+        ``tpods estimate --model imm3`` is ("quiet", "oscillator", "singer")). Empty
+        (default): the two modes ("quiet", ``imm_manoeuvre_model``) with the Markov
+        matrix of ``imm_p_stay`` (the bits of the two-mode IMM). Given, the Markov matrix
+        follows from the mean sojourn times ``imm_sojourn_s`` (:mod:`.imm`). With an
+        "oscillator" among them every mode carries the oscillator's layout: "quiet" as
+        for ``imm_manoeuvre_model = "oscillator"``, "singer" the jump mode (a Singer
+        acceleration of ``imm_jump_tau_s`` / ``imm_jump_accel_std_mps2`` in that layout,
+        ``osc_spring`` off). Without one, the Singer layout: "quiet" as the two-mode
+        IMM's, "singer" of ``imm_jump_tau_s`` / ``imm_jump_accel_std_mps2``.
+    imm_sojourn_s : tuple of float
+        Mean sojourn time of each mode of ``imm_modes`` [s] (empty: the default of each
+        mode's name, quiet 20 s, oscillator 20 s, singer ``imm_jump_tau_s``). 20 s is the
+        two-mode IMM's p = 0.995 per update at the 10 Hz camera (0.1 s / 0.005); the
+        jump mode lasts as long as its acceleration's memory. Assumptions, not fitted to
+        a scenario.
+    imm_jump_tau_s : float
+        The jump mode's Singer time constant [s] (1 s, an assumption: an acceleration
+        step is followed within about a second).
+    imm_jump_accel_std_mps2 : float
+        The jump mode's stationary acceleration std per axis [m/s^2] (9e-3: two 10 mN
+        thrusters pushing together, 2 x 4.4 mm/s^2 on the 2.268 kg module,
+        HARDWARE-FACTS).
+    osc_spring : bool
+        Whether j' carries the oscillator's -omega^2 a - 2 zeta omega j (default True;
+        the IMM's jump mode sets False, :class:`.oscillator.OscillatorTerms`).
     osc_decay_per_s : float
         A first-order decay [1/s] of the oscillator's a and j (0; the IMM's quiet mode
         sets it).
@@ -185,6 +214,13 @@ class EstimatorConfig:
                                                                   lo_open=True, hi_open=True))
     imm_manoeuvre_model: str = field(default="singer",
                                      metadata=choices("singer", "oscillator"))
+    imm_modes: tuple[str, ...] = ()
+    imm_sojourn_s: tuple[float, ...] = field(default=(), metadata=bounds(0.0, 1.0e6,
+                                                                         lo_open=True))
+    imm_jump_tau_s: float = field(default=1.0, metadata=bounds(0.01, 1.0e4))
+    imm_jump_accel_std_mps2: float = field(default=9.0e-3,
+                                           metadata=bounds(0.0, 10.0, lo_open=True))
+    osc_spring: bool = True
     osc_decay_per_s: float = field(default=0.0, metadata=bounds(0.0, 1.0e3))
     osc_zeta: float = field(default=0.0, metadata=bounds(0.0, 1.0, hi_open=True))
     osc_q_snap: float = field(default=1.0e-8, metadata=bounds(0.0, None))
@@ -196,6 +232,16 @@ class EstimatorConfig:
     osc_omega_max_radps: float = field(default=5.0, metadata=bounds(1.0e-6, 100.0))
     osc_accel_std_mps2: float = field(default=6.0e-3, metadata=bounds(0.0, 10.0, lo_open=True))
     osc_jerk_std_mps3: float = field(default=4.5e-3, metadata=bounds(0.0, 10.0, lo_open=True))
+
+    def __post_init__(self) -> None:
+        names = tuple(self.imm_modes)
+        if names and (len(names) < 2 or len(set(names)) != len(names)
+                      or any(n not in IMM_MODE_NAMES for n in names)):
+            raise ValueError(f"estimator.imm_modes: expected two or more distinct of "
+                             f"{list(IMM_MODE_NAMES)}, got {list(names)}")
+        if self.imm_sojourn_s and len(self.imm_sojourn_s) != len(names):
+            raise ValueError(f"estimator.imm_sojourn_s: expected one time per imm_modes "
+                             f"({len(names)}), got {list(self.imm_sojourn_s)}")
 
     @property
     def pose_bias(self) -> bool:
@@ -222,8 +268,11 @@ class EstimatorConfig:
     def oscillator(self) -> bool:
         """Whether the state carries the oscillator's (a, j, theta) ("oscillator", or
         "imm" with ``imm_manoeuvre_model = "oscillator"``)."""
-        return self.target_model == "oscillator" or (
-            self.target_model == "imm" and self.imm_manoeuvre_model == "oscillator")
+        if self.target_model != "imm":
+            return self.target_model == "oscillator"
+        if self.imm_modes:
+            return "oscillator" in self.imm_modes
+        return self.imm_manoeuvre_model == "oscillator"
 
     @property
     def dim_x(self) -> int:

@@ -1,7 +1,8 @@
-"""Interacting multiple model (IMM) of the relative EKF: a quiet and a manoeuvring target.
+"""Interacting multiple model (IMM) of the relative EKF: N modes of the target's motion.
 
-Two :class:`~tpods_vision.estimation.filter.RelativeEKF` in the Singer state layout
-(:mod:`tpods_vision.estimation.ekf`, target acceleration a in O last):
+By default (``imm_modes`` empty) two :class:`~tpods_vision.estimation.filter.RelativeEKF`
+in the Singer state layout (:mod:`tpods_vision.estimation.ekf`, target acceleration a in
+O last):
 
 * mode 0, quiet: a target that only feels the table's disturbance (the white residual
   acceleration ``singer_q_residual``, not the cv model's ``q_target_accel``), the
@@ -13,25 +14,43 @@ Two :class:`~tpods_vision.estimation.filter.RelativeEKF` in the Singer state lay
   (:mod:`tpods_vision.estimation.oscillator`; both modes then carry its states, the quiet
   one's a and j decaying at 1 / ``imm_quiet_tau_s``).
 
+``imm_modes`` lists N >= 2 modes by name (issue 22; ``tpods estimate --model imm3`` is
+("quiet", "oscillator", "singer")): "quiet" and "oscillator" as above, "singer" the jump
+mode, a Singer acceleration of ``imm_jump_tau_s`` / ``imm_jump_accel_std_mps2`` (a target
+whose thrust has just switched; in the oscillator layout the oscillator's equations with
+the spring off, a' = j - a / tau + w_j, j' = -j / tau, w_j of density 2 sigma^2 / tau,
+theta carried unchanged). With an "oscillator" among them every mode carries the
+oscillator's layout (mixing needs one state). The Markov matrix then follows from each
+mode's mean sojourn T_i (``imm_sojourn_s``, :func:`transition_matrix`): a continuous-time
+chain leaving mode i at the rate 1 / T_i to each other mode alike, Pi(dt) = expm(G dt)
+over the time dt since the previous mix (the camera interval, longer after a gated
+frame), so Pi does not depend on the camera rate; nothing in it is read from a
+scenario's motion. The initial probabilities are 1 - ``imm_p0_manoeuvre`` for the first
+mode and the rest shared equally.
+
 IMM cycle per camera measurement (Blom & Bar-Shalom 1988; written from the algorithm,
-indices i -> j for the mode transition, Markov matrix Pi = [[p, 1-p], [1-p, p]] with
-p = ``imm_p_stay``):
+indices i -> j for the mode transition; two modes by default: Markov matrix
+Pi = [[p, 1-p], [1-p, p]] with p = ``imm_p_stay``):
 
 1. (done after the previous update) predicted mode probabilities c_j = sum_i Pi_ij mu_i,
    mixing weights mu_i|j = Pi_ij mu_i / c_j, mixed states x0_j = sum_i mu_i|j x_i and
    P0_j = sum_i mu_i|j (P_i + dx dx^T), dx = x_i - x0_j (yaw differences wrapped);
-2. both filters predict to the capture time and update with the measurement (each with
+2. all filters predict to the capture time and update with the measurement (each with
    its own candidate choice and gate);
 3. likelihoods L_j = N(y_j; 0, S_j) of each mode's innovation of the candidate it takes
    (y_j, S_j = H P_j H^T + R before the update), mu_j = c_j L_j / sum; then 1. again.
 
 The output (``x``, ``P``, ``relative_pose``, ``target_accel``) is the moment-matched
 combination over the modes with the current (predicted) probabilities c. The reported
+candidate, rejections and gyro result are those of the second mode (the manoeuvring one
+of the default pair; the oscillator of "imm3"). The reported
 NIS is that of the combined prediction (z_hat = sum c_j h(x_j), S = sum c_j (S_j +
-dz dz^T)). Gyro samples update both modes. Delayed measurements are applied at capture
+dz dz^T)). Gyro samples update every mode. Delayed measurements are applied at capture
 time by replaying the IMM's own event log (the :class:`EventReplay` mixin, with snapshots
-of both modes and the probabilities), so the inner filters only see events in time order.
-If either mode loses the track both are reset and re-initialise together.
+of all modes, the probabilities and the last mix time), so the inner filters only see
+events in time order. If any mode loses the track all are reset and re-initialise
+together. ``counters`` count the combined filter's gated frames (none of the modes
+accepted it); each mode's own gated count is in ``modes[i].counters``.
 """
 
 from __future__ import annotations
@@ -40,6 +59,7 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.linalg import expm
 
 from tpods_vision.estimation.config import IDX_PSI, EstimatorConfig
 from tpods_vision.estimation.filter import RelativeEKF
@@ -50,23 +70,72 @@ from tpods_vision.estimation.track import nearest_candidate
 from tpods_vision.model.dynamics import Plant, wrap_angle
 from tpods_vision.vision.measurement import PoseMeasurement
 
+#: each mode name's default mean sojourn [s] (``None``: the jump mode's ``imm_jump_tau_s``;
+#: EstimatorConfig.imm_sojourn_s gives the rule)
+_SOJOURN_S = {"quiet": 20.0, "oscillator": 20.0, "singer": None}
 
-def mode_configs(cfg: EstimatorConfig) -> tuple[EstimatorConfig, EstimatorConfig]:
-    """The quiet and manoeuvring modes' configs (no own replay): both "singer" layouts, or
-    with ``imm_manoeuvre_model = "oscillator"`` both "oscillator" layouts (the quiet one
-    decaying, see :class:`EstimatorConfig`)."""
-    if cfg.imm_manoeuvre_model == "oscillator":
-        tq, sq = cfg.imm_quiet_tau_s, cfg.imm_quiet_accel_std_mps2
-        quiet = replace(cfg, target_model="oscillator", osc_decay_per_s=1.0 / tq,
-                        osc_q_jerk=2.0 * sq**2 / tq, osc_q_snap=0.0, osc_q_logfreq=0.0,
-                        osc_accel_std_mps2=sq, osc_jerk_std_mps3=sq / tq, history_s=0.0)
-        man = replace(cfg, target_model="oscillator", history_s=0.0)
-        return quiet, man
-    quiet = replace(cfg, target_model="singer", singer_tau_s=cfg.imm_quiet_tau_s,
-                    singer_accel_std_mps2=cfg.imm_quiet_accel_std_mps2,
-                    singer_q_residual=cfg.singer_q_residual, history_s=0.0)
-    man = replace(cfg, target_model="singer", history_s=0.0)
-    return quiet, man
+
+def mode_names(cfg: EstimatorConfig) -> tuple[str, ...]:
+    """The IMM's mode names: ``imm_modes`` (checked by :class:`EstimatorConfig`), or
+    ("quiet", ``imm_manoeuvre_model``)."""
+    return tuple(cfg.imm_modes) or ("quiet", cfg.imm_manoeuvre_model)
+
+
+def sojourn_times(cfg: EstimatorConfig) -> np.ndarray:
+    """Mean sojourn time T_i [s] of each mode (``imm_sojourn_s`` or the names' defaults)."""
+    if cfg.imm_sojourn_s:
+        return np.array(cfg.imm_sojourn_s, dtype=np.float64)
+    return np.array([cfg.imm_jump_tau_s if _SOJOURN_S[n] is None else _SOJOURN_S[n]
+                     for n in mode_names(cfg)])
+
+
+def transition_matrix(T: np.ndarray, dt: float) -> np.ndarray:
+    """Markov matrix Pi_ij = P(mode j at t + dt | mode i at t) of the continuous-time
+    chain whose mode i lasts an exponential time of mean T_i and then jumps to each other
+    mode with equal probability: generator G_ii = -1 / T_i, G_ij = 1 / ((N - 1) T_i),
+    Pi = expm(G dt) (rows sum to 1; for N = 2 and T_1 = T_2 = T the closed form
+    Pi_ii = (1 + e^{-2 dt / T}) / 2)."""
+    n = len(T)
+    G = np.tile((1.0 / ((n - 1) * T))[:, None], (1, n))
+    np.fill_diagonal(G, -1.0 / T)
+    Pi = expm(G * dt)
+    return Pi / Pi.sum(axis=1, keepdims=True)
+
+
+def _mode_config(cfg: EstimatorConfig, name: str, osc: bool) -> EstimatorConfig:
+    """One mode's config (no own replay; module docstring)."""
+    tq, sq = cfg.imm_quiet_tau_s, cfg.imm_quiet_accel_std_mps2
+    tj, sj = cfg.imm_jump_tau_s, cfg.imm_jump_accel_std_mps2
+    if osc:
+        if name == "quiet":
+            return replace(cfg, target_model="oscillator", osc_decay_per_s=1.0 / tq,
+                           osc_q_jerk=2.0 * sq**2 / tq, osc_q_snap=0.0, osc_q_logfreq=0.0,
+                           osc_accel_std_mps2=sq, osc_jerk_std_mps3=sq / tq, history_s=0.0)
+        if name == "singer":
+            return replace(cfg, target_model="oscillator", osc_spring=False,
+                           osc_decay_per_s=1.0 / tj, osc_q_jerk=2.0 * sj**2 / tj,
+                           osc_q_snap=0.0, osc_q_logfreq=0.0, osc_accel_std_mps2=sj,
+                           osc_jerk_std_mps3=sj / tj, history_s=0.0)
+        return replace(cfg, target_model="oscillator", history_s=0.0)
+    if name == "quiet":
+        return replace(cfg, target_model="singer", singer_tau_s=tq,
+                       singer_accel_std_mps2=sq, singer_q_residual=cfg.singer_q_residual,
+                       history_s=0.0)
+    if cfg.imm_modes:
+        return replace(cfg, target_model="singer", singer_tau_s=tj,
+                       singer_accel_std_mps2=sj, history_s=0.0)
+    return replace(cfg, target_model="singer", history_s=0.0)
+
+
+def mode_configs(cfg: EstimatorConfig) -> tuple[EstimatorConfig, ...]:
+    """The modes' configs in the order of :func:`mode_names`: all "oscillator" layouts if
+    an "oscillator" mode is among them (the quiet one's a and j decaying at 1 /
+    ``imm_quiet_tau_s``, the "singer" jump mode's at 1 / ``imm_jump_tau_s`` without the
+    spring), else all "singer" layouts (the two-mode IMM's "singer" mode is the
+    ``singer_*`` model; with ``imm_modes`` given it is the jump mode)."""
+    names = mode_names(cfg)
+    osc = "oscillator" in names
+    return tuple(_mode_config(cfg, n, osc) for n in names)
 
 
 @dataclass
@@ -79,6 +148,7 @@ class _IMMSnap:
     stats: dict
     y: np.ndarray
     S: np.ndarray
+    t_mix: float | None = None
 
 
 def _combine(xs: list[np.ndarray], Ps: list[np.ndarray], w: np.ndarray
@@ -99,18 +169,27 @@ def _combine(xs: list[np.ndarray], Ps: list[np.ndarray], w: np.ndarray
 
 
 class IMMRelativeEKF(EventReplay):
-    """IMM of a quiet and a manoeuvring :class:`RelativeEKF` (module docstring); the same
+    """IMM of N :class:`RelativeEKF` modes (``names``; module docstring); the same
     contract as :class:`RelativeEKF` for the Monte Carlo harness and the closed loop
     (``predict_to``, ``predict_thrust``, ``update``, ``update_gyro``, ``x``, ``P``,
     ``relative_pose``, ``relative_pose_cov``, ``target_accel``, ``initialised``,
-    ``counters``, ``y``, ``S``) plus ``mode_probabilities`` (quiet, manoeuvring)."""
+    ``counters``, ``y``, ``S``) plus ``mode_probabilities`` (in the order of ``names``)."""
 
     def __init__(self, cfg: EstimatorConfig | None = None, plant: Plant | None = None):
         self.cfg = cfg or EstimatorConfig(target_model="imm")
         self.plant = plant or Plant()
         self.modes = [RelativeEKF(c, self.plant) for c in mode_configs(self.cfg)]
-        p = self.cfg.imm_p_stay
-        self.Pi = np.array([[p, 1.0 - p], [1.0 - p, p]])
+        self.names = mode_names(self.cfg)
+        if self.cfg.imm_modes:
+            # the Markov matrix of the time since the previous mix (sojourn rule); set
+            # at each mix (this one, of a 0.1 s interval, is for inspection only)
+            self._sojourn: np.ndarray | None = sojourn_times(self.cfg)
+            self.Pi = transition_matrix(self._sojourn, 0.1)
+        else:
+            self._sojourn = None
+            p = self.cfg.imm_p_stay
+            self.Pi = np.array([[p, 1.0 - p], [1.0 - p, p]])
+        self._t_mix: float | None = None
         self.mu = self._prior()
         self.c = self.mu.copy()
         self.t: float | None = None
@@ -124,8 +203,13 @@ class IMMRelativeEKF(EventReplay):
         self.S = np.zeros((3, 3))
 
     def _prior(self) -> np.ndarray:
+        """(1 - q, q) for two modes; with more, the first mode 1 - q and the others q
+        shared equally (q = ``imm_p0_manoeuvre``)."""
         q = self.cfg.imm_p0_manoeuvre
-        return np.array([1.0 - q, q])
+        n = len(self.modes)
+        if n == 2:
+            return np.array([1.0 - q, q])
+        return np.array([1.0 - q] + [q / (n - 1)] * (n - 1))
 
     # ------------------------------------------------------------------ accessors
     @property
@@ -134,7 +218,7 @@ class IMMRelativeEKF(EventReplay):
 
     @property
     def mode_probabilities(self) -> np.ndarray:
-        """Current (predicted) probabilities (quiet, manoeuvring)."""
+        """Current (predicted) probabilities, in the order of ``names``."""
         return self.c.copy()
 
     @property
@@ -221,6 +305,7 @@ class IMMRelativeEKF(EventReplay):
             if self.initialised:
                 self.mu = self._prior()
                 self.c = self.mu.copy()
+                self._t_mix = self.t
                 self.stats["init"] += 1
                 if self.stats["init"] > 1:
                     self.counters["reinit"] += 1
@@ -251,6 +336,10 @@ class IMMRelativeEKF(EventReplay):
         return UpdateResult(True, nis, Reason.OK, res[1].candidate)
 
     def _mix(self) -> None:
+        if self._sojourn is not None:
+            dt = 0.0 if self._t_mix is None else max(self.t - self._t_mix, 0.0)
+            self.Pi = transition_matrix(self._sojourn, dt)
+            self._t_mix = self.t
         self.c = self.Pi.T @ self.mu
         xs = [f._kf.x[:, 0].copy() for f in self.modes]
         Ps = [f._kf.P.copy() for f in self.modes]
@@ -270,7 +359,7 @@ class IMMRelativeEKF(EventReplay):
     def _snapshot(self) -> _IMMSnap:
         return _IMMSnap(self.t, tuple(f._snapshot() for f in self.modes), self.mu.copy(),
                         self.c.copy(), dict(self.counters), dict(self.stats), self.y.copy(),
-                        self.S.copy())
+                        self.S.copy(), self._t_mix)
 
     def _restore(self, s: _IMMSnap) -> None:
         replays = self.stats["replays"]
@@ -281,6 +370,7 @@ class IMMRelativeEKF(EventReplay):
         self.counters, self.stats = dict(s.counters), dict(s.stats)
         self.stats["replays"] = replays
         self.y, self.S = s.y.copy(), s.S.copy()
+        self._t_mix = s.t_mix
 
 
 def make_filter(cfg: EstimatorConfig | None = None, plant: Plant | None = None

@@ -28,7 +28,8 @@ AccelTerms = tuple[int, float] | OscillatorTerms | None
 def accel_terms(cfg: EstimatorConfig) -> AccelTerms:
     """The ``accel`` argument of :func:`f_cont` for ``cfg.target_model``."""
     if cfg.oscillator:
-        return OscillatorTerms(cfg.accel_index, cfg.osc_zeta, cfg.osc_decay_per_s)
+        return OscillatorTerms(cfg.accel_index, cfg.osc_zeta, cfg.osc_decay_per_s,
+                              cfg.osc_spring)
     if cfg.singer:
         return (cfg.accel_index, 1.0 / cfg.singer_tau_s)
     return None

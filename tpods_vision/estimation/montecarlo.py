@@ -159,9 +159,17 @@ def load_scenario(path: str | None, estimator_base: EstimatorConfig | None = Non
     return sc
 
 
+#: the three-mode IMM of ``tpods estimate --model imm3`` (issue 22)
+IMM3_MODES = ("quiet", "oscillator", "singer")
+
+
 def model_label(cfg: EstimatorConfig) -> str:
     """The target model's name in reports: ``target_model``, "imm-oscillator" for the IMM
-    whose manoeuvring mode is the oscillator (``tpods estimate --model`` takes the same)."""
+    whose manoeuvring mode is the oscillator, "imm3" for the modes :data:`IMM3_MODES`,
+    "imm:a+b+..." for other ``imm_modes`` (``tpods estimate --model`` takes the same)."""
+    if cfg.target_model == "imm" and cfg.imm_modes:
+        names = tuple(cfg.imm_modes)
+        return "imm3" if names == IMM3_MODES else "imm:" + "+".join(names)
     if cfg.target_model == "imm" and cfg.imm_manoeuvre_model == "oscillator":
         return "imm-oscillator"
     return cfg.target_model

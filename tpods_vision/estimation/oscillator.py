@@ -40,18 +40,22 @@ class OscillatorTerms:
     """The oscillator's place in the state and its damping: ``i`` is the index of a_x
     (a_y = i+1, j_x = i+2, j_y = i+3, theta = i+4), ``zeta`` the damping ratio,
     ``decay`` an extra first-order decay beta [1/s] of both a and j (a' gains -beta a,
-    j' gains -beta j: the IMM's quiet mode, 0 otherwise)."""
+    j' gains -beta j: the IMM's quiet mode, 0 otherwise), ``spring`` False drops the
+    omega terms (-omega^2 a - 2 zeta omega j) from j': a' = j - beta a + w_j,
+    j' = -beta j, a Singer acceleration of time constant 1 / beta in the oscillator's
+    layout (the IMM's jump mode; theta then has no effect and is carried unchanged)."""
 
     i: int
     zeta: float
     decay: float = 0.0
+    spring: bool = True
 
 
 def osc_f(x: np.ndarray, ro: float, out: np.ndarray, terms: OscillatorTerms) -> None:
     """Add the oscillator's part of x' (module docstring) to ``out`` in place."""
     i, z, b = terms.i, terms.zeta, terms.decay
     ax, ay, jx, jy, th = x[i:i + 5]
-    w = math.exp(th)
+    w = math.exp(th) if terms.spring else 0.0
     out[3] += ax
     out[4] += ay
     out[i] = jx - b * ax + ro * ay
@@ -66,7 +70,7 @@ def osc_jac(x: np.ndarray, ro: float, A: np.ndarray, terms: OscillatorTerms) -> 
     (d omega / d theta = omega)."""
     i, z, b = terms.i, terms.zeta, terms.decay
     ax, ay, jx, jy, th = x[i:i + 5]
-    w = math.exp(th)
+    w = math.exp(th) if terms.spring else 0.0
     d = -2.0 * z * w - b
     A[3, i] = A[4, i + 1] = 1.0
     A[i, i + 2] = A[i + 1, i + 3] = 1.0
