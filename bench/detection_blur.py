@@ -7,6 +7,9 @@ Rows: PSF sigma 0, 0.7, 1.5 px x refinement
 * edge fit   - + ``refine_corners`` (``model_refine = false``)
 * model fit  - + ``fit_tag_model`` (the default: fixed blur planes, white surround)
 * psf fit    - + ``fit_tag_psf`` (``model_psf = true``: estimated PSF and surround)
+* auto fit   - the model fit, and the psf fit instead on the tags the blur test finds
+  blurred beyond ``psf.BLUR_SWITCH_PX`` (``psf.refine_auto`` on AprilTag's corners:
+  what the detector's direct path does with the auto mode; "switched" counts them)
 
 Whose fit: the default ``DetectorConfig()`` (the ideal profile's central ``[pose]``
 detector) is "model fit"; the openmv-h7 profile runs no whole-tag fit on the camera
@@ -54,14 +57,42 @@ from tpods_vision.testing.blurred_tags import (
 )
 from tpods_vision.vision.camera import openmv_h7
 from tpods_vision.vision.detection import DetectorConfig, make_detector
+from tpods_vision.vision.detection.psf import refine_auto
+from tpods_vision.vision.detection.records import as_gray
 from tpods_vision.vision.rig import tag_corners_g
 
 EDGE = 0.056
 TAG = 3
+
+
+class AutoDetector:
+    """The auto mode on one detector: AprilTag's corners (no refinement), then
+    ``psf.refine_auto`` per tag with the default ``DetectorConfig`` (the detector's
+    direct path with the auto mode on, for tags up to ``model_max_side_px``)."""
+
+    def __init__(self) -> None:
+        self.cfg = DetectorConfig(**_MODEL_ONLY)
+        self.raw = make_detector(DetectorConfig(edge_refine=False, model_refine=False))
+
+    def detect(self, image: np.ndarray, intrinsics=None) -> list:
+        gray = as_gray(image)
+        found = self.raw.detect(image, intrinsics=intrinsics)
+        return [x for x in (refine_auto(gray, d, intrinsics, self.cfg) for d in found)
+                if x is not None]
+
+
+#: the model fit alone: the auto mode off where DetectorConfig has it (model_auto)
+_MODEL_ONLY = {"model_auto": False} if "model_auto" in DetectorConfig.__dataclass_fields__ \
+    else {}
 METHODS = {"apriltag": DetectorConfig(edge_refine=False, model_refine=False),
            "edge fit": DetectorConfig(model_refine=False),
-           "model fit": DetectorConfig(),
-           "psf fit": DetectorConfig(model_psf=True)}
+           "model fit": DetectorConfig(**_MODEL_ONLY),
+           "psf fit": DetectorConfig(model_psf=True),
+           "auto fit": None}
+
+
+def _detector(cfg: DetectorConfig | None):
+    return AutoDetector() if cfg is None else make_detector(cfg)
 
 
 def _range(c: np.ndarray, intr) -> float:
@@ -72,11 +103,13 @@ def _range(c: np.ndarray, intr) -> float:
 
 def independent(sigmas, reps: int) -> list[dict]:
     intr = openmv_h7("QVGA", distorted=False)
-    dets = {k: make_detector(v) for k, v in METHODS.items()}
+    dets = {k: _detector(v) for k, v in METHODS.items()}
     rows = []
     for sig in sigmas:
         rng = np.random.default_rng(0)
         acc = {k: ([], [], 0.0) for k in dets}
+        cpu = dict.fromkeys(dets, 0.0)
+        switched = dict.fromkeys(dets, 0)
         n_img = 0
         for r in (0.3, 0.5, 0.8):
             for yaw in (0, 30, 50):
@@ -87,17 +120,20 @@ def independent(sigmas, reps: int) -> list[dict]:
                     r0 = _range(tc, intr)
                     n_img += 1
                     for name, det in dets.items():
-                        t0 = time.perf_counter()
+                        t0, c0 = time.perf_counter(), time.process_time()
                         ds = [d for d in det.detect(img) if d.tag_id == TAG]
                         e, c_err, tt = acc[name]
                         tt += time.perf_counter() - t0
+                        cpu[name] += time.process_time() - c0
+                        switched[name] += sum(d.fit is not None for d in ds)
                         if ds:
                             c = ds[0].corners_px
                             e.append((_range(c, intr) - r0) / r0 * 1000.0)
                             c_err.append(np.sqrt(np.mean(np.sum((c - tc) ** 2, axis=1))))
                         acc[name] = (e, c_err, tt)
         for name, (e, c_err, tt) in acc.items():
-            rows.append(_row("independent", sig, name, e, c_err, n_img, tt))
+            rows.append(_row("independent", sig, name, e, c_err, n_img, tt, cpu[name],
+                             switched[name]))
     return rows
 
 
@@ -107,13 +143,15 @@ def rendered(sigmas, scenes: int) -> list[dict]:
 
     from tpods_vision.vision.optics import OpticsConfig
 
-    dets = {k: make_detector(v) for k, v in METHODS.items()}
+    dets = {k: _detector(v) for k, v in METHODS.items()}
     rows = []
     for sig in sigmas:
         r = Renderer(replace(RenderConfig.load(), optics=OpticsConfig(psf_sigma_px=sig)))
         intr = r.intrinsics
         rng = np.random.default_rng(0)
         acc = {k: ([], [], 0.0) for k in dets}
+        cpu = dict.fromkeys(dets, 0.0)
+        switched = dict.fromkeys(dets, 0)
         by_range = {k: {} for k in dets}
         sides = {k: {} for k in dets}
         n_tags = 0
@@ -128,10 +166,13 @@ def rendered(sigmas, scenes: int) -> list[dict]:
                      if t["visible"] and t["module"] == 1}
             n_tags += len(truth)
             for name, det in dets.items():
-                t0 = time.perf_counter()
-                found = {x.tag_id: x.corners_px for x in det.detect(img, intrinsics=intr)}
+                t0, c0 = time.perf_counter(), time.process_time()
+                got = det.detect(img, intrinsics=intr)
+                found = {x.tag_id: x.corners_px for x in got}
                 e, c_err, tt = acc[name]
                 tt += time.perf_counter() - t0
+                cpu[name] += time.process_time() - c0
+                switched[name] += sum(x.fit is not None for x in got)
                 for tid, tc in truth.items():
                     if tid in found:
                         r0 = _range(tc, intr)
@@ -142,7 +183,8 @@ def rendered(sigmas, scenes: int) -> list[dict]:
                             edge_offsets(found[tid], tc))
                 acc[name] = (e, c_err, tt)
         for name, (e, c_err, tt) in acc.items():
-            row = _row("rendered", sig, name, e, c_err, n_tags, tt)
+            row = _row("rendered", sig, name, e, c_err, n_tags, tt, cpu[name],
+                       switched[name])
             # range bias per target distance [m]: (mean, standard error, n)
             row["bias_by_range"] = {
                 f"{k:g}": (float(np.mean(v)), float(np.std(v) / np.sqrt(len(v)))
@@ -174,10 +216,14 @@ def edge_offsets(c: np.ndarray, tc: np.ndarray) -> np.ndarray:
     return out
 
 
-def _row(images, sig, name, e, c_err, n, tt) -> dict:
+def _row(images, sig, name, e, c_err, n, tt, cpu, switched) -> dict:
+    """One row: ``n`` tags (images), ``e`` range errors [mm/m] and ``c_err`` corner RMS
+    [px] of the detected ones, ``tt`` wall and ``cpu`` CPU seconds of the detector,
+    ``switched`` detections that carry a PSF fit."""
     e = np.asarray(e)
     return {"images": images, "sigma_px": sig, "method": name, "n": int(n),
-            "detected": int(len(e)),
+            "detected": int(len(e)), "psf_fitted": int(switched),
+            "cpu_ms_per_tag": 1e3 * cpu / max(n, 1),
             "range_bias_mm_per_m": float(e.mean()) if len(e) else float("nan"),
             "range_bias_se": float(e.std() / np.sqrt(len(e))) if len(e) > 1 else float("nan"),
             "corner_rms_px": float(np.sqrt(np.mean(np.square(c_err)))) if c_err else float("nan"),
@@ -187,7 +233,7 @@ def _row(images, sig, name, e, c_err, n, tt) -> dict:
 def occlusion(sigmas, reps: int) -> list[dict]:
     intr = openmv_h7("QVGA", distorted=False)
     keep = {**METHODS, "psf fit": DetectorConfig(model_psf=True, occluded="keep")}
-    dets = {k: make_detector(v) for k, v in keep.items()}
+    dets = {k: _detector(v) for k, v in keep.items()}
     rows = []
     for sig in sigmas:
         for frac in (0.15, 0.25):
@@ -237,11 +283,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         emit_json({"machine": machine_info(), "rows": rows, "occlusion": occ})
         return 0
-    print(table(["images", "sigma px", "method", "found/n", "range bias mm/m", "+-se",
-                 "corner rms px", "ms/img"],
+    print(table(["images", "sigma px", "method", "found/n", "psf-fitted", "range bias mm/m",
+                 "+-se", "corner rms px", "ms/img", "CPU ms/tag"],
                 [[r["images"], r["sigma_px"], r["method"], f"{r['detected']}/{r['n']}",
-                  r["range_bias_mm_per_m"], r["range_bias_se"], r["corner_rms_px"],
-                  r["ms_per_image"]] for r in rows],
+                  r["psf_fitted"], r["range_bias_mm_per_m"], r["range_bias_se"],
+                  r["corner_rms_px"], r["ms_per_image"], r["cpu_ms_per_tag"]] for r in rows],
                 title="bench/detection_blur.py: range bias and corner error under lens blur",
                 digits=3))
     print()

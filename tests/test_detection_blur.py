@@ -48,8 +48,11 @@ def range_error_per_m(corners: np.ndarray, T_c_g: np.ndarray) -> float:
 POSES = [(r, yaw, dx, dy) for r in (0.3, 0.5) for yaw in (0, 30, 50)
          for dx, dy in ((0.12, -0.08), (-0.2, 0.1))]
 
+#: the default whole-tag fit alone: the auto mode (a PSF re-fit of blurred tags) off
+#: where DetectorConfig has it
+_OFF = {"model_auto": False} if "model_auto" in DetectorConfig.__dataclass_fields__ else {}
 EDGE_DET = make_detector(DetectorConfig(model_refine=False))
-OLD_FIT = make_detector(DetectorConfig())
+OLD_FIT = make_detector(DetectorConfig(**_OFF))
 
 
 @pytest.mark.parametrize("sigma", [0.7, 1.5])
@@ -218,8 +221,8 @@ def test_model_fit_failure_dropped_on_request(start: str) -> None:
     fit's, or AprilTag's)."""
     from tpods_vision.vision.detection.refine import fit_tag_model
 
-    keep = make_detector(DetectorConfig(model_start=start))
-    drop = make_detector(DetectorConfig(model_failure="drop", model_start=start))
+    keep = make_detector(DetectorConfig(model_start=start, **_OFF))
+    drop = make_detector(DetectorConfig(model_failure="drop", model_start=start, **_OFF))
     first = EDGE_DET if start == "edge" else make_detector(
         DetectorConfig(model_refine=False, edge_refine=False))
     rng = np.random.default_rng(7)

@@ -49,6 +49,28 @@ image Gaussian is the rest of the PSF and ``TagFit.sigma_px`` reports both,
 (0.25-0.8 m, sigma 0-1.5 px) the corner RMS falls from 0.031-0.039 px to 0.010-0.013
 px and the phase scatter of a side from 0.02 to 0.004 px.
 
+Blur test (the auto mode, :func:`refine_auto`; :func:`blurred_beyond`). The default
+fit's assumptions (blur up to 0.2 cell in the tag plane, white up to the quiet zone's
+outer border) hold on sharp tags and fail under a lens PSF; this fit is right on both
+but ~5x the cost. So the default fit runs first, and with the homography of its
+corners held, this fit's model (T and S_k, the levels solved linearly) is evaluated at
+two image Gaussians, s -+ 0.05 px with s = sqrt(sigma_t^2 - prefilter px^2): a lower
+residual at s + 0.05 puts the residual's least (the PSF estimate) above sigma_t, and
+the tag is re-fitted by :func:`fit_tag_psf` from those corners. Its cost is one
+texture sampling of the five planes and two blurred, boxed model evaluations with a
+6-unknown linear solve (no Gauss-Newton step, no Jacobian); the sub-samples'
+undistortion is the camera's remembered map (as ``fit_tag_model``'s).
+The threshold sigma_t = ``BLUR_SWITCH_PX`` = 0.4 px comes from exact area-integral
+images (:mod:`tpods_vision.testing.exact_tags`: undistorted QVGA, a 120 mm grey face
+around the tag, 1 DN noise, 24 tags at 0.3-0.8 m and 0-45 deg), not from the bench's
+renders: the default fit's range bias there is +0.03 +- 0.07 mm/m sharp, +0.07 +- 0.04
+at sigma 0.2 px, +0.16 +- 0.04 at 0.3, +0.40 +- 0.09 at 0.4, +1.08 +- 0.23 at 0.5,
++2.06 +- 0.41 at 0.6, +3.27 +- 0.62 at 0.7: 0.4 px is the largest sigma measured at
+which it stays inside the 0.5 mm/m budget, and the PSF fit's own hand-over
+(``DetectorConfig.psf_sharp_px`` = 0.4: below it the default fit is used anyway).
+On the ideal profile's sharp renders the image Gaussian found is 0-0.16 px on top of
+the prefilter (0.25-0.8 m), so the test is never taken there (tests/test_detection_auto.py).
+
 When its assumptions fail it says so (:class:`TagFit.status`): ``failed:<reason>``
 (too small, at the image border, no contrast, diverged or moved more than
 ``max_move_px``), or ``occluded`` (the robust fit converged but more than 3 % of the
@@ -75,13 +97,20 @@ independent blurred images (tests/test_detection_blur.py) within 0.3 mm/m at sig
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
 from tpods_vision.vision.camera import CameraIntrinsics
-from tpods_vision.vision.detection.refine import _distort, _homography, _normalised
+from tpods_vision.vision.detection.records import Detection, DetectorConfig
+from tpods_vision.vision.detection.refine import (
+    _distort,
+    _homography,
+    _normalised,
+    _undistorted_block,
+    refine_corners,
+)
 from tpods_vision.vision.tagfamily import tag_image
 
 #: texels per tag cell of the model textures
@@ -206,6 +235,74 @@ def _failed(c: np.ndarray, why: str) -> TagFit:
     return TagFit(c, f"failed:{why}", nan, nan, nan, (), (), None, 0)
 
 
+@dataclass(frozen=True)
+class _Block:
+    """The pixels and sub-samples of one tag for the PSF model (:func:`_tag_block`)."""
+
+    n_sub: int
+    pre_cells: float
+    TT: np.ndarray
+    SS: tuple
+    cu: np.ndarray
+    Tn: np.ndarray
+    G: np.ndarray
+    sx: np.ndarray
+    sy: np.ndarray
+    pcx: np.ndarray
+    pcy: np.ndarray
+    lo: float
+    hi: float
+    pw: int
+    ph: int
+    shape: tuple
+    y: np.ndarray
+
+
+def _tag_block(gray: np.ndarray, c: np.ndarray, tag_id: int,
+               intrinsics: CameraIntrinsics | None, band_cells: float,
+               sigma_max_px: float) -> _Block | str:
+    """The PSF model's data for corners ``c`` (finite, sides >= 8 px): N x N sub-samples
+    a pixel (N = clip(ceil(8 / (0.13 side)), 2, 4)), the textures prefiltered for that
+    N, the block of pixels around the quiet zone's outer border + ``band_cells`` with a
+    margin of 3 ``sigma_max_px`` + 2 px for the blur, the pixels' grey levels, their
+    sub-samples and centres undistorted and normalised about the tag, and the
+    normalised image -> model cells homography G of the corners. A failure reason
+    ("homography", "border") instead when the border's image is not finite or the
+    block leaves the image."""
+    sides = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)
+    h, w = gray.shape
+    N = int(np.clip(np.ceil(8.0 / (0.13 * sides.min())), 2, 4))
+    pre = prefilter_cells(N, float(sides.min()))
+    TT, SS = _planes(int(tag_id), pre)
+    cu = _normalised(c, intrinsics)
+    Hq = _homography(_QB, cu)
+    lo, hi = -band_cells, 10.0 + band_cells
+    box = np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]])
+    op = cv2.perspectiveTransform(box.reshape(-1, 1, 2), Hq).reshape(-1, 2)
+    if not np.all(np.isfinite(op)):
+        return "homography"
+    opd = _distort(op, intrinsics)
+    m = int(np.ceil(3 * sigma_max_px)) + 2
+    x0, y0 = np.floor(opd.min(axis=0)).astype(int) - m
+    x1, y1 = np.ceil(opd.max(axis=0)).astype(int) + m
+    if x0 < 0 or y0 < 0 or x1 >= w or y1 >= h:
+        return "border"
+    pw, ph = x1 - x0 + 1, y1 - y0 + 1
+    # the sub-samples undistorted (the camera's remembered map, the same numbers as
+    # _normalised of each point) as an image-like (ph N, pw N) grid, x fastest
+    sub = _undistorted_block(intrinsics, N, x0, y0, x1, y1).reshape(ph, pw, N, N, 2) \
+        .transpose(0, 2, 1, 3, 4).reshape(-1, 2)
+    c0, s0 = cu.mean(axis=0), 0.5 * float(sides.mean())
+    Tn = np.array([[1 / s0, 0, -c0[0] / s0], [0, 1 / s0, -c0[1] / s0], [0, 0, 1.0]])
+    sx, sy = ((sub - c0) / s0).astype(np.float32).T
+    y = gray[y0:y1 + 1, x0:x1 + 1].astype(np.float64).ravel()
+    pc = _undistorted_block(intrinsics, 1, x0, y0, x1, y1).reshape(-1, 2)
+    pcx, pcy = ((pc - c0) / s0).T
+    G = np.linalg.inv(Tn @ Hq)
+    return _Block(N, pre, TT, SS, cu, Tn, G / G[2, 2], sx, sy, pcx, pcy, lo, hi, int(pw),
+                  int(ph), (ph * N, pw * N), y)
+
+
 def fit_tag_psf(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
                 intrinsics: CameraIntrinsics | None = None, *, iterations: int = 12,
                 sigma0_px: float = 0.5, sigma_max_px: float = 2.5, band_cells: float = -0.15,
@@ -240,42 +337,14 @@ def fit_tag_psf(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
         return _failed(c, "small")
     if gray.ndim != 2:
         return _failed(c, "not gray")
-    h, w = gray.shape
-    R = PSF_PX_PER_CELL
-    N = int(np.clip(np.ceil(8.0 / (0.13 * sides.min())), 2, 4))
-    pre = prefilter_cells(N, float(sides.min()))
-    TT, SS = _planes(int(tag_id), pre)
-    cu = _normalised(c, intrinsics)
-    Hq = _homography(_QB, cu)
-    lo, hi = -band_cells, 10.0 + band_cells
-    box = np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]])
-    op = cv2.perspectiveTransform(box.reshape(-1, 1, 2), Hq).reshape(-1, 2)
-    if not np.all(np.isfinite(op)):
-        return _failed(c, "homography")
-    opd = _distort(op, intrinsics)
-    m = int(np.ceil(3 * sigma_max_px)) + 2
-    x0, y0 = np.floor(opd.min(axis=0)).astype(int) - m
-    x1, y1 = np.ceil(opd.max(axis=0)).astype(int) + m
-    if x0 < 0 or y0 < 0 or x1 >= w or y1 >= h:
-        return _failed(c, "border")
-    pw, ph = x1 - x0 + 1, y1 - y0 + 1
-    o = (np.arange(N) + 0.5) / N - 0.5
-    us = (x0 + np.arange(pw)[:, None] + o[None, :]).ravel()
-    vs = (y0 + np.arange(ph)[:, None] + o[None, :]).ravel()
-    UU, VV = np.meshgrid(us, vs)
-    sub = _normalised(np.column_stack([UU.ravel(), VV.ravel()]), intrinsics)
-    c0, s0 = cu.mean(axis=0), 0.5 * float(sides.mean())
-    Tn = np.array([[1 / s0, 0, -c0[0] / s0], [0, 1 / s0, -c0[1] / s0], [0, 0, 1.0]])
-    sx, sy = ((sub - c0) / s0).astype(np.float32).T
+    b = _tag_block(gray, c, tag_id, intrinsics, band_cells, sigma_max_px)
+    if isinstance(b, str):
+        return _failed(c, b)
+    R, N, pre, TT, SS = PSF_PX_PER_CELL, b.n_sub, b.pre_cells, b.TT, b.SS
+    cu, Tn, sx, sy, pcx, pcy = b.cu, b.Tn, b.sx, b.sy, b.pcx, b.pcy
+    lo, hi, pw, ph, shape, y = b.lo, b.hi, b.pw, b.ph, b.shape, b.y
     S3 = np.column_stack([sx, sy, np.ones_like(sx)])
-    shape = (ph * N, pw * N)
-    y = gray[y0:y1 + 1, x0:x1 + 1].astype(np.float64).ravel()
-    pc = _normalised(np.column_stack([np.tile(np.arange(x0, x1 + 1), ph),
-                                      np.repeat(np.arange(y0, y1 + 1), pw)]).astype(float),
-                     intrinsics)
-    pcx, pcy = ((pc - c0) / s0).T
-    G = np.linalg.inv(Tn @ Hq)
-    G = G / G[2, 2]
+    G = b.G
     sigma = float(sigma0_px)
 
     def boxdown(x: np.ndarray) -> np.ndarray:
@@ -431,3 +500,128 @@ def fit_tag_psf(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
     return TagFit(out, status, sigma_psf, float(np.sqrt(np.mean((r * ww) ** 2))), s_r,
                   tuple(co), (float(a), float(a + b), float(a + b + np.mean(cs))),
                   0.5 * (cov + cov.T), it)
+
+
+#: the blur test's image-space PSF sigma [px] above which the default whole-tag fit's
+#: assumptions fail (:func:`blurred_beyond`; its choice: module doc, "Blur test")
+BLUR_SWITCH_PX = 0.4
+#: half-step in sigma [px] of the blur test's slope
+_BLUR_STEP_PX = 0.05
+
+
+def _blur_residuals(b: _Block, sigmas) -> np.ndarray:
+    """Sum of squared residuals of the PSF model at the block's fixed homography for
+    each PSF sigma [px] of ``sigmas``, the levels (a, b, c_k) solved linearly each time
+    (the model of the module doc with the homography held: only sigma and the levels)."""
+    R = PSF_PX_PER_CELL
+    g = [float(v) for v in b.G.ravel()]
+    den = g[6] * b.sx + g[7] * b.sy + 1.0
+    mx = (((g[0] * b.sx + g[1] * b.sy + g[2]) / den + PSF_PAD_CELLS) * R - 0.5).reshape(b.shape)
+    my = (((g[3] * b.sx + g[4] * b.sy + g[5]) / den + PSF_PAD_CELLS) * R - 0.5).reshape(b.shape)
+    planes = [cv2.remap(P[..., 0], mx, my, cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE) for P in (b.TT, *b.SS)]
+    G = b.G
+    dp = G[2, 0] * b.pcx + G[2, 1] * b.pcy + 1.0
+    qpx = (G[0, 0] * b.pcx + G[0, 1] * b.pcy + G[0, 2]) / dp
+    qpy = (G[1, 0] * b.pcx + G[1, 1] * b.pcy + G[1, 2]) / dp
+    use = (qpx > b.lo) & (qpx < b.hi) & (qpy > b.lo) & (qpy < b.hi)
+    y = b.y[use]
+    out = np.empty(len(sigmas))
+    for i, s in enumerate(sigmas):
+        cols = [cv2.resize(_blur(P, float(s) * b.n_sub), (b.pw, b.ph),
+                           interpolation=cv2.INTER_AREA).ravel()[use] for P in planes]
+        A = np.column_stack([np.ones(len(y)), *cols]).astype(np.float64)
+        # the normal equations (minimum norm: a side no fitted pixel sees keeps 0)
+        lin = np.linalg.lstsq(A.T @ A, A.T @ y, rcond=None)[0]
+        out[i] = float(np.sum((y - A @ lin) ** 2))
+    return out
+
+
+def _blur_block(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
+                intrinsics: CameraIntrinsics | None, sigma_max_px: float
+                ) -> tuple[_Block, float] | None:
+    """:func:`_tag_block` for the blur test (band 0.15 cell beyond the quiet zone, as
+    the PSF fit) and the textures' prefilter in px (at the mean cell size); None where
+    the PSF fit would fail for the same reason."""
+    c = np.asarray(corners_px, dtype=np.float64)
+    sides = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)
+    if gray.ndim != 2 or not np.all(np.isfinite(c)) or sides.min() < 8.0:
+        return None
+    b = _tag_block(gray, c, tag_id, intrinsics, -0.15, sigma_max_px)
+    return None if isinstance(b, str) else (b, b.pre_cells * float(sides.mean()) / 8.0)
+
+
+def estimate_blur_px(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
+                     intrinsics: CameraIntrinsics | None = None,
+                     sigma_max_px: float = 2.0) -> float:
+    """The image-space PSF sigma [px] that best explains the tag's pixels with the
+    homography of ``corners_px`` held (module doc, "Blur test"): the residual of the
+    PSF model on a grid of sigma (0 to ``sigma_max_px`` in 0.1 px steps), refined by
+    the parabola through the least and its two neighbours. NaN when the tag cannot be
+    modelled (too small, at the image border). Like ``TagFit.sigma_px`` it includes
+    the textures' prefilter, ``hypot(sigma_fit, prefilter px)``, so it does not go
+    below the prefilter (0.15-0.35 px). For tests and reports; the detector's test is
+    :func:`blurred_beyond` (two model evaluations)."""
+    bp = _blur_block(gray, corners_px, tag_id, intrinsics, sigma_max_px)
+    if bp is None:
+        return float("nan")
+    b, pre_px = bp
+    s = np.arange(0.0, sigma_max_px + 1e-9, 0.1)
+    r = _blur_residuals(b, s)
+    k = int(np.argmin(r))
+    fit = float(s[k])
+    if 0 < k < len(s) - 1:
+        d2 = r[k - 1] - 2.0 * r[k] + r[k + 1]
+        if d2 > 0:
+            fit += 0.05 * (r[k - 1] - r[k + 1]) / d2
+    return float(np.hypot(fit, pre_px))
+
+
+def blurred_beyond(gray: np.ndarray, corners_px: np.ndarray, tag_id: int,
+                   intrinsics: CameraIntrinsics | None = None,
+                   sigma_px: float = BLUR_SWITCH_PX) -> bool:
+    """True when the tag's image is blurred beyond ``sigma_px`` (image-space Gaussian
+    PSF sigma [px]): the PSF model's residual at the held homography of ``corners_px``
+    falls from s - 0.05 to s + 0.05 px, s = sqrt(sigma_px^2 - prefilter px^2) (the image
+    Gaussian that the textures' prefilter makes ``sigma_px``), i.e. its least lies above
+    (the residual against sigma has one least on blurred edges; module doc, "Blur
+    test"). False when the tag cannot be modelled (too small, at the image border):
+    the PSF fit would fail on it too."""
+    bp = _blur_block(gray, corners_px, tag_id, intrinsics, sigma_px + _BLUR_STEP_PX + 0.5)
+    if bp is None:
+        return False
+    b, pre_px = bp
+    # the image Gaussian on top of the textures' prefilter that makes sigma_px in all
+    st = float(np.sqrt(max(sigma_px * sigma_px - pre_px * pre_px, 0.0)))
+    lo, hi = _blur_residuals(b, (max(st - _BLUR_STEP_PX, 0.0), st + _BLUR_STEP_PX))
+    return bool(hi < lo)
+
+
+def refine_auto(gray: np.ndarray, d: Detection, intrinsics: CameraIntrinsics | None,
+                cfg: DetectorConfig, switch_px: float = BLUR_SWITCH_PX,
+                edge_on_failure: bool = True) -> Detection | None:
+    """One detection through the default whole-tag fit, re-fitted by the PSF fit when
+    the tag is blurred beyond ``switch_px`` (module doc, "Blur test").
+
+    ``fit_tag_model`` from ``d``'s corners (the detector's ``_safe_model_fit``); then
+    :func:`blurred_beyond` at its corners (at ``d``'s if it could not fit): if true,
+    the detection is the PSF fit's from those corners, with its covariance, sharp-tag
+    hand-over, occlusion rule and dropped failures (the detector's ``_psf_fit`` with
+    ``cfg``: None when dropped); else ``d`` with the default fit's corners, or, when
+    that could not fit, by ``cfg.model_failure``: "drop" -> None, "keep" -> the edge
+    fit's corners (``edge_on_failure`` and ``cfg.edge_refine``; the detector's direct
+    path) or ``d`` as it is. On a tag that is not switched the result is the default
+    detector's, bit for bit.
+    """
+    from tpods_vision.vision.detection.backends import _psf_fit, _safe_model_fit
+
+    c = _safe_model_fit(gray, d, intrinsics)
+    if blurred_beyond(gray, c, d.tag_id, intrinsics, switch_px):
+        return _psf_fit(gray, replace(d, corners_px=c), intrinsics, cfg)
+    if not np.array_equal(c, d.corners_px):
+        return replace(d, corners_px=c)
+    if cfg.model_failure == "drop":
+        return None
+    if edge_on_failure and cfg.edge_refine:
+        return replace(d, corners_px=refine_corners(gray, d.corners_px, intrinsics))
+    return d
