@@ -5,7 +5,8 @@ Rows: PSF sigma 0, 0.7, 1.5 px x refinement
 
 * apriltag   - pupil-apriltags corners (-0.5 px shift), no refinement
 * edge fit   - + ``refine_corners`` (``model_refine = false``)
-* model fit  - + ``fit_tag_model`` (the default: fixed blur planes, white surround)
+* model fit  - + ``fit_tag_model`` (the default: fixed blur planes, white surround; the
+  auto mode off where ``DetectorConfig`` has it)
 * psf fit    - + ``fit_tag_psf`` (``model_psf = true``: estimated PSF and surround)
 * auto fit   - the model fit, and the psf fit instead on the tags the blur test finds
   blurred beyond ``psf.BLUR_SWITCH_PX`` (``psf.refine_auto`` on AprilTag's corners:
@@ -29,9 +30,13 @@ and count how each refinement ends: corner error of the hidden corner, and for t
 fit how many came back (kept within 0.2 px) or were dropped.
 
 The default 400 rendered scenes per sigma give a standard error of the range bias below
-0.2 mm/m for every row at sigma 0.7 and 1.5 (psf fit ~0.03, edge fit ~0.1, model fit
-~0.1-0.17; fewer tags are found at sigma 1.5); ``--quick`` (12 scenes) is a smoke run
-whose rendered rows are not figures. Cost ~2 min CPU.
+0.2 mm/m for every row at sigma 0.7 and 1.5 (psf and auto fit 0.024-0.026, edge fit
+0.07-0.10, model fit 0.10-0.17; fewer tags are found at sigma 1.5); ``--quick`` (12
+scenes) is a smoke run whose rendered rows are not figures. Cost ~3 min CPU.
+Measured (400 scenes, load 22): auto fit -0.128 +- 0.026 mm/m at sigma 0.7 (362/362
+tags PSF-fitted), -0.176 +- 0.024 at 1.5 (257/257), -0.204 +- 0.030 sharp (4 of 499
+PSF-fitted: steep side faces the renderer's texture filter blurs, psf.py "Blur test");
+model fit +2.144 +- 0.100, +5.461 +- 0.168, -0.200 +- 0.030.
 
 Usage::
 
@@ -269,9 +274,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer images per row")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--scenes", type=int, default=None,
-                    help="rendered scenes per sigma (default 400, --quick 12); 200 gave "
-                         "standard errors of 0.04-0.05 mm/m (psf fit), 0.1-0.14 (edge "
-                         "fit), 0.14-0.24 (model fit) on the range bias")
+                    help="rendered scenes per sigma (default 400, --quick 12); 400 gave "
+                         "standard errors of 0.023-0.026 mm/m (psf fit), 0.06-0.10 (edge "
+                         "fit), 0.03-0.17 (model fit), 0.024-0.030 (auto fit) on the "
+                         "range bias")
     args = ap.parse_args(argv)
     if args.scenes is not None and args.scenes < 1:
         print("bench/detection_blur.py: --scenes must be >= 1", file=sys.stderr)

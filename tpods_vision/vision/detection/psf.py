@@ -5,8 +5,9 @@ Why. :func:`~tpods_vision.vision.detection.refine.fit_tag_model` blurs its model
 the tag plane by at most 0.2 cells and takes everything up to the quiet zone's outer
 border as the known white: a lens PSF of sigma 0.7 px (or 1.5 px) is wider than its
 blur planes, and the grey module surface beyond the quiet zone bleeds into the quiet
-zone. Both bias the fitted tag to look smaller: +2.8 mm per metre of range at sigma 0.7,
-+7.9 mm/m at 1.5 on independent images (cv2-blurred analytic tags), worse than the
+zone. Both bias the fitted tag to look smaller: +2.8 +- 0.6 mm per metre of range at
+sigma 0.7, +7.2 +- 1.1 mm/m at 1.5 on independent images (cv2-blurred analytic tags,
+bench/detection_blur.py's 27 independent images per sigma), worse than the
 unrefined AprilTag corners. This fit models the image formation instead:
 
     I(x) = a + b [box * G_sigma * T](x) + sum_k c_k [box * G_sigma * S_k](x)
@@ -68,8 +69,21 @@ at sigma 0.2 px, +0.16 +- 0.04 at 0.3, +0.40 +- 0.09 at 0.4, +1.08 +- 0.23 at 0.
 +2.06 +- 0.41 at 0.6, +3.27 +- 0.62 at 0.7: 0.4 px is the largest sigma measured at
 which it stays inside the 0.5 mm/m budget, and the PSF fit's own hand-over
 (``DetectorConfig.psf_sharp_px`` = 0.4: below it the default fit is used anyway).
+On those images the estimate (:func:`estimate_blur_px`) is within 0.02 px of the PSF
+from 0.4 to 1.0 px (0.405, 0.503, 0.600, 0.697, 0.989 mean) and the test is taken on
+0 of 24 tags at sigma <= 0.3, 23 of 24 at 0.4, all at 0.5 and above.
 On the ideal profile's sharp renders the image Gaussian found is 0-0.16 px on top of
-the prefilter (0.25-0.8 m), so the test is never taken there (tests/test_detection_auto.py).
+the prefilter for tags facing the camera up to ~60 deg, so the test is not taken there
+(tests/test_detection_auto.py), and the ideal profile's eval summaries (``eval.py
+--profiles ideal --only vision --duration-scale 0.3 --json``) are the same with the
+auto mode on. It is taken on 4 of 499 tags of bench/detection_blur.py's sharp renders:
+side faces at ~77 deg and 0.3 m (short side 8-11 px against 44 px), which the
+renderer's mipmapped (isotropically filtered) texture draws blurred, 0.40-0.48 px by
+this estimate (0.41-0.50 px by the PSF fit, which then keeps them: range bias -0.204
++- 0.030 mm/m over the 499 against the default fit's -0.200 +- 0.030).
+Cost (CPU per detected tag, rendered QVGA 0.25-0.8 m, one process alternating the
+three, load ~19): sharp: default fit 1.47 ms, the test 1.31, the auto mode 2.63 (+80 %);
+sigma 0.7: 1.45, 1.68, 21.8 (the PSF fit on every tag); sigma 1.5: 3.32, 2.29, 42.0.
 
 When its assumptions fail it says so (:class:`TagFit.status`): ``failed:<reason>``
 (too small, at the image border, no contrast, diverged or moved more than
@@ -92,7 +106,10 @@ around the tags) -0.13 +- 0.03 mm/m at sigma 0.7 px (362 tags), -0.18 +- 0.02 at
 ``fit_tag_model`` on the same tags: +2.14 +- 0.10 and +5.46 +- 0.17 mm/m (its fixed
 blur planes and white surround), the edge fit +0.27 +- 0.07 and +1.39 +- 0.10. On
 independent blurred images (tests/test_detection_blur.py) within 0.3 mm/m at sigma 0,
-0.7, 1.5 px; the estimated sigma within 0.03 px of the true one.
+0.7, 1.5 px; the estimated sigma within 0.03 px of the true one. The auto mode
+(:func:`refine_auto`) on the same rendered tags: -0.128 +- 0.026 mm/m at sigma 0.7 (362
+tags, all switched), -0.176 +- 0.024 at 1.5 (257, all switched), -0.204 +- 0.030 sharp
+(499, 4 switched; the default fit's tags and bits otherwise).
 """
 
 from __future__ import annotations
