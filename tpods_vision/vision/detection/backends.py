@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from tpods_vision.vision.camera import CameraIntrinsics
-from tpods_vision.vision.detection.psf import fit_tag_psf
+from tpods_vision.vision.detection.psf import fit_tag_psf, refine_auto
 from tpods_vision.vision.detection.records import (
     APRILTAG_PIXEL_SHIFT,
     APRILTAG_TO_ARUCO,
@@ -121,6 +121,10 @@ class _RoiDetector:
                     and (fo is None or d.tag_id in fo)]
             out = []
             for d in dets:
+                if self.cfg.model_auto:
+                    x = refine_auto(gray, d, intrinsics, self.cfg, self.cfg.blur_switch_px)
+                    out += [] if x is None else [x]
+                    continue
                 c = _safe_model_fit(gray, d, intrinsics)
                 if not np.array_equal(c, d.corners_px):
                     out.append(replace(d, corners_px=c))
@@ -137,6 +141,10 @@ class _RoiDetector:
         if self.cfg.model_psf:
             dets = [x for x in (_psf_fit(gray, d, intrinsics, self.cfg) for d in dets)
                     if x is not None]
+        elif self.cfg.model_refine and self.cfg.model_auto:
+            dets = [x for x in (refine_auto(gray, d, intrinsics, self.cfg,
+                                            self.cfg.blur_switch_px, edge_on_failure=False)
+                                for d in dets) if x is not None]
         elif self.cfg.model_refine:
             fitted = [(d, _safe_model_fit(gray, d, intrinsics)) for d in dets]
             # fit_tag_model hands back its input when it cannot fit

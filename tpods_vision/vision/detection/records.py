@@ -107,6 +107,17 @@ class DetectorConfig:
     psf_sharp_px : float
         With ``model_psf``, a tag whose estimated PSF sigma is below this is re-fitted
         by ``fit_tag_model`` from the PSF fit's corners (more accurate on sharp tags).
+    model_auto : bool
+        With ``model_refine`` (and not ``model_psf``): each tag's ``fit_tag_model``
+        corners are tested for optical blur (``psf.blurred_beyond``: the PSF model's
+        residual at those corners is least above ``blur_switch_px``), and a blurred
+        tag is re-fitted by the PSF fit (``psf.refine_auto``: its covariance, sharp
+        hand-over, occlusion rule; its failures dropped). Off by default: on the
+        ideal profile's renders 4 of 499 tags (side faces at ~77 deg, 0.3 m, which the
+        renderer's mipmapped texture itself blurs to ~0.45 px) are switched (psf.py,
+        "Blur test"); the ideal eval summaries are the same with it on.
+    blur_switch_px : float
+        The blur test's PSF sigma [px] (``psf.BLUR_SWITCH_PX``, its choice in psf.py).
     model_max_side_px : float
         Bound of the work per tag: a tag whose longest side is longer than this [px]
         keeps its edge-fit corners (no whole-tag fit, ``model_refine`` or
@@ -138,6 +149,8 @@ class DetectorConfig:
     occluded_sigma_px: float = field(default=0.15, metadata=bounds(0.0, 10.0))
     corner_floor_px: float = field(default=0.04, metadata=bounds(0.0, 10.0))
     psf_sharp_px: float = field(default=0.4, metadata=bounds(0.0, 10.0))
+    model_auto: bool = False
+    blur_switch_px: float = field(default=0.4, metadata=bounds(0.0, 10.0))
     model_max_side_px: float = field(default=128.0, metadata=bounds(8.0, 4096.0))
 
 
