@@ -20,7 +20,7 @@ Usage::
 
 ``--gyro``: the chaser's GY-80 gyro feeds its EKF (``tpods_vision.imu``), as in
 ``tpods imu``: the chaser's own yaw rate is measured, not inferred from the poses. A
-profile with ``[sensing.imu] gyro = true`` (openmv-h7) has it without the flag (the
+profile with ``[sensing.imu] gyro = true`` (both shipped ones) has it without the flag (the
 ``+gyro`` label says which runs had it).
 """
 

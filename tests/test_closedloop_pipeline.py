@@ -86,3 +86,23 @@ def test_snapshots_keep_images_of_the_first_three_and_the_latest():
     assert all(len(s.images) == 4 and s.images.keys() == s.detections.keys()
                for s in snaps if s.images)
     assert all(s.detections for s in snaps)          # corners kept for every one
+
+
+def test_pipelined_loop_with_the_gyro_is_bit_identical(tmp_path):
+    """An advance hook that uses the filter (the profile's gyro, GyroFeed.update_gyro at
+    every output sample) sees the epoch due by then in the pipelined loop too: the same
+    bits as the sequential loop (before, the pipelined filter took the gyro samples
+    between the due time and the next controller step without the epoch: other bits)."""
+    from tpods_vision.resources import config_path
+
+    src = config_path("sensing", "ideal.toml").read_text()
+    body = src.split("[sensing.imu]")[0]          # the camera part, then the gyro on
+    prof = tmp_path / "ideal-gyro.toml"
+    prof.write_text(body + "\n[sensing.imu]\ngyro = true\n")
+    sc = _short("static-0.5m", 1.0)
+    sc = dataclasses.replace(sc, sensing=dataclasses.replace(sc.sensing, profile=str(prof)))
+    ra, a = _run(sc, pipeline=False)
+    rb, b = _run(sc, pipeline=True)
+    assert not ra._pipe and rb._pipe
+    assert any(type(h).__name__ == "GyroFeed" for h in rb.hooks.advance)
+    _assert_same(a, b)

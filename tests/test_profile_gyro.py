@@ -1,5 +1,6 @@
 """``[sensing.imu] gyro``: the sensing profile's own gyro in the closed loop's EKF (on in
-openmv-h7, off in ideal), wired once by the assembly; bad values refused by key."""
+both shipped profiles), wired once by the assembly; off in mocap runs and in a profile
+that switches it off; bad values refused by key."""
 
 import dataclasses
 
@@ -8,7 +9,12 @@ import pytest
 from tpods_vision.closedloop.assemble import build_runner, resolve_scenario
 from tpods_vision.closedloop.state import Hooks
 from tpods_vision.config import ConfigError
-from tpods_vision.imu.closedloop_hooks import GyroFeed, gyro_estimator_keys, profile_gyro
+from tpods_vision.imu.closedloop_hooks import (
+    GYRO_Q_OBSERVER_ALPHA,
+    GyroFeed,
+    gyro_estimator_keys,
+    profile_gyro,
+)
 from tpods_vision.imu.config import load_imu_config
 from tpods_vision.resources import config_path
 from tpods_vision.vision.sensing.profile import load_profile
@@ -27,15 +33,17 @@ def _feeds(hooks):
 
 def test_shipped_profiles():
     assert load_profile("openmv-h7").imu.gyro is True
-    assert load_profile("ideal").imu.gyro is False
-    assert load_profile("ideal").ideal          # the ideal vision path is untouched
+    assert load_profile("ideal").imu.gyro is True
+    assert load_profile("ideal").ideal          # camera effects neutral: the central path
 
 
 def test_openmv_vision_gets_the_gyro():
     sc0 = _sc("openmv-h7")
     sc, hooks = profile_gyro(sc0, None)
     assert len(_feeds(hooks)) == 1
-    assert sc.estimator == {**gyro_estimator_keys(load_imu_config(), 1.0), **sc0.estimator}
+    assert sc.estimator == {**gyro_estimator_keys(load_imu_config(), 1.0), **sc0.estimator,
+                            "q_observer_alpha": GYRO_Q_OBSERVER_ALPHA}
+    assert sc0.estimator["q_observer_alpha"] < GYRO_Q_OBSERVER_ALPHA   # the mocap tuning
     assert sc.estimator["gyro_enabled"] is True
     # the scenario's own [estimator] keys win over the profile's
     sc2, _ = profile_gyro(_sc("openmv-h7", estimator={"gyro_noise_std_radps": 0.5}), None)
@@ -48,7 +56,7 @@ def test_openmv_vision_gets_the_gyro():
     assert h3 is h2 and sc3 is sc0
 
 
-@pytest.mark.parametrize("profile,mode", [("ideal", "vision"), ("openmv-h7", "mocap")])
+@pytest.mark.parametrize("profile,mode", [("ideal", "mocap"), ("openmv-h7", "mocap")])
 def test_no_gyro_elsewhere(profile, mode):
     sc0 = _sc(profile, mode)
     sc, hooks = profile_gyro(sc0, None)

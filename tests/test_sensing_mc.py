@@ -3,10 +3,9 @@
 Bounded version of the bench's check (the README's figures come from
 ``bench/sensing_mc.py --runs 20``): 4 runs of 6 s per scenario, the first quarter of
 each run excluded; the run-averaged 3-dof NEES must lie inside the band of 3 x 4
-degrees of freedom ([1.10, 5.83]) on the openmv-h7 profile (with the module's gyro), for
-the static target and for the sinusoid. The ideal profile is conservative (its PnP
-covariance assumes 0.1 px corners where the whole-tag fit reaches ~0.01 px; NEES ~0.6):
-it must not be overconfident (below the band's upper end). About 2-4 minutes on 2 loaded cores.
+degrees of freedom ([1.10, 5.83]) on both shipped profiles (each with the module's gyro;
+the ideal profile with each tag's whole-tag-fit covariance), for the static target and
+for the sinusoid. About 4-8 minutes on 2 loaded cores.
 """
 
 import importlib.util
@@ -36,6 +35,9 @@ def test_openmv_nees_inside_band(scenario):
 
 
 @pytest.mark.slow
-def test_ideal_nees_not_overconfident():
-    r = _bench().run_mc("static-0.5m", "ideal", 2, 4.0, seed0=1)
-    assert 0.0 < r["nees_mean"] < r["nees_band"][1], r
+@pytest.mark.parametrize("scenario", ["static-0.5m", "sine"])
+def test_ideal_nees_inside_band(scenario):
+    r = _bench().run_mc(scenario, "ideal", RUNS, DURATION, seed0=1)
+    lo, hi = r["nees_band"]
+    assert r["gyro"] and r["steps"] > 30
+    assert lo <= r["nees_mean"] <= hi, r

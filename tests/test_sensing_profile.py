@@ -9,6 +9,7 @@ from tpods_vision.config import ConfigError
 from tpods_vision.resources import config_path
 from tpods_vision.vision.sensing.profile import (
     ROUNDING_SIGMA_PX,
+    ImuFeed,
     SensingProfile,
     load_profile,
 )
@@ -23,7 +24,10 @@ def write(tmp_path, text):
 def test_shipped_profiles_load():
     ideal = load_profile("ideal")
     assert ideal.ideal and ideal == load_profile(None)
-    assert ideal == SensingProfile(profile="ideal", description=ideal.description)
+    # every camera effect neutral; the measurement model and the gyro are its own keys
+    assert ideal == SensingProfile(profile="ideal", description=ideal.description,
+                                   imu=ImuFeed(gyro=True),
+                                   pose={"corner_covariance": "fit", "corner_floor_px": 0.015})
     omv = load_profile("openmv-h7")
     assert not omv.ideal and omv.on_camera
     # the 240 x 240 window of the QVGA readout (75 fps), the Teensy's planar solve
@@ -116,13 +120,15 @@ def test_pose_overrides_are_validated(tmp_path):
     with pytest.raises(ConfigError, match="sensing.pose.pnp.bogus"):
         load_profile(p)
     base = PoseConfig()
-    src = config_path("sensing", "ideal.toml").read_text()
-    p = write(tmp_path, src + '\n[sensing.pose]\ncorner_covariance = "fit"\n'
-                              'corner_floor_px = 0.02\n')
-    fit = load_profile(p)
-    assert fit.ideal                     # still the central path, camera effects neutral
+    fit = load_profile("ideal")          # the shipped measurement model: the fit's own
+    assert fit.ideal                     # covariance; still the central path
     out = pose_overrides(fit, base)
-    assert out.corner_covariance == "fit" and out.corner_floor_px == 0.02
+    assert out.corner_covariance == "fit" and out.corner_floor_px == 0.015
     assert out.pnp == base.pnp and out.detector == base.detector
-    assert pose_overrides(load_profile("ideal"), base) is base
+    # switched off alone: back to the fixed corner sigma of [pose.pnp]
+    src = config_path("sensing", "ideal.toml").read_text()
+    assert src.count('corner_covariance = "fit"') == 1
+    p = write(tmp_path, src.replace('corner_covariance = "fit"', 'corner_covariance = "fixed"'))
+    off = pose_overrides(load_profile(p), base)
+    assert off.corner_covariance == "fixed" and off.pnp == base.pnp
     assert pose_overrides(load_profile("openmv-h7"), base) is base

@@ -566,6 +566,11 @@ class ClosedLoopRunner:
             if motion is not None:
                 ls.states[i] = motion.advance(ls.t + dt, dt)
         ls.times.dynamics += time.perf_counter() - t0
+        if self._pipe and ls.hooks.advance:
+            # an advance hook may use the filter (GyroFeed: update_gyro at t + dt): the
+            # epoch due by now is delivered first, as the sequential loop's deliver stage
+            # has (same bits; the pipeline's overlap is then lost)
+            self._settle(ls)
         for hook in ls.hooks.advance:
             hook(ls)
 

@@ -74,6 +74,10 @@ class CameraDropout:
         self.dropped += before - len(ls.pending)
 
 
+#: angular-acceleration noise [rad^2/s^3] of a profile's gyro run (profile_gyro)
+GYRO_Q_OBSERVER_ALPHA = 1e-2
+
+
 def gyro_estimator_keys(cfg: ImuConfig, duration_s: float) -> dict:
     """``[estimator]`` keys of a filter fed by the GY-80 gyro: the gyro-bias state on,
     the rate noise (white noise over the output bandwidth ODR / 2 plus the LSB's
@@ -118,6 +122,14 @@ def profile_gyro(sc, hooks):
         return sc, hooks
     cfg = load_imu_config()
     est = {**gyro_estimator_keys(cfg, sc.duration_s), **sc.estimator}
+    # The chaser's angular-acceleration noise: the scenarios' 1e-4 rad^2/s^3 was tuned on
+    # motion-capture runs, where r_o is not measured. With the gyro measuring it, the
+    # torque model's start-up transients (the first yaw manoeuvre) are seen: at 1e-4 the
+    # filter kept its model against the gyro and diverged (every pose gated for ~1 s,
+    # 3 of 4 static seeds on the ideal profile with the fit covariance); at 1e-2 it
+    # follows the gyro (seeds 11-14: none gated; helper F's report).
+    est["q_observer_alpha"] = max(float(est.get("q_observer_alpha", 0.0)),
+                                  GYRO_Q_OBSERVER_ALPHA)
     hooks = hooks if hooks is not None else Hooks()
     hooks = dataclasses.replace(hooks, advance=[*hooks.advance, GyroFeed(cfg, sc.seed + 1000)])
     return dataclasses.replace(sc, estimator=est), hooks

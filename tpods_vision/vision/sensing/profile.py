@@ -7,8 +7,15 @@ the file instead of the name. Every key is validated at load (unknown key, wrong
 out of range, NaN / inf: an error naming the file and the dotted key).
 
 ``ideal`` is the project's original path (QVGA frames processed centrally with the
-``[pose]`` detector, whole-rig PnP, the scenario's fixed ``latency_s``): every effect
-below is at its neutral value, and the closed loop takes exactly its old code path.
+``[pose]`` detector, whole-rig PnP, the scenario's fixed ``latency_s``): every camera
+effect below is at its neutral value, and the closed loop takes its old camera path. Its
+measurement model is each tag's whole-tag-fit covariance (``[sensing.pose]
+corner_covariance = "fit"``, 0.015 px floor) and the module's gyro feeds the EKF
+(``[sensing.imu] gyro``), as on ``openmv-h7``: with the fixed 0.1 px corners the static
+target's NEES was 0.5 (too pessimistic), with the fit's covariance but no gyro the
+sinusoid's was 4.9 (the filter's yaw 0.3 deg off: it cannot tell the chaser's rotation
+from the target's lateral motion). Each switches off alone (both off: the release's
+figures).
 
 ``openmv-h7`` models a TPODS module's four OpenMV Cam H7 R1 cameras. Each effect has
 its own key and switches off alone; sources (see /work/shared/HARDWARE-FACTS.md):
