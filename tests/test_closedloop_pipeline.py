@@ -106,3 +106,24 @@ def test_pipelined_loop_with_the_gyro_is_bit_identical(tmp_path):
     assert not ra._pipe and rb._pipe
     assert any(type(h).__name__ == "GyroFeed" for h in rb.hooks.advance)
     _assert_same(a, b)
+
+
+def test_pipelined_gyro_keeps_the_overlap():
+    """With the gyro on (the shipped ideal profile), an epoch in process is waited for
+    only where the filter's output is needed (the next capture or controller step), not
+    at its due step: the gyro's filter calls meanwhile are queued (LoopState.use_filter)
+    and made in the sequential order, so detection still overlaps the next epoch."""
+    sc = _short("static-0.5m", 1.0)
+    runner = build_runner(sc, progress=False)
+    runner.pipeline = True
+    waited = []
+    resolve = runner._resolve
+
+    def spy(ls):
+        waited.append((ls.k, ls.schedule.every_control, ls.schedule.every_sense))
+        resolve(ls)
+
+    runner._resolve = spy
+    runner.run()
+    assert runner._pipe and any(type(h).__name__ == "GyroFeed" for h in runner.hooks.advance)
+    assert waited and all(k % c == 0 or k % s == 0 for k, c, s in waited), waited

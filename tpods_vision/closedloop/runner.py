@@ -419,13 +419,16 @@ class ClosedLoopRunner:
         self._settle(ls)                  # the previous epoch, into the filter if due
         if self._job is not None:         # (not due yet: a latency beyond one epoch)
             self._resolve(ls)
+            self._flush_filter(ls)        # (every queued call is before its due step)
         fut = ls.parts.vision.submit(fs, self._prediction(ls), render_s)
         self._job = _VisionJob(fut, ls.k, ls.t, ls.epoch, [])
+        ls.defer_filter = True            # hooks' filter calls wait for it (use_filter)
         ls.epoch += 1
 
     def _resolve(self, ls: LoopState) -> None:
         """Wait for the epoch in process; book it as :meth:`sense` would have."""
         job, self._job = self._job, None
+        ls.defer_filter = False
         meas, info = job.future.result()
         self._book_vision(ls, info, job.t, job.epoch)
         for row in job.rows:
@@ -443,7 +446,23 @@ class ClosedLoopRunner:
         job = self._job
         if job is not None and job.k + ls.schedule.latency_steps <= ls.k:
             self._resolve(ls)
+            self._flush_filter(ls, before=job.k + ls.schedule.latency_steps)
             self._deliver_due(ls)
+        self._flush_filter(ls)
+
+    @staticmethod
+    def _flush_filter(ls: LoopState, before: int | None = None) -> None:
+        """The hooks' queued filter calls (``LoopState.use_filter``) of the fine steps
+        before ``before`` (all: None), in order. The sequential loop delivers at step k
+        before its advance hooks run at k: a call queued at k' comes before a delivery
+        due at k exactly when k' < k (same calls in the same order: same bits)."""
+        calls = ls.filter_calls
+        if not calls:
+            return
+        n = len(calls) if before is None else sum(1 for k, _ in calls if k < before)
+        ls.filter_calls = calls[n:]
+        for _, call in calls[:n]:
+            call()
 
     def deliver(self, ls: LoopState) -> None:
         """Hand the measurements whose processing is done to the EKF (a no-op while
@@ -566,11 +585,6 @@ class ClosedLoopRunner:
             if motion is not None:
                 ls.states[i] = motion.advance(ls.t + dt, dt)
         ls.times.dynamics += time.perf_counter() - t0
-        if self._pipe and ls.hooks.advance:
-            # an advance hook may use the filter (GyroFeed: update_gyro at t + dt): the
-            # epoch due by now is delivered first, as the sequential loop's deliver stage
-            # has (same bits; the pipeline's overlap is then lost)
-            self._settle(ls)
         for hook in ls.hooks.advance:
             hook(ls)
 
@@ -614,6 +628,7 @@ class ClosedLoopRunner:
                     bar.set_postfix(rtf=f"{ls.t / max(wall, 1e-9):.1f}")
             if self._job is not None:     # the last epoch: booked, never delivered
                 self._resolve(ls)
+            self._flush_filter(ls)
         except KeyboardInterrupt:
             complete = False
             if self._job is not None:     # the epoch in process, if it finishes

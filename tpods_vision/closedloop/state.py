@@ -434,6 +434,20 @@ class LoopState:
     times: StageTimes = field(default_factory=StageTimes)
     hooks: Hooks = field(default_factory=Hooks)
     corner_sq: array = field(default_factory=lambda: array("d"))
+    #: while True (a pipelined epoch is in process), :meth:`use_filter` queues its
+    #: calls in ``filter_calls`` (fine step, call) for the runner to make in the
+    #: sequential loop's order (ClosedLoopRunner._flush_filter)
+    defer_filter: bool = False
+    filter_calls: list = field(default_factory=list)
+
+    def use_filter(self, call) -> None:
+        """Make ``call()`` (a hook's use of the filter at this fine step, e.g. a gyro
+        update) now, or, while a pipelined epoch is in process, when the runner has
+        delivered what the sequential loop would have delivered before it."""
+        if self.defer_filter:
+            self.filter_calls.append((self.k, call))
+        else:
+            call()
 
     def truth_at(self, t: float) -> np.ndarray:
         """True module states (N, 6) at ``t`` [s]: the ground truth a simulated sensor

@@ -52,6 +52,10 @@ class GyroFeed:
                         np.zeros(1), np.zeros((1, 2)))
         rate = float(self.cal.gyro(self.gy.read("gyro", mo).value)[0, 2])
         self.samples += 1
+        # (pipelined: after the measurements the sequential loop delivers before it)
+        ls.use_filter(lambda: self._update(ekf, t, rate))
+
+    def _update(self, ekf, t: float, rate: float) -> None:
         if ekf.initialised:
             res = ekf.update_gyro(t, rate)
             self.accepted += bool(res.accepted)
