@@ -29,7 +29,13 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
+from tpods_vision.threads import one_blas_thread
+
 __version__ = "0.1.0"
+
+# one BLAS thread: the same bits in this process as in a campaign's workers
+# (tpods_vision.threads)
+one_blas_thread()
 
 _API = {
     "PoseEstimator": ("tpods_vision.vision.pose", "PoseEstimator"),
