@@ -62,7 +62,8 @@ rotating O::
 the acceleration with its frequency estimated, a'' = -omega^2 a - 2 zeta omega a' + w
 (:mod:`tpods_vision.estimation.oscillator`, equations in its docstring). A shared
 command ut adds R(psi) ut to v' in any model. "imm": the interacting multiple model of
-a quiet and this manoeuvring mode (:mod:`tpods_vision.estimation.imm`). The closed form of
+a quiet and this manoeuvring mode, or of the modes ``imm_modes`` (quiet / oscillator /
+a Singer jump mode, :mod:`tpods_vision.estimation.imm`). The closed form of
 the one-axis Singer Phi and Q is :func:`~tpods_vision.estimation.model.singer_discrete`
 (the independent check of the RK4 / Van Loan discretisation below).
 
