@@ -106,7 +106,7 @@ class Reference:
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Reference state (6,) and world-frame feed-forward acceleration (3,) at ``t`` [s]."""
         if self.kind == "constant":
-            return np.r_[self.pose, 0.0, 0.0, 0.0], np.zeros(3)
+            return np.concatenate((self.pose, np.zeros(3))), np.zeros(3)
         if self.kind == "sine":
             w = 2.0 * np.pi / self.period_s
             arg = w * t + self.phase
@@ -114,7 +114,7 @@ class Reference:
             vel_w = self.amplitude * w * np.cos(arg)
             acc = -self.amplitude * w**2 * np.sin(arg)
             vb = _rot(pose[2]).T @ vel_w[:2]
-            return np.r_[pose, vb, vel_w[2]], acc
+            return np.concatenate((pose, vb, vel_w[2:3])), acc
         ts = self.t_s
         if t <= ts[0]:
             return self.states[0].copy(), self.accels[0].copy()

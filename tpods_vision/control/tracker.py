@@ -244,7 +244,7 @@ def update_many(trackers: list, t: float, states: np.ndarray, setpoints: np.ndar
     K = len(trackers)
     # the reference: (re)plan where the held target moved (per tracker, as _reference)
     for tr, x, sp in zip(trackers, X, SP, strict=True):
-        target = Reference.constant(sp).at(t)[0][0:3]
+        target = np.array(sp, dtype=np.float64).reshape(3)   # = Reference.constant's pose
         if tr._target is None or np.any(np.abs(target - tr._target) > 1e-12):
             tr._plan_to(t, x, target)
             tr._target = target.copy()
