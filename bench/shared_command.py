@@ -30,7 +30,8 @@ from tpods_vision.config import ConfigError
 from tpods_vision.report import emit_json, machine_info, table
 
 #: ``--models`` names that are not a ``target_model`` value (as ``tpods estimate --model``)
-MODEL_KEYS = {"imm-oscillator": {"target_model": "imm", "imm_manoeuvre_model": "oscillator"}}
+MODEL_KEYS = {"imm-oscillator": {"target_model": "imm", "imm_manoeuvre_model": "oscillator"},
+              "imm3": {"target_model": "imm", "imm_modes": ["quiet", "oscillator", "singer"]}}
 
 
 def run_pair(name: str, model: str, mode: str, duration: float, seed: int | None
@@ -58,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", nargs="+", default=["sine", "controlled-sine"])
     ap.add_argument("--models", nargs="+", default=["cv", "singer", "imm"],
-                    choices=["cv", "singer", "imm", "oscillator", "imm-oscillator"])
+                    choices=["cv", "singer", "imm", "oscillator", "imm-oscillator", "imm3"])
     ap.add_argument("--mode", default="vision", choices=["vision", "mocap"])
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--seeds", type=int, nargs="+", default=[None])
