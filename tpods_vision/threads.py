@@ -10,13 +10,15 @@ single-threaded worker differed (tests/test_campaign.py). The matrices here are 
 solvers ran 5-10x slower multi-threaded on the shared machine.
 
 :func:`one_blas_thread` sets ``OPENBLAS_NUM_THREADS`` (for BLAS libraries loaded later;
-a value the user set is kept) and limits the ones already loaded (threadpoolctl).
+a value the user set is kept) and limits the ones already loaded (threadpoolctl, only
+when NumPy or SciPy is already imported).
 ``tpods_vision/__init__.py`` calls it on import.
 """
 
 from __future__ import annotations
 
 import os
+import sys
 from contextlib import AbstractContextManager, nullcontext
 
 
@@ -25,8 +27,8 @@ def one_blas_thread() -> None:
     now on, threadpoolctl for those loaded already (``OPENBLAS_NUM_THREADS`` set by the
     user is respected)."""
     want = os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    if want != "1":
-        return
+    if want != "1" or not any(m in sys.modules for m in ("numpy", "scipy")):
+        return          # (nothing loaded yet: the environment is enough, no scan at import)
     try:
         from threadpoolctl import threadpool_limits
     except ImportError:  # pragma: no cover - declared dependency

@@ -297,6 +297,7 @@ class RenderedSwarmSensor:
         if int(workers) < 1:
             raise ValueError(f"workers: expected at least 1, got {workers!r}")
         self.source, self.estimators = source, dict(estimators)
+        self._stopped_cpu_s = 0.0          # CPU of worker processes already stopped [s]
         self.cameras, self.allowed = list(cameras), {k: set(v) for k, v in allowed.items()}
         self.workers = int(workers)
         self.batched_pnp = bool(batched_pnp)
@@ -447,7 +448,7 @@ class RenderedSwarmSensor:
         /proc/<pid>/stat; 0 without processes or without /proc). This process's
         ``time.process_time()`` does not include it. Workers already stopped
         (:meth:`close`) count with the CPU they had used when they were stopped."""
-        return getattr(self, "_stopped_cpu_s", 0.0) + sum(map(_proc_cpu_s, self._procs))
+        return self._stopped_cpu_s + sum(map(_proc_cpu_s, self._procs))
 
     def close(self) -> None:
         """Stop the worker threads or processes (idempotent)."""
@@ -455,8 +456,7 @@ class RenderedSwarmSensor:
             self._pool.shutdown(wait=True)
             self._pool = None
         procs, self._procs = self._procs, []
-        self._stopped_cpu_s = getattr(self, "_stopped_cpu_s", 0.0) \
-            + sum(map(_proc_cpu_s, procs))      # idle now: their CPU is all but final
+        self._stopped_cpu_s += sum(map(_proc_cpu_s, procs))  # idle now: all but final
         for p in procs:
             p.close()
 
